@@ -1,0 +1,20 @@
+//! sqt-common: what every sqt process shares: the run configuration, env specs, the wire
+//! types and transport traits between actors and the learner, the policy-weight layout with its
+//! nalgebra forward pass, and seeding.
+#![warn(missing_docs)]
+
+mod config;
+mod policy;
+mod seed;
+mod spec;
+pub mod transport;
+mod wire;
+
+pub use config::{Algo, ConfigError, RunConfig, RunConfigOverrides};
+pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
+pub use seed::derive_seed;
+pub use spec::EnvSpec;
+pub use wire::{
+    ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage, RowLayout,
+    TransitionBatch,
+};

@@ -1,0 +1,123 @@
+//! The rapier3d plumbing every task shares: the nine state containers, one `PhysicsPipeline`
+//! per env (it is a workspace, not state, and is not `Clone`), and a post-construction
+//! snapshot that a reset restores by cloning (environments.md §4.6/§4.8), so an episode always
+//! starts from the same bits whatever ran before it.
+
+use rapier3d::prelude::*;
+
+/// Everything rapier mutates while stepping; all of it is `Clone`.
+#[derive(Clone)]
+pub(crate) struct Sets {
+    pub bodies: RigidBodySet,
+    pub colliders: ColliderSet,
+    pub impulse_joints: ImpulseJointSet,
+    pub multibody_joints: MultibodyJointSet,
+    pub islands: IslandManager,
+    pub broad_phase: BroadPhaseBvh,
+    pub narrow_phase: NarrowPhase,
+    pub ccd: CCDSolver,
+    pub soft_bodies: SoftBodySet,
+}
+
+impl Sets {
+    /// Empty containers.
+    pub fn new() -> Self {
+        Self {
+            bodies: RigidBodySet::new(),
+            colliders: ColliderSet::new(),
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            islands: IslandManager::new(),
+            broad_phase: BroadPhaseBvh::new(),
+            narrow_phase: NarrowPhase::new(),
+            ccd: CCDSolver::new(),
+            soft_bodies: SoftBodySet::new(),
+        }
+    }
+}
+
+/// A rapier world with its snapshot and pipeline.
+pub(crate) struct World {
+    /// The live state.
+    pub sets: Sets,
+    snapshot: Sets,
+    pipeline: PhysicsPipeline,
+    /// Physics timestep and substeps (`num_solver_iterations`).
+    pub params: IntegrationParameters,
+    /// World gravity (Z up).
+    pub gravity: Vector,
+}
+
+impl World {
+    /// Wraps fully built `sets` and takes their snapshot.
+    pub fn new(sets: Sets, params: IntegrationParameters, gravity: Vector) -> Self {
+        Self { snapshot: sets.clone(), sets, pipeline: PhysicsPipeline::new(), params, gravity }
+    }
+
+    /// Puts the live state back to the post-construction snapshot.
+    pub fn restore(&mut self) {
+        self.sets.clone_from(&self.snapshot);
+    }
+
+    /// One physics step of `params.dt`.
+    pub fn step(&mut self) {
+        let s = &mut self.sets;
+        self.pipeline.step(
+            self.gravity,
+            &self.params,
+            &mut s.islands,
+            &mut s.broad_phase,
+            &mut s.narrow_phase,
+            &mut s.bodies,
+            &mut s.colliders,
+            &mut s.impulse_joints,
+            &mut s.multibody_joints,
+            &mut s.soft_bodies,
+            &mut s.ccd,
+            &(),
+            &(),
+        );
+    }
+
+    /// Coordinate `axis` (0..3 linear, 3..6 angular, in the joint frame) and the generalized
+    /// velocity of the single DoF of the 1-DoF multibody joint `h`.
+    pub fn dof(&self, h: MultibodyJointHandle, axis: usize) -> (Real, Real) {
+        let (mb, link_id) = self.sets.multibody_joints.get(h).expect("joint handle is live");
+        let link = mb.link(link_id).expect("link of a live joint");
+        (link.joint().coords()[axis], mb.generalized_velocity()[link.assembly_id()])
+    }
+
+    /// Adds `dq` to the coordinate of the 1-DoF joint `h` and sets its velocity to `v`.
+    /// Link poses are stale until [`World::sync_poses`].
+    pub fn displace_dof(&mut self, h: MultibodyJointHandle, dq: Real, v: Real) {
+        let (mb, link_id) = self.sets.multibody_joints.get_mut(h).expect("joint handle is live");
+        let link = mb.link_mut(link_id).expect("link of a live joint");
+        let a = link.assembly_id();
+        link.joint.apply_displacement(&[dq]);
+        mb.generalized_velocity_mut()[a] = v;
+    }
+
+    /// Recomputes the link poses of the multibody that holds `h` from its coordinates and
+    /// writes them to the rigid bodies.
+    pub fn sync_poses(&mut self, h: MultibodyJointHandle) {
+        let s = &mut self.sets;
+        let (mb, _) = s.multibody_joints.get_mut(h).expect("joint handle is live");
+        mb.forward_kinematics(&s.bodies, true);
+        mb.update_rigid_bodies(&mut s.bodies, true);
+    }
+
+    /// Sets every DoF damping and armature of the multibody holding `h` to the values given
+    /// per joint (`(joint, damping, armature)`); this overrides rapier's default angular
+    /// damping of 0.1. Runs forward kinematics first so a fixed root no longer counts six
+    /// placeholder DoFs.
+    pub fn set_dof_params(sets: &mut Sets, per_joint: &[(MultibodyJointHandle, Real, Real)]) {
+        for &(h, damping, armature) in per_joint {
+            let (mb, link_id) = sets.multibody_joints.get_mut(h).expect("joint handle is live");
+            mb.forward_kinematics(&sets.bodies, true);
+            mb.update_rigid_bodies(&mut sets.bodies, true);
+            let a = mb.link(link_id).expect("link of a live joint").assembly_id();
+            mb.damping_mut()[a] = damping;
+            mb.armature_mut()[a] = armature;
+        }
+    }
+}

@@ -1,0 +1,209 @@
+//! Tests every registered task through the registry and the `Env` trait.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{make_env, Env, Step, StepError, ENV_NAMES};
+
+fn random_action(env: &dyn Env, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let s = env.spec();
+    (0..s.act_dim).map(|i| rng.random_range(s.action_low[i]..=s.action_high[i])).collect()
+}
+
+/// A full episode (up to `max` steps) from `seed` with actions from `action_seed`.
+fn rollout(env: &mut dyn Env, seed: u64, action_seed: u64, max: usize) -> Vec<Step> {
+    let mut rng = ChaCha8Rng::seed_from_u64(action_seed);
+    let first = env.reset(seed);
+    let mut out = vec![Step { obs: first, reward: 0.0, terminated: false, truncated: false }];
+    for _ in 0..max {
+        let a = random_action(env, &mut rng);
+        let s = env.step(&a).unwrap();
+        let done = s.terminated || s.truncated;
+        out.push(s);
+        if done {
+            break;
+        }
+    }
+    out
+}
+
+fn bits(steps: &[Step]) -> Vec<u32> {
+    steps
+        .iter()
+        .flat_map(|s| {
+            s.obs.iter().map(|v| v.to_bits()).chain([
+                s.reward.to_bits(),
+                u32::from(s.terminated),
+                u32::from(s.truncated),
+            ])
+        })
+        .collect()
+}
+
+#[test]
+fn specs_have_the_gymnasium_dims_and_bounds() {
+    let p = make_env("pendulum").unwrap();
+    let s = p.spec();
+    assert_eq!((s.name.as_str(), s.obs_dim, s.act_dim), ("pendulum", 3, 1));
+    assert_eq!((s.action_low.clone(), s.action_high.clone()), (vec![-2.0], vec![2.0]));
+    assert_eq!((s.max_episode_steps, s.dt, s.default_start_steps), (200, 0.05, 1000));
+
+    let ip = make_env("inverted-pendulum").unwrap();
+    let s = ip.spec();
+    assert_eq!((s.name.as_str(), s.obs_dim, s.act_dim), ("inverted-pendulum", 4, 1));
+    assert_eq!((s.action_low.clone(), s.action_high.clone()), (vec![-3.0], vec![3.0]));
+    assert_eq!((s.max_episode_steps, s.default_start_steps), (1000, 1000));
+    assert!((s.dt - 0.04).abs() < 1e-7, "{}", s.dt);
+
+    for name in ENV_NAMES {
+        let mut env = make_env(name).unwrap();
+        assert_eq!(env.spec().name, *name);
+        assert_eq!(env.reset(0).len(), env.spec().obs_dim);
+    }
+}
+
+#[test]
+fn unknown_env_lists_the_known_ones() {
+    let err = make_env("hopper").err().expect("hopper is not registered");
+    assert_eq!(err.name, "hopper");
+    let msg = err.to_string();
+    assert!(msg.contains("unknown env `hopper`"), "{msg}");
+    assert!(msg.contains("pendulum") && msg.contains("inverted-pendulum"), "{msg}");
+}
+
+#[test]
+fn envs_are_send() {
+    fn assert_send<T: Send>(_: &T) {}
+    for name in ENV_NAMES {
+        let env = make_env(name).unwrap();
+        assert_send(&env);
+        // And really usable from another thread.
+        let len = std::thread::spawn(move || {
+            let mut env = env;
+            rollout(env.as_mut(), 1, 2, 10).len()
+        })
+        .join()
+        .unwrap();
+        assert!(len > 1);
+    }
+}
+
+#[test]
+fn same_seed_is_bit_identical_and_seeds_differ() {
+    for name in ENV_NAMES {
+        let mut a = make_env(name).unwrap();
+        let mut b = make_env(name).unwrap();
+        let max = a.spec().max_episode_steps as usize;
+        // `a` runs another episode first: a reset must not depend on history.
+        rollout(a.as_mut(), 77, 5, max);
+        let ra = rollout(a.as_mut(), 42, 9, max);
+        let rb = rollout(b.as_mut(), 42, 9, max);
+        assert_eq!(bits(&ra), bits(&rb), "{name}: same seed, different trajectory");
+        let last = ra.last().unwrap();
+        assert!(last.terminated || last.truncated, "{name}: episode did not end");
+        let rc = rollout(b.as_mut(), 43, 9, max);
+        assert_ne!(ra[0].obs, rc[0].obs, "{name}: seeds 42 and 43 start alike");
+        assert_ne!(bits(&ra), bits(&rc), "{name}: seeds 42 and 43 give one trajectory");
+    }
+}
+
+#[test]
+fn no_nan_over_20k_random_steps() {
+    for name in ENV_NAMES {
+        let mut env = make_env(name).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut seed = 0;
+        let mut obs = env.reset(seed);
+        let mut max_abs = 0.0f32;
+        for _ in 0..20_000 {
+            assert!(obs.iter().all(|v| v.is_finite()), "{name}: {obs:?}");
+            max_abs = obs.iter().fold(max_abs, |m, v| m.max(v.abs()));
+            // Also out-of-range actions, which must be clipped.
+            let a: Vec<f32> = random_action(env.as_ref(), &mut rng).iter().map(|v| v * 1.5).collect();
+            let s = env.step(&a).unwrap();
+            assert!(s.reward.is_finite(), "{name}: reward {}", s.reward);
+            obs = s.obs;
+            if s.terminated || s.truncated {
+                assert!(obs.iter().all(|v| v.is_finite()), "{name}: {obs:?}");
+                seed += 1;
+                obs = env.reset(seed);
+            }
+        }
+        assert!(max_abs < 50.0, "{name}: |obs| reached {max_abs}");
+    }
+}
+
+#[test]
+fn bad_actions_are_refused_and_leave_state_alone() {
+    for name in ENV_NAMES {
+        let mut a = make_env(name).unwrap();
+        let mut b = make_env(name).unwrap();
+        assert_eq!(a.reset(3), b.reset(3));
+
+        let err = a.step(&[0.1, 0.2]).unwrap_err();
+        assert!(matches!(err, StepError::WrongActionDim { expected: 1, got: 2, .. }), "{err:?}");
+        let msg = err.to_string();
+        assert!(msg.contains(name) && msg.contains("2 values") && msg.contains("1 dim"), "{msg}");
+        assert!(a.step(&[]).is_err());
+
+        let err = a.step(&[f32::NAN]).unwrap_err();
+        assert!(matches!(err, StepError::NonFiniteAction { index: 0, .. }), "{err:?}");
+        let msg = err.to_string();
+        assert!(msg.contains(name) && msg.contains("NaN") && msg.contains("not a finite"), "{msg}");
+        let err = a.step(&[f32::INFINITY]).unwrap_err();
+        assert!(err.to_string().contains("inf"), "{err}");
+
+        // The refused actions did not advance `a`: it still matches `b` bit for bit.
+        for _ in 0..3 {
+            assert_eq!(a.step(&[0.3]).unwrap(), b.step(&[0.3]).unwrap(), "{name}");
+        }
+        // Out-of-range actions are clipped to the bound.
+        let hi = a.spec().action_high[0];
+        assert_eq!(a.step(&[hi * 10.0]).unwrap(), b.step(&[hi]).unwrap(), "{name}");
+    }
+}
+
+#[test]
+fn stepping_needs_a_live_episode() {
+    for name in ENV_NAMES {
+        let mut env = make_env(name).unwrap();
+        let err = env.step(&[0.0]).unwrap_err();
+        assert!(matches!(err, StepError::NeedsReset { .. }), "{err:?}");
+        assert!(err.to_string().contains("call reset"), "{err}");
+        env.reset(0);
+        assert!(env.step(&[0.0]).is_ok());
+    }
+}
+
+#[test]
+fn pendulum_truncates_at_200_and_never_terminates() {
+    let mut env = make_env("pendulum").unwrap();
+    for seed in 0..3 {
+        let steps = rollout(env.as_mut(), seed, seed, 1000);
+        assert_eq!(steps.len(), 201, "reset obs + 200 steps");
+        for s in &steps[1..200] {
+            assert!(!s.terminated && !s.truncated);
+            assert!(s.reward <= 0.0 && s.reward >= -(std::f32::consts::PI.powi(2) + 6.4 + 0.004) - 1e-4);
+        }
+        let last = steps.last().unwrap();
+        assert!(last.truncated && !last.terminated);
+        let err = env.step(&[0.0]).unwrap_err();
+        assert!(matches!(err, StepError::NeedsReset { .. }));
+    }
+}
+
+#[test]
+fn inverted_pendulum_truncates_at_1000_when_balanced() {
+    // A hand-tuned PD balancer keeps the pole up for the whole episode.
+    let mut env = make_env("inverted-pendulum").unwrap();
+    let mut obs = env.reset(0);
+    for t in 1..=1000 {
+        let a = (10.0 * obs[1] + 2.0 * obs[3] + 0.5 * obs[0] + 1.0 * obs[2]).clamp(-3.0, 3.0);
+        let s = env.step(&[a]).unwrap();
+        assert!(!s.terminated, "pole fell at step {t}: {:?}", s.obs);
+        assert_eq!(s.reward, 1.0);
+        assert_eq!(s.truncated, t == 1000, "step {t}");
+        obs = s.obs;
+    }
+    assert!(env.step(&[0.0]).is_err());
+}

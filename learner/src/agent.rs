@@ -1,0 +1,175 @@
+//! The [`Agent`] trait every learning algorithm implements, its per-iteration metrics, and
+//! [`build_agent`], which configures libtorch (threads, seed) and builds the agent a
+//! [`RunConfig`] asks for.
+//!
+//! libtorch's thread settings are process-wide and awkward: the intra-op count of an OpenMP
+//! build is an OpenMP per-thread setting (so agents re-apply it on the thread that trains, see
+//! [`ensure_intra_threads`]), and the inter-op count can be set only once per process, before
+//! any inter-op work. [`build_agent`] sets the inter-op count the first time it runs; later
+//! agents asking for another count keep the first (it has no effect on this eager-mode
+//! workload), and [`torch_threads`] reports what is in effect so a run can record it.
+
+use std::sync::{Mutex, OnceLock};
+
+use sqt_common::{Algo, ConfigError, PolicyLayout, RunConfig};
+use tch::Device;
+
+use crate::replay::ReplayBuffer;
+use crate::td3::{Td3, Td3Mode};
+
+/// Seed stream of the agent's own randomness (network init, target noise), as the first element
+/// of the [`sqt_common::derive_seed`] path. The replay sampler should use another path.
+pub const AGENT_SEED_STREAM: u64 = 0x4147_454e_5400; // "AGENT"
+
+/// What one training iteration measured.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct UpdateMetrics {
+    /// The critic loss of this iteration (TD3: MSE(Q1, y) + MSE(Q2, y)).
+    pub critic_loss: f64,
+    /// The actor loss (−mean Q1(s, π(s))) if the actor was updated this iteration.
+    pub actor_loss: Option<f64>,
+    /// Mean over the batch and the heads of the online Q(s, a) of the critic step.
+    pub mean_q: f64,
+}
+
+/// A learning algorithm: owns its networks, optimisers and targets.
+pub trait Agent: Send {
+    /// One training iteration: sample one batch of `batch_size` from `replay`, update the
+    /// critics, and (when the algorithm's schedule says so) the actor and the targets.
+    ///
+    /// # Panics
+    /// If `replay` is empty or has other widths than the agent.
+    fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics;
+
+    /// The layout of [`Agent::policy_weights`].
+    fn policy_layout(&self) -> PolicyLayout;
+
+    /// The actor's weights in [`PolicyLayout`]'s flat order, exactly what
+    /// [`sqt_common::PolicyNet`] reads.
+    fn policy_weights(&self) -> Vec<f32>;
+
+    /// Training iterations done so far.
+    fn updates(&self) -> u64;
+}
+
+/// Why no agent could be built.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentBuildError {
+    /// The config does not pass [`RunConfig::validate`].
+    #[error("invalid run config: {0}")]
+    Config(#[from] ConfigError),
+    /// An observation or action width is zero.
+    #[error("cannot build an agent for obs_dim {obs_dim} and act_dim {act_dim}: both must be at least 1")]
+    Dimensions {
+        /// Observation width asked for.
+        obs_dim: usize,
+        /// Action width asked for.
+        act_dim: usize,
+    },
+    /// A thread count does not fit libtorch's `int`.
+    #[error("torch thread count {0} is too large")]
+    Threads(usize),
+}
+
+/// libtorch's thread counts in effect.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TorchThreads {
+    /// Intra-op threads on the calling thread.
+    pub intra: i32,
+    /// Inter-op threads of the process.
+    pub interop: i32,
+}
+
+/// The thread counts libtorch uses now (intra-op as seen from the calling thread).
+pub fn torch_threads() -> TorchThreads {
+    TorchThreads { intra: tch::get_num_threads(), interop: tch::get_num_interop_threads() }
+}
+
+/// Sets the intra-op thread count on the calling thread if it differs (cheap to call every
+/// iteration: with OpenMP the count is per thread, so a learner thread started after
+/// [`build_agent`] would otherwise run with libtorch's default of one thread per core).
+pub fn ensure_intra_threads(n: i32) {
+    if tch::get_num_threads() != n {
+        tch::set_num_threads(n);
+    }
+}
+
+/// The inter-op count this process asked for first; libtorch refuses a second setting.
+static INTEROP_SET: OnceLock<i32> = OnceLock::new();
+/// Serialises [`set_interop_once`] so two agents built at once do not both try.
+static INTEROP_LOCK: Mutex<()> = Mutex::new(());
+
+fn set_interop_once(n: i32) {
+    let _guard = INTEROP_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    if INTEROP_SET.get().is_some() {
+        return;
+    }
+    if tch::get_num_interop_threads() != n {
+        // libtorch throws (tch panics) if inter-op work already started or someone else set
+        // it; then the existing count stays, which [`torch_threads`] reports.
+        let _ = std::panic::catch_unwind(|| tch::set_num_interop_threads(n));
+    }
+    let _ = INTEROP_SET.set(n);
+}
+
+/// Builds the agent of `config.algo` for `obs_dim` observations and `act_dim` actions on the
+/// CPU. Sets libtorch's intra-op threads (`torch_threads`) on the calling thread and its
+/// inter-op threads (`torch_interop_threads`, first call per process only), and seeds libtorch's
+/// global generator with `config.seed`. The agent's own randomness (init, target noise) comes
+/// from RNGs seeded by [`sqt_common::derive_seed`]`(config.seed, [AGENT_SEED_STREAM, …])`, so it
+/// does not depend on what else in the process uses libtorch's generator.
+///
+/// # Errors
+/// [`AgentBuildError`] if the config is invalid, a width is zero, or a thread count overflows.
+pub fn build_agent(config: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Box<dyn Agent>, AgentBuildError> {
+    config.validate()?;
+    if obs_dim == 0 || act_dim == 0 {
+        return Err(AgentBuildError::Dimensions { obs_dim, act_dim });
+    }
+    let intra = i32::try_from(config.torch_threads).map_err(|_| AgentBuildError::Threads(config.torch_threads))?;
+    let interop = i32::try_from(config.torch_interop_threads)
+        .map_err(|_| AgentBuildError::Threads(config.torch_interop_threads))?;
+    set_interop_once(interop);
+    ensure_intra_threads(intra);
+    // Wrapping into i64 keeps every u64 seed distinct.
+    tch::manual_seed(config.seed as i64);
+    let device = Device::Cpu;
+    let mode = match config.algo {
+        Algo::Td3 => Td3Mode::Td3,
+        Algo::Ddpg => Td3Mode::OurDdpg,
+    };
+    Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_inputs_are_refused_with_a_reason() {
+        let c = RunConfig::default();
+        let err = build_agent(&c, 0, 1).err().expect("zero obs refused");
+        assert!(err.to_string().contains("obs_dim 0"), "{err}");
+        let bad = RunConfig { tau: 0.0, ..RunConfig::default() };
+        let err = build_agent(&bad, 3, 1).err().expect("bad tau refused");
+        assert!(err.to_string().contains("tau"), "{err}");
+    }
+
+    #[test]
+    fn threads_follow_the_config() {
+        let c = RunConfig { torch_threads: 2, ..RunConfig::default() };
+        let agent = build_agent(&c, 3, 1).expect("agent");
+        assert_eq!(tch::get_num_threads(), 2);
+        assert_eq!(agent.updates(), 0);
+        // A second agent asking for another inter-op count is still built.
+        let c2 = RunConfig { torch_interop_threads: 3, ..c };
+        assert!(build_agent(&c2, 3, 1).is_ok());
+        // A fresh thread gets the intra-op count re-applied by `ensure_intra_threads`.
+        std::thread::spawn(|| {
+            ensure_intra_threads(2);
+            assert_eq!(tch::get_num_threads(), 2);
+        })
+        .join()
+        .unwrap();
+    }
+}
