@@ -6,6 +6,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::PolicyLayout;
+
 /// The learning algorithm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -193,8 +195,10 @@ impl RunConfig {
     ///
     /// [`validate`]: RunConfig::validate
     pub fn from_toml_file(path: &Path) -> Result<RunConfig, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_toml_str(&text).map_err(|message| ConfigError::Parse {
             path: path.display().to_string(),
             message,
@@ -216,39 +220,163 @@ impl RunConfig {
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn check(ok: bool, field: &'static str, value: impl ToString, why: &'static str) -> Result<(), ConfigError> {
+        fn check(
+            ok: bool,
+            field: &'static str,
+            value: impl ToString,
+            why: &'static str,
+        ) -> Result<(), ConfigError> {
             if ok {
                 Ok(())
             } else {
-                Err(ConfigError::Invalid { field, value: value.to_string(), why })
+                Err(ConfigError::Invalid {
+                    field,
+                    value: value.to_string(),
+                    why,
+                })
             }
         }
         let pos = "must be a positive number";
         check(self.steps > 0, "steps", self.steps, "must be at least 1")?;
-        check(self.batch_size > 0, "batch_size", self.batch_size, "must be at least 1")?;
-        check(self.eval_every > 0, "eval_every", self.eval_every, "must be at least 1")?;
-        check(self.eval_episodes > 0, "eval_episodes", self.eval_episodes, "must be at least 1")?;
-        check(self.policy_freq > 0, "policy_freq", self.policy_freq, "must be at least 1")?;
-        check(self.policy_every > 0, "policy_every", self.policy_every, "must be at least 1")?;
-        check(self.hidden_dim > 0, "hidden_dim", self.hidden_dim, "must be at least 1")?;
-        check(self.replay_capacity > 0, "replay_capacity", self.replay_capacity, "must be at least 1")?;
-        check(self.transitions_per_batch > 0, "transitions_per_batch", self.transitions_per_batch, "must be at least 1")?;
-        check(self.torch_threads > 0, "torch_threads", self.torch_threads, "must be at least 1")?;
-        check(self.torch_interop_threads > 0, "torch_interop_threads", self.torch_interop_threads, "must be at least 1")?;
-        check((0.0..=1.0).contains(&self.discount), "discount", self.discount, "must lie in [0, 1]")?;
-        check(self.tau > 0.0 && self.tau <= 1.0, "tau", self.tau, "must lie in (0, 1]")?;
-        check(self.actor_lr > 0.0 && self.actor_lr.is_finite(), "actor_lr", self.actor_lr, pos)?;
-        check(self.critic_lr > 0.0 && self.critic_lr.is_finite(), "critic_lr", self.critic_lr, pos)?;
-        check(self.policy_noise >= 0.0 && self.policy_noise.is_finite(), "policy_noise", self.policy_noise, "must be zero or positive")?;
-        check(self.noise_clip >= 0.0 && self.noise_clip.is_finite(), "noise_clip", self.noise_clip, "must be zero or positive")?;
-        check(self.exploration_noise >= 0.0 && self.exploration_noise.is_finite(), "exploration_noise", self.exploration_noise, "must be zero or positive")?;
-        check(self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite(), "samples_per_insert", self.samples_per_insert, pos)?;
-        check((0.0..1.0).contains(&self.rate_tolerance), "rate_tolerance", self.rate_tolerance, "must lie in [0, 1)")?;
-        check(self.peer_timeout_s > 0.0 && self.peer_timeout_s.is_finite(), "peer_timeout_s", self.peer_timeout_s, pos)?;
+        check(
+            self.batch_size > 0,
+            "batch_size",
+            self.batch_size,
+            "must be at least 1",
+        )?;
+        check(
+            self.eval_every > 0,
+            "eval_every",
+            self.eval_every,
+            "must be at least 1",
+        )?;
+        check(
+            self.eval_episodes > 0,
+            "eval_episodes",
+            self.eval_episodes,
+            "must be at least 1",
+        )?;
+        check(
+            self.policy_freq > 0,
+            "policy_freq",
+            self.policy_freq,
+            "must be at least 1",
+        )?;
+        check(
+            self.policy_every > 0,
+            "policy_every",
+            self.policy_every,
+            "must be at least 1",
+        )?;
+        check(
+            self.hidden_dim > 0,
+            "hidden_dim",
+            self.hidden_dim,
+            "must be at least 1",
+        )?;
+        check(
+            self.replay_capacity > 0,
+            "replay_capacity",
+            self.replay_capacity,
+            "must be at least 1",
+        )?;
+        check(
+            self.transitions_per_batch > 0,
+            "transitions_per_batch",
+            self.transitions_per_batch,
+            "must be at least 1",
+        )?;
+        check(
+            self.torch_threads > 0,
+            "torch_threads",
+            self.torch_threads,
+            "must be at least 1",
+        )?;
+        check(
+            self.torch_interop_threads > 0,
+            "torch_interop_threads",
+            self.torch_interop_threads,
+            "must be at least 1",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.discount),
+            "discount",
+            self.discount,
+            "must lie in [0, 1]",
+        )?;
+        check(
+            self.tau > 0.0 && self.tau <= 1.0,
+            "tau",
+            self.tau,
+            "must lie in (0, 1]",
+        )?;
+        check(
+            self.actor_lr > 0.0 && self.actor_lr.is_finite(),
+            "actor_lr",
+            self.actor_lr,
+            pos,
+        )?;
+        check(
+            self.critic_lr > 0.0 && self.critic_lr.is_finite(),
+            "critic_lr",
+            self.critic_lr,
+            pos,
+        )?;
+        check(
+            self.policy_noise >= 0.0 && self.policy_noise.is_finite(),
+            "policy_noise",
+            self.policy_noise,
+            "must be zero or positive",
+        )?;
+        check(
+            self.noise_clip >= 0.0 && self.noise_clip.is_finite(),
+            "noise_clip",
+            self.noise_clip,
+            "must be zero or positive",
+        )?;
+        check(
+            self.exploration_noise >= 0.0 && self.exploration_noise.is_finite(),
+            "exploration_noise",
+            self.exploration_noise,
+            "must be zero or positive",
+        )?;
+        check(
+            self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite(),
+            "samples_per_insert",
+            self.samples_per_insert,
+            pos,
+        )?;
+        check(
+            (0.0..1.0).contains(&self.rate_tolerance),
+            "rate_tolerance",
+            self.rate_tolerance,
+            "must lie in [0, 1)",
+        )?;
+        check(
+            self.peer_timeout_s > 0.0 && self.peer_timeout_s.is_finite(),
+            "peer_timeout_s",
+            self.peer_timeout_s,
+            pos,
+        )?;
         if let Some(r) = self.stop_at_return {
-            check(r.is_finite(), "stop_at_return", r, "must be a finite number")?;
+            check(
+                r.is_finite(),
+                "stop_at_return",
+                r,
+                "must be a finite number",
+            )?;
         }
         Ok(())
+    }
+
+    /// The layout of the actor network this run's learner exports for an env of these widths.
+    /// Actors build their nalgebra policy from it and check every broadcast's hash against it.
+    pub fn policy_layout(&self, obs_dim: usize, act_dim: usize) -> PolicyLayout {
+        match self.algo {
+            Algo::Ddpg | Algo::Td3 => {
+                PolicyLayout::mlp(obs_dim, &[self.hidden_dim, self.hidden_dim], act_dim)
+            }
+        }
     }
 
     /// The uniform-random steps of this run: `start_steps`, or the env's default.
@@ -260,8 +388,12 @@ impl RunConfig {
 fn parse_positive_u64(s: &str) -> Result<u64, String> {
     match s.parse::<i128>() {
         Ok(v) if v >= 1 && v <= i128::from(u64::MAX) => Ok(v as u64),
-        Ok(v) => Err(format!("{v} is not allowed: must be a positive integer (at least 1)")),
-        Err(_) => Err(format!("`{s}` is not an integer: must be a positive integer (at least 1)")),
+        Ok(v) => Err(format!(
+            "{v} is not allowed: must be a positive integer (at least 1)"
+        )),
+        Err(_) => Err(format!(
+            "`{s}` is not an integer: must be a positive integer (at least 1)"
+        )),
     }
 }
 
@@ -305,12 +437,24 @@ mod tests {
 
     #[test]
     fn validate_names_the_bad_field() {
-        let c = RunConfig { batch_size: 0, ..RunConfig::default() };
+        let c = RunConfig {
+            batch_size: 0,
+            ..RunConfig::default()
+        };
         let err = c.validate().unwrap_err().to_string();
-        assert!(err.contains("batch_size") && err.contains("at least 1"), "{err}");
-        let c = RunConfig { steps: 0, ..RunConfig::default() };
+        assert!(
+            err.contains("batch_size") && err.contains("at least 1"),
+            "{err}"
+        );
+        let c = RunConfig {
+            steps: 0,
+            ..RunConfig::default()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("`steps`"));
-        let c = RunConfig { discount: 1.5, ..RunConfig::default() };
+        let c = RunConfig {
+            discount: 1.5,
+            ..RunConfig::default()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("discount"));
         assert!(RunConfig::default().validate().is_ok());
     }
@@ -320,6 +464,8 @@ mod tests {
         assert_eq!(parse_positive_u64("12"), Ok(12));
         assert!(parse_positive_u64("0").unwrap_err().contains("positive"));
         assert!(parse_positive_u64("-3").unwrap_err().contains("positive"));
-        assert!(parse_positive_u64("x").unwrap_err().contains("not an integer"));
+        assert!(parse_positive_u64("x")
+            .unwrap_err()
+            .contains("not an integer"));
     }
 }

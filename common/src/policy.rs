@@ -5,7 +5,7 @@
 //! PyTorch's `[out, in]` row-major order, then its bias `[out]`. Hidden layers use
 //! [`Activation`]; the output goes through tanh, so actions come out normalised to [-1, 1].
 
-use nalgebra::{DVector, DVectorView, DVectorViewMut, DMatrixView};
+use nalgebra::{DMatrixView, DVector, DVectorView, DVectorViewMut};
 use serde::{Deserialize, Serialize};
 
 /// Activation of the hidden layers.
@@ -66,7 +66,10 @@ impl PolicyLayout {
         let mut dims = vec![obs_dim];
         dims.extend_from_slice(hidden);
         dims.push(act_dim);
-        PolicyLayout::Mlp { dims, hidden: Activation::Relu }
+        PolicyLayout::Mlp {
+            dims,
+            hidden: Activation::Relu,
+        }
     }
 
     /// Number of f32 values in a weight vector of this layout.
@@ -145,7 +148,11 @@ impl PolicyNet {
             });
         }
         let scratch = dims.iter().map(|&d| DVector::zeros(d)).collect();
-        Ok(PolicyNet { layout, weights, scratch })
+        Ok(PolicyNet {
+            layout,
+            weights,
+            scratch,
+        })
     }
 
     /// The layout these weights follow.
@@ -189,7 +196,11 @@ impl PolicyNet {
         for (layer, w) in dims.windows(2).enumerate() {
             let (inputs, outputs) = (w[0], w[1]);
             // A row-major [out, in] block read column-major is its transpose, [in, out].
-            let wt = DMatrixView::from_slice(&self.weights[offset..offset + inputs * outputs], inputs, outputs);
+            let wt = DMatrixView::from_slice(
+                &self.weights[offset..offset + inputs * outputs],
+                inputs,
+                outputs,
+            );
             offset += inputs * outputs;
             let bias = DVectorView::from_slice(&self.weights[offset..offset + outputs], outputs);
             offset += outputs;
@@ -218,8 +229,14 @@ mod tests {
         let l = PolicyLayout::mlp(3, &[256, 256], 1);
         assert_eq!(l.num_params(), 3 * 256 + 256 + 256 * 256 + 256 + 256 + 1);
         assert_eq!(l.describe(), "mlp:3-256-256-1:relu:tanh");
-        assert_ne!(l.layout_hash(), PolicyLayout::mlp(3, &[256, 256], 2).layout_hash());
-        assert_eq!(l.layout_hash(), PolicyLayout::mlp(3, &[256, 256], 1).layout_hash());
+        assert_ne!(
+            l.layout_hash(),
+            PolicyLayout::mlp(3, &[256, 256], 2).layout_hash()
+        );
+        assert_eq!(
+            l.layout_hash(),
+            PolicyLayout::mlp(3, &[256, 256], 1).layout_hash()
+        );
     }
 
     #[test]
@@ -248,7 +265,14 @@ mod tests {
     fn wrong_lengths_are_refused() {
         let l = PolicyLayout::mlp(2, &[2], 1);
         let err = PolicyNet::new(l.clone(), vec![0.0; 5]).unwrap_err();
-        assert!(matches!(err, PolicyLoadError::WrongLength { expected: 9, got: 5, .. }));
+        assert!(matches!(
+            err,
+            PolicyLoadError::WrongLength {
+                expected: 9,
+                got: 5,
+                ..
+            }
+        ));
         let mut net = PolicyNet::new(l, vec![0.0; 9]).unwrap();
         assert!(net.set_weights(&[1.0; 3]).is_err());
         assert_eq!(net.weights(), &[0.0; 9]);

@@ -57,14 +57,21 @@ pub trait ActorTransport {
     ///
     /// # Errors
     /// [`TransportError::PeerGone`] if the learner is gone and left no policy.
-    fn latest_policy(&mut self, newer_than: Option<u64>) -> Result<Option<PolicyMessage>, TransportError>;
+    fn latest_policy(
+        &mut self,
+        newer_than: Option<u64>,
+    ) -> Result<Option<PolicyMessage>, TransportError>;
 
     /// Waits until a policy of version ≥ `min_version` is published and returns the latest.
     ///
     /// # Errors
     /// [`TransportError::Timeout`] after `timeout`, [`TransportError::PeerGone`] if the learner
     /// went away.
-    fn wait_policy(&mut self, min_version: u64, timeout: Duration) -> Result<PolicyMessage, TransportError>;
+    fn wait_policy(
+        &mut self,
+        min_version: u64,
+        timeout: Duration,
+    ) -> Result<PolicyMessage, TransportError>;
 
     /// Waits for the next command.
     ///
@@ -143,20 +150,35 @@ pub fn in_process(num_actors: usize) -> (InProcessLearner, Vec<InProcessActor>) 
         .map(|_| {
             let (tx, rx) = channel::unbounded();
             control.push(tx);
-            InProcessActor { outgoing: incoming_tx.clone(), control: rx, policy: Arc::clone(&policy) }
+            InProcessActor {
+                outgoing: incoming_tx.clone(),
+                control: rx,
+                policy: Arc::clone(&policy),
+            }
         })
         .collect();
     // The learner keeps no sender of its own, so `recv` sees when every actor is gone.
     drop(incoming_tx);
-    (InProcessLearner { incoming, control, policy }, actors)
+    (
+        InProcessLearner {
+            incoming,
+            control,
+            policy,
+        },
+        actors,
+    )
 }
 
 fn learner_gone() -> TransportError {
-    TransportError::PeerGone { peer: "learner".to_owned() }
+    TransportError::PeerGone {
+        peer: "learner".to_owned(),
+    }
 }
 
 fn actors_gone() -> TransportError {
-    TransportError::PeerGone { peer: "actors (all of them)".to_owned() }
+    TransportError::PeerGone {
+        peer: "actors (all of them)".to_owned(),
+    }
 }
 
 impl Drop for InProcessLearner {
@@ -195,7 +217,9 @@ impl LearnerTransport for InProcessLearner {
     }
 
     fn send_control(&mut self, actor_id: u32, control: Control) -> Result<(), TransportError> {
-        let gone = || TransportError::PeerGone { peer: format!("actor {actor_id}") };
+        let gone = || TransportError::PeerGone {
+            peer: format!("actor {actor_id}"),
+        };
         let tx = self.control.get(actor_id as usize).ok_or_else(gone)?;
         tx.send(control).map_err(|_| gone())
     }
@@ -203,14 +227,21 @@ impl LearnerTransport for InProcessLearner {
 
 impl ActorTransport for InProcessActor {
     fn send_transitions(&mut self, batch: TransitionBatch) -> Result<(), TransportError> {
-        self.outgoing.send(Incoming::Transitions(batch)).map_err(|_| learner_gone())
+        self.outgoing
+            .send(Incoming::Transitions(batch))
+            .map_err(|_| learner_gone())
     }
 
     fn send_report(&mut self, report: ActorReport) -> Result<(), TransportError> {
-        self.outgoing.send(Incoming::Report(report)).map_err(|_| learner_gone())
+        self.outgoing
+            .send(Incoming::Report(report))
+            .map_err(|_| learner_gone())
     }
 
-    fn latest_policy(&mut self, newer_than: Option<u64>) -> Result<Option<PolicyMessage>, TransportError> {
+    fn latest_policy(
+        &mut self,
+        newer_than: Option<u64>,
+    ) -> Result<Option<PolicyMessage>, TransportError> {
         let state = self.policy.state.lock().expect("policy slot lock");
         match &state.latest {
             Some(p) if newer_than.is_none_or(|v| p.version > v) => Ok(Some(p.clone())),
@@ -220,7 +251,11 @@ impl ActorTransport for InProcessActor {
         }
     }
 
-    fn wait_policy(&mut self, min_version: u64, timeout: Duration) -> Result<PolicyMessage, TransportError> {
+    fn wait_policy(
+        &mut self,
+        min_version: u64,
+        timeout: Duration,
+    ) -> Result<PolicyMessage, TransportError> {
         let deadline = Instant::now() + timeout;
         let mut state = self.policy.state.lock().expect("policy slot lock");
         loop {
@@ -232,15 +267,28 @@ impl ActorTransport for InProcessActor {
             }
             let now = Instant::now();
             if now >= deadline {
-                return Err(TransportError::Timeout { what: "policy weights", peer: "learner".into(), waited: timeout });
+                return Err(TransportError::Timeout {
+                    what: "policy weights",
+                    peer: "learner".into(),
+                    waited: timeout,
+                });
             }
-            state = self.policy.changed.wait_timeout(state, deadline - now).expect("policy slot lock").0;
+            state = self
+                .policy
+                .changed
+                .wait_timeout(state, deadline - now)
+                .expect("policy slot lock")
+                .0;
         }
     }
 
     fn recv_control(&mut self, timeout: Duration) -> Result<Control, TransportError> {
         self.control.recv_timeout(timeout).map_err(|e| match e {
-            RecvTimeoutError::Timeout => TransportError::Timeout { what: "a command", peer: "learner".into(), waited: timeout },
+            RecvTimeoutError::Timeout => TransportError::Timeout {
+                what: "a command",
+                peer: "learner".into(),
+                waited: timeout,
+            },
             RecvTimeoutError::Disconnected => learner_gone(),
         })
     }
@@ -260,7 +308,12 @@ mod tests {
     use crate::BatchHeader;
 
     fn policy(version: u64) -> PolicyMessage {
-        PolicyMessage { version, learner_step: version, layout_hash: 7, weights: Arc::new(vec![version as f32]) }
+        PolicyMessage {
+            version,
+            learner_step: version,
+            layout_hash: 7,
+            weights: Arc::new(vec![version as f32]),
+        }
     }
 
     #[test]
@@ -272,20 +325,48 @@ mod tests {
         for a in &mut actors {
             assert_eq!(a.latest_policy(None).unwrap().unwrap().version, 2);
             assert_eq!(a.latest_policy(Some(2)).unwrap(), None);
-            assert_eq!(a.wait_policy(2, Duration::from_millis(10)).unwrap().version, 2);
+            assert_eq!(
+                a.wait_policy(2, Duration::from_millis(10)).unwrap().version,
+                2
+            );
         }
-        let err = actors[0].wait_policy(3, Duration::from_millis(20)).unwrap_err();
+        let err = actors[0]
+            .wait_policy(3, Duration::from_millis(20))
+            .unwrap_err();
         assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
     }
 
     #[test]
     fn messages_flow_both_ways_in_order() {
         let (mut learner, mut actors) = in_process(1);
-        let header = BatchHeader { actor_id: 0, sequence: 0, policy_version: 0, obs_dim: 1, act_dim: 1, env_steps: 1 };
-        actors[0].send_transitions(TransitionBatch { header, rows: vec![1.0] }).unwrap();
-        actors[0].send_report(ActorReport::Failed { actor_id: 0, message: "x".into() }).unwrap();
-        assert!(matches!(learner.recv(Duration::from_secs(1)).unwrap(), Some(Incoming::Transitions(_))));
-        assert!(matches!(learner.try_recv().unwrap(), Some(Incoming::Report(_))));
+        let header = BatchHeader {
+            actor_id: 0,
+            sequence: 0,
+            policy_version: 0,
+            obs_dim: 1,
+            act_dim: 1,
+            env_steps: 1,
+        };
+        actors[0]
+            .send_transitions(TransitionBatch {
+                header,
+                rows: vec![1.0],
+            })
+            .unwrap();
+        actors[0]
+            .send_report(ActorReport::Failed {
+                actor_id: 0,
+                message: "x".into(),
+            })
+            .unwrap();
+        assert!(matches!(
+            learner.recv(Duration::from_secs(1)).unwrap(),
+            Some(Incoming::Transitions(_))
+        ));
+        assert!(matches!(
+            learner.try_recv().unwrap(),
+            Some(Incoming::Report(_))
+        ));
         assert_eq!(learner.try_recv().unwrap(), None);
         learner.send_control(0, Control::Stop).unwrap();
         assert_eq!(actors[0].try_recv_control().unwrap(), Some(Control::Stop));
@@ -296,10 +377,19 @@ mod tests {
     fn a_vanished_peer_is_an_error_not_a_hang() {
         let (learner, mut actors) = in_process(1);
         drop(learner);
-        assert!(matches!(actors[0].recv_control(Duration::from_secs(5)), Err(TransportError::PeerGone { .. })));
-        assert!(matches!(actors[0].wait_policy(0, Duration::from_secs(5)), Err(TransportError::PeerGone { .. })));
+        assert!(matches!(
+            actors[0].recv_control(Duration::from_secs(5)),
+            Err(TransportError::PeerGone { .. })
+        ));
+        assert!(matches!(
+            actors[0].wait_policy(0, Duration::from_secs(5)),
+            Err(TransportError::PeerGone { .. })
+        ));
         let (mut learner, actors) = in_process(1);
         drop(actors);
-        assert!(matches!(learner.recv(Duration::from_secs(5)), Err(TransportError::PeerGone { .. })));
+        assert!(matches!(
+            learner.recv(Duration::from_secs(5)),
+            Err(TransportError::PeerGone { .. })
+        ));
     }
 }

@@ -67,7 +67,11 @@ impl RowLayout {
     /// action outside [-1, 1], or a flag that is neither 0 nor 1.
     pub fn check_row(&self, row: &[f32]) -> Option<String> {
         if row.len() != self.row_len() {
-            return Some(format!("row has {} floats, expected {}", row.len(), self.row_len()));
+            return Some(format!(
+                "row has {} floats, expected {}",
+                row.len(),
+                self.row_len()
+            ));
         }
         if let Some(i) = row.iter().position(|v| !v.is_finite()) {
             return Some(format!("value {i} of the row is {}", row[i]));
@@ -150,7 +154,10 @@ impl EvaluationReport {
     }
     /// Highest return.
     pub fn max(&self) -> f64 {
-        self.returns.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        self.returns
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 }
 
@@ -213,9 +220,20 @@ mod tests {
 
     #[test]
     fn rows_are_laid_out_and_checked() {
-        let l = RowLayout { obs_dim: 2, act_dim: 1 };
+        let l = RowLayout {
+            obs_dim: 2,
+            act_dim: 1,
+        };
         let mut rows = Vec::new();
-        l.push(&mut rows, &[1.0, 2.0], &[0.5], -1.0, &[3.0, 4.0], true, false);
+        l.push(
+            &mut rows,
+            &[1.0, 2.0],
+            &[0.5],
+            -1.0,
+            &[3.0, 4.0],
+            true,
+            false,
+        );
         assert_eq!(rows, vec![1.0, 2.0, 0.5, -1.0, 3.0, 4.0, 1.0, 0.0]);
         assert_eq!(rows[l.reward()], -1.0);
         assert_eq!(&rows[l.next_obs()..l.terminated()], &[3.0, 4.0]);

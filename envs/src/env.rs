@@ -79,7 +79,11 @@ pub fn check_action(spec: &EnvSpec, action: &[f32]) -> Result<(), StepError> {
         });
     }
     if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(StepError::NonFiniteAction { env: spec.name.clone(), index, value });
+        return Err(StepError::NonFiniteAction {
+            env: spec.name.clone(),
+            index,
+            value,
+        });
     }
     Ok(())
 }

@@ -24,8 +24,13 @@
 //!   seeded with the reset seed.
 //!
 //! **Integrator.** MuJoCo uses RK4 at 0.02 s; rapier integrates with semi-implicit Euler per
-//! substep. [`SUBSTEPS`] was chosen against an f64 RK4 solution of the same Lagrangian
-//! (`tracks_rk4_reference` states the tolerance, `substep_choice_report` prints the errors).
+//! substep, so its error against the exact dynamics halves with each doubling of substeps.
+//! [`SUBSTEPS`] = 4 was chosen against an f64 RK4 solution of the same Lagrangian
+//! (`tracks_rk4_reference` states the tolerance, `substep_choice_report` prints the errors):
+//! over 12 env steps the pole angle is within 1.2e-3 rad of it (1 substep: 4.6e-3, 2: 2.4e-3,
+//! 8: 6.2e-4). Measured mean random-policy episode length over 20 000 episodes: 5.99 with 4
+//! substeps, 6.06 with 16, 6.07 for the RK4 reference model itself; MuJoCo's is 6.2. Two
+//! substeps would be about 1.45× faster at 2× the integration error.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -65,7 +70,12 @@ pub const POLE: ([f32; 3], [f32; 3], f32) = ([0.0, 0.0, 0.0], [0.001, 0.0, 0.6],
 pub const CART: ([f32; 3], [f32; 3], f32) = ([-0.1, 0.0, 0.0], [0.1, 0.0, 0.0], 0.1);
 
 fn capsule(c: ([f32; 3], [f32; 3], f32)) -> MassProperties {
-    MassProperties::from_capsule(DENSITY, Vector::from_array(c.0), Vector::from_array(c.1), c.2)
+    MassProperties::from_capsule(
+        DENSITY,
+        Vector::from_array(c.0),
+        Vector::from_array(c.1),
+        c.2,
+    )
 }
 
 /// The InvertedPendulum-v5 task on a rapier multibody.
@@ -111,7 +121,7 @@ impl InvertedPendulum {
             .multibody_joints
             .insert(cart, pole, hinge, true)
             .expect("cart-pole joint forms a tree");
-        World::set_dof_params(&mut sets, &[(slider, DAMPING, 0.0), (hinge, DAMPING, 0.0)]);
+        World::finish_model(&mut sets, &[(slider, DAMPING, 0.0), (hinge, DAMPING, 0.0)]);
 
         let params = IntegrationParameters {
             dt: TIMESTEP,
@@ -129,7 +139,15 @@ impl InvertedPendulum {
             dt: TIMESTEP * FRAME_SKIP as f32,
             default_start_steps: 1000,
         };
-        Self { spec, world, cart, slider, hinge, steps: 0, live: false }
+        Self {
+            spec,
+            world,
+            cart,
+            slider,
+            hinge,
+            steps: 0,
+            live: false,
+        }
     }
 
     /// The current `[x, angle, ẋ, angle rate]` (qpos then qvel).
@@ -174,7 +192,9 @@ impl Env for InvertedPendulum {
     fn step(&mut self, action: &[f32]) -> Result<Step, StepError> {
         check_action(&self.spec, action)?;
         if !self.live {
-            return Err(StepError::NeedsReset { env: self.spec.name.clone() });
+            return Err(StepError::NeedsReset {
+                env: self.spec.name.clone(),
+            });
         }
         let force = GEAR * action[0].clamp(-MAX_ACTION, MAX_ACTION);
         // The slider axis is world X at every x (its parent is the fixed anchor). Forces
@@ -233,7 +253,7 @@ mod tests {
         let [_, phi, xd, phid] = s;
         let px = cx * phi.cos() + cz * phi.sin();
         let a = -cx * phi.sin() + cz * phi.cos(); // d(px)/dφ
-        // [mc+mp, mp a; mp a, j] [ẍ; φ̈] = [F − d ẋ + mp px φ̇²; mp g px − d φ̇]
+                                                  // [mc+mp, mp a; mp a, j] [ẍ; φ̈] = [F − d ẋ + mp px φ̇²; mp g px − d φ̇]
         let (m11, m12, m22) = (mc + mp, mp * a, j);
         let f1 = force - d * xd + mp * px * phid * phid;
         let f2 = mp * g * px - d * phid;
@@ -259,6 +279,10 @@ mod tests {
         let mut err = [0.0f64; 4];
         for &a in actions {
             let st = env.step(&[a]).unwrap();
+            assert!(
+                !st.terminated,
+                "the reference run must stay inside |angle| <= 0.2"
+            );
             let force = f64::from(GEAR * a.clamp(-MAX_ACTION, MAX_ACTION));
             for _ in 0..FRAME_SKIP * 100 {
                 s = rk4(s, force, f64::from(TIMESTEP) / 100.0);
@@ -270,15 +294,25 @@ mod tests {
         err
     }
 
+    fn sci(v: &[f64]) -> String {
+        v.iter()
+            .map(|e| format!("{e:.2e}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+
     fn actions() -> Vec<f32> {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        (0..12).map(|_| rng.random_range(-0.6..0.6)).collect()
+        (0..12).map(|_| rng.random_range(-0.3..0.3)).collect()
     }
 
     #[test]
     fn masses_match_mujoco() {
         let (mc, mp, ..) = model();
-        assert!((mc - 10.47).abs() < 0.01 && (mp - 5.02).abs() < 0.01, "{mc} {mp}");
+        assert!(
+            (mc - 10.47).abs() < 0.01 && (mp - 5.02).abs() < 0.01,
+            "{mc} {mp}"
+        );
         let (c, p) = (capsule(CART), capsule(POLE));
         assert!((f64::from(c.mass()) - mc).abs() < 1e-3 && (f64::from(p.mass()) - mp).abs() < 1e-3);
         let env = InvertedPendulum::new();
@@ -290,18 +324,25 @@ mod tests {
     fn tracks_rk4_reference() {
         let mut env = InvertedPendulum::new();
         let err = tracking_error(&mut env, [0.0, 0.02, 0.0, -0.05], &actions());
-        eprintln!("inverted-pendulum vs RK4, max |err| [x, φ, ẋ, φ̇]: {err:.2e?}");
+        eprintln!(
+            "inverted-pendulum vs RK4, max |err| [x, φ, ẋ, φ̇]: {}",
+            sci(&err)
+        );
         assert!(err[0] < 2e-3 && err[1] < 2e-3, "{err:?}");
         assert!(err[2] < 2e-2 && err[3] < 2e-2, "{err:?}");
     }
 
-    /// Not a pass/fail check: prints how the error against RK4 depends on the substeps.
+    /// Prints how the error against RK4 depends on the substeps, and checks that it shrinks
+    /// roughly in proportion (a first-order integrator converging to the same dynamics).
     #[test]
     fn substep_choice_report() {
+        let mut prev = f64::INFINITY;
         for n in [1, 2, 4, 8] {
             let mut env = InvertedPendulum::with_substeps(n);
             let err = tracking_error(&mut env, [0.0, 0.02, 0.0, -0.05], &actions());
-            eprintln!("substeps {n}: max |err| [x, φ, ẋ, φ̇] {err:.2e?}");
+            eprintln!("substeps {n}: max |err| [x, φ, ẋ, φ̇] {}", sci(&err));
+            assert!(err[1] < 0.7 * prev, "angle error {} after {prev}", err[1]);
+            prev = err[1];
         }
     }
 
@@ -311,7 +352,10 @@ mod tests {
         // Pushing the cart +x moves it +x and tips the pole back (negative angle).
         env.reset_to([0.0; 4]);
         let s = env.step(&[1.0]).unwrap().obs;
-        assert!(s[0] > 0.0 && s[2] > 0.0 && s[1] < 0.0 && s[3] < 0.0, "{s:?}");
+        assert!(
+            s[0] > 0.0 && s[2] > 0.0 && s[1] < 0.0 && s[3] < 0.0,
+            "{s:?}"
+        );
         // A pole leaning +angle (towards +x) falls further that way.
         env.reset_to([0.0, 0.05, 0.0, 0.0]);
         let s = env.step(&[0.0]).unwrap().obs;
@@ -336,7 +380,10 @@ mod tests {
                 assert_eq!(s.reward, 1.0);
                 assert!(n < 500, "constant action {a} never let the pole fall");
             }
-            assert!(matches!(env.step(&[0.0]), Err(StepError::NeedsReset { .. })));
+            assert!(matches!(
+                env.step(&[0.0]),
+                Err(StepError::NeedsReset { .. })
+            ));
         }
     }
 
@@ -362,7 +409,8 @@ mod tests {
     fn random_policy_episode_length_is_sane() {
         let len = random_policy_length(2000);
         eprintln!("inverted-pendulum random-policy mean episode length {len:.2} (MuJoCo 6.2)");
-        assert!((4.5..=8.5).contains(&len), "{len}");
+        // Within ±20 % of MuJoCo's 6.2.
+        assert!((5.0..=7.5).contains(&len), "{len}");
     }
 
     #[test]

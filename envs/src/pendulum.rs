@@ -21,7 +21,9 @@
 //! substep (v += a·dt, then q += v·dt), which with one substep is exactly Gymnasium's update
 //! `θ̇ += (3g/(2l)·sin θ + 3u/(m l²))·dt; θ += θ̇·dt`. More substeps would approach the
 //! continuous-time ODE instead, which drifts *away* from Gymnasium's coarse discrete map. The
-//! test `tracks_gymnasium_closed_form` measures the gap (f32 rounding only, ≲1e-5).
+//! test `tracks_gymnasium_closed_form` compares 20 steps against the f64 closed form with
+//! tolerance 1e-5 on θ and θ̇; measured: |Δθ| ≤ 6e-7 rad and |Δθ̇| ≤ 2e-6 rad/s, speed clip
+//! included (f32 rounding only). With 2, 4 or 8 substeps the gap is 0.06–0.17 rad.
 //!
 //! **Speed clip.** Gymnasium clips θ̇ to ±8 after the velocity update and *before* the
 //! position update. Rapier does both updates inside one step, so the generalized velocity is
@@ -100,8 +102,11 @@ impl Pendulum {
         // (Y) matters; the other two axes get the same value so the world inertia tensor is
         // exactly invariant under the rod's rotation.
         let i_com = MASS * LENGTH * LENGTH / 12.0;
-        let mprops =
-            MassProperties::new(Vector::new(0.0, 0.0, LENGTH / 2.0), MASS, Vector::splat(i_com));
+        let mprops = MassProperties::new(
+            Vector::new(0.0, 0.0, LENGTH / 2.0),
+            MASS,
+            Vector::splat(i_com),
+        );
         let rod = sets.bodies.insert(
             RigidBodyBuilder::dynamic()
                 .additional_mass_properties(mprops)
@@ -114,7 +119,7 @@ impl Pendulum {
             .multibody_joints
             .insert(anchor, rod, joint, true)
             .expect("anchor-rod joint forms a tree");
-        World::set_dof_params(&mut sets, &[(hinge, 0.0, 0.0)]);
+        World::finish_model(&mut sets, &[(hinge, 0.0, 0.0)]);
 
         let params = IntegrationParameters {
             dt: DT,
@@ -132,7 +137,14 @@ impl Pendulum {
             dt: DT,
             default_start_steps: 1000,
         };
-        Self { spec, world, rod, hinge, steps: 0, live: false }
+        Self {
+            spec,
+            world,
+            rod,
+            hinge,
+            steps: 0,
+            live: false,
+        }
     }
 
     /// The current (θ, θ̇).
@@ -177,7 +189,9 @@ impl Env for Pendulum {
     fn step(&mut self, action: &[f32]) -> Result<Step, StepError> {
         check_action(&self.spec, action)?;
         if !self.live {
-            return Err(StepError::NeedsReset { env: self.spec.name.clone() });
+            return Err(StepError::NeedsReset {
+                env: self.spec.name.clone(),
+            });
         }
         let u = action[0].clamp(-MAX_TORQUE, MAX_TORQUE);
         let (th0, thdot0) = self.state();
@@ -194,11 +208,9 @@ impl Env for Pendulum {
         let (th, thdot) = self.state();
         let clipped = thdot.clamp(-MAX_SPEED, MAX_SPEED);
         let mut dq = (clipped - thdot) * DT; // zero unless the speed clip acted
-        let wrapped = th + dq;
-        if wrapped > PI {
-            dq -= 2.0 * PI;
-        } else if wrapped < -PI {
-            dq += 2.0 * PI;
+        let unwrapped = th + dq;
+        if unwrapped.abs() > PI {
+            dq += angle_normalize(unwrapped) - unwrapped; // a multiple of 2π
         }
         if dq != 0.0 || clipped != thdot {
             self.world.displace_dof(self.hinge, dq, clipped);
@@ -208,7 +220,12 @@ impl Env for Pendulum {
         self.steps += 1;
         let truncated = self.steps >= MAX_STEPS;
         self.live = !truncated;
-        Ok(Step { obs: self.obs(), reward, terminated: false, truncated })
+        Ok(Step {
+            obs: self.obs(),
+            reward,
+            terminated: false,
+            truncated,
+        })
     }
 }
 
@@ -259,19 +276,23 @@ mod tests {
         // Falls from near upright with the torque along the fall: exceeds 8 rad/s.
         let (eth, ev) = tracking_error(&mut env, 0.3, 1.0, &[2.0; 20]);
         eprintln!("pendulum tracking (speed clip active): max |dθ| {eth:.2e}, max |dθ̇| {ev:.2e}");
-        assert!(eth < 1e-4 && ev < 1e-4, "dθ {eth}, dθ̇ {ev}");
+        assert!(eth < 1e-5 && ev < 1e-5, "dθ {eth}, dθ̇ {ev}");
         let (eth, ev) = tracking_error(&mut env, -2.0, -0.5, &torques());
         eprintln!("pendulum tracking (mixed torques): max |dθ| {eth:.2e}, max |dθ̇| {ev:.2e}");
-        assert!(eth < 1e-4 && ev < 1e-4, "dθ {eth}, dθ̇ {ev}");
+        assert!(eth < 1e-5 && ev < 1e-5, "dθ {eth}, dθ̇ {ev}");
         // The swing-up run really hits the clip.
         env.reset_to(0.3, 1.0);
-        let top = (0..20).map(|_| env.step(&[2.0]).unwrap().obs[2].abs()).fold(0.0, f32::max);
+        let top = (0..20)
+            .map(|_| env.step(&[2.0]).unwrap().obs[2].abs())
+            .fold(0.0, f32::max);
         assert_eq!(top, MAX_SPEED);
     }
 
-    /// Not a pass/fail check: prints how the tracking error depends on the substep count.
+    /// Prints how the tracking error depends on the substep count, and checks that one
+    /// substep is the best choice.
     #[test]
     fn substep_choice_report() {
+        let mut best = (0, f64::INFINITY);
         for n in [1, 2, 4, 8] {
             let mut env = Pendulum::with_substeps(n);
             let (eth, ev) = tracking_error(&mut env, -2.0, -0.5, &torques());
@@ -279,7 +300,12 @@ mod tests {
             eprintln!(
                 "substeps {n}: mixed dθ {eth:.2e} dθ̇ {ev:.2e}; swing-up dθ {eth2:.2e} dθ̇ {ev2:.2e}"
             );
+            let worst = eth.max(ev).max(eth2).max(ev2);
+            if worst < best.1 {
+                best = (n, worst);
+            }
         }
+        assert_eq!(best.0, SUBSTEPS);
     }
 
     #[test]
@@ -324,7 +350,10 @@ mod tests {
         for seed in 0..200 {
             env.reset(seed);
             let (th, v) = env.state();
-            assert!((-PI..=PI).contains(&th) && (-1.0..=1.0).contains(&v), "{th} {v}");
+            assert!(
+                (-PI..=PI).contains(&th) && (-1.0..=1.0).contains(&v),
+                "{th} {v}"
+            );
             seen.push(th);
         }
         assert!(seen.iter().any(|&t| t > 2.5) && seen.iter().any(|&t| t < -2.5));

@@ -51,7 +51,13 @@ pub(crate) struct World {
 impl World {
     /// Wraps fully built `sets` and takes their snapshot.
     pub fn new(sets: Sets, params: IntegrationParameters, gravity: Vector) -> Self {
-        Self { snapshot: sets.clone(), sets, pipeline: PhysicsPipeline::new(), params, gravity }
+        Self {
+            snapshot: sets.clone(),
+            sets,
+            pipeline: PhysicsPipeline::new(),
+            params,
+            gravity,
+        }
     }
 
     /// Puts the live state back to the post-construction snapshot.
@@ -82,15 +88,26 @@ impl World {
     /// Coordinate `axis` (0..3 linear, 3..6 angular, in the joint frame) and the generalized
     /// velocity of the single DoF of the 1-DoF multibody joint `h`.
     pub fn dof(&self, h: MultibodyJointHandle, axis: usize) -> (Real, Real) {
-        let (mb, link_id) = self.sets.multibody_joints.get(h).expect("joint handle is live");
+        let (mb, link_id) = self
+            .sets
+            .multibody_joints
+            .get(h)
+            .expect("joint handle is live");
         let link = mb.link(link_id).expect("link of a live joint");
-        (link.joint().coords()[axis], mb.generalized_velocity()[link.assembly_id()])
+        (
+            link.joint().coords()[axis],
+            mb.generalized_velocity()[link.assembly_id()],
+        )
     }
 
     /// Adds `dq` to the coordinate of the 1-DoF joint `h` and sets its velocity to `v`.
     /// Link poses are stale until [`World::sync_poses`].
     pub fn displace_dof(&mut self, h: MultibodyJointHandle, dq: Real, v: Real) {
-        let (mb, link_id) = self.sets.multibody_joints.get_mut(h).expect("joint handle is live");
+        let (mb, link_id) = self
+            .sets
+            .multibody_joints
+            .get_mut(h)
+            .expect("joint handle is live");
         let link = mb.link_mut(link_id).expect("link of a live joint");
         let a = link.assembly_id();
         link.joint.apply_displacement(&[dq]);
@@ -106,16 +123,26 @@ impl World {
         mb.update_rigid_bodies(&mut s.bodies, true);
     }
 
-    /// Sets every DoF damping and armature of the multibody holding `h` to the values given
-    /// per joint (`(joint, damping, armature)`); this overrides rapier's default angular
-    /// damping of 0.1. Runs forward kinematics first so a fixed root no longer counts six
-    /// placeholder DoFs.
-    pub fn set_dof_params(sets: &mut Sets, per_joint: &[(MultibodyJointHandle, Real, Real)]) {
+    /// Finishes a freshly built model: computes every body's mass properties now (rapier
+    /// would only do it at the first step, after forward kinematics has used them), runs
+    /// forward kinematics so a fixed root no longer counts six placeholder DoFs, and sets the
+    /// damping and armature of each listed 1-DoF joint (`(joint, damping, armature)`), which
+    /// overrides rapier's default angular damping of 0.1.
+    pub fn finish_model(sets: &mut Sets, per_joint: &[(MultibodyJointHandle, Real, Real)]) {
+        for (_, rb) in sets.bodies.iter_mut() {
+            rb.recompute_mass_properties_from_colliders(&sets.colliders);
+        }
         for &(h, damping, armature) in per_joint {
-            let (mb, link_id) = sets.multibody_joints.get_mut(h).expect("joint handle is live");
+            let (mb, link_id) = sets
+                .multibody_joints
+                .get_mut(h)
+                .expect("joint handle is live");
             mb.forward_kinematics(&sets.bodies, true);
             mb.update_rigid_bodies(&mut sets.bodies, true);
-            let a = mb.link(link_id).expect("link of a live joint").assembly_id();
+            let a = mb
+                .link(link_id)
+                .expect("link of a live joint")
+                .assembly_id();
             mb.damping_mut()[a] = damping;
             mb.armature_mut()[a] = armature;
         }

@@ -21,6 +21,8 @@ pub fn make_env(name: &str) -> Result<Box<dyn Env>, UnknownEnv> {
     match name {
         crate::pendulum::NAME => Ok(Box::new(Pendulum::new())),
         crate::inverted_pendulum::NAME => Ok(Box::new(InvertedPendulum::new())),
-        _ => Err(UnknownEnv { name: name.to_owned() }),
+        _ => Err(UnknownEnv {
+            name: name.to_owned(),
+        }),
     }
 }

@@ -7,14 +7,21 @@ use crate::{make_env, Env, Step, StepError, ENV_NAMES};
 
 fn random_action(env: &dyn Env, rng: &mut ChaCha8Rng) -> Vec<f32> {
     let s = env.spec();
-    (0..s.act_dim).map(|i| rng.random_range(s.action_low[i]..=s.action_high[i])).collect()
+    (0..s.act_dim)
+        .map(|i| rng.random_range(s.action_low[i]..=s.action_high[i]))
+        .collect()
 }
 
 /// A full episode (up to `max` steps) from `seed` with actions from `action_seed`.
 fn rollout(env: &mut dyn Env, seed: u64, action_seed: u64, max: usize) -> Vec<Step> {
     let mut rng = ChaCha8Rng::seed_from_u64(action_seed);
     let first = env.reset(seed);
-    let mut out = vec![Step { obs: first, reward: 0.0, terminated: false, truncated: false }];
+    let mut out = vec![Step {
+        obs: first,
+        reward: 0.0,
+        terminated: false,
+        truncated: false,
+    }];
     for _ in 0..max {
         let a = random_action(env, &mut rng);
         let s = env.step(&a).unwrap();
@@ -45,13 +52,25 @@ fn specs_have_the_gymnasium_dims_and_bounds() {
     let p = make_env("pendulum").unwrap();
     let s = p.spec();
     assert_eq!((s.name.as_str(), s.obs_dim, s.act_dim), ("pendulum", 3, 1));
-    assert_eq!((s.action_low.clone(), s.action_high.clone()), (vec![-2.0], vec![2.0]));
-    assert_eq!((s.max_episode_steps, s.dt, s.default_start_steps), (200, 0.05, 1000));
+    assert_eq!(
+        (s.action_low.clone(), s.action_high.clone()),
+        (vec![-2.0], vec![2.0])
+    );
+    assert_eq!(
+        (s.max_episode_steps, s.dt, s.default_start_steps),
+        (200, 0.05, 1000)
+    );
 
     let ip = make_env("inverted-pendulum").unwrap();
     let s = ip.spec();
-    assert_eq!((s.name.as_str(), s.obs_dim, s.act_dim), ("inverted-pendulum", 4, 1));
-    assert_eq!((s.action_low.clone(), s.action_high.clone()), (vec![-3.0], vec![3.0]));
+    assert_eq!(
+        (s.name.as_str(), s.obs_dim, s.act_dim),
+        ("inverted-pendulum", 4, 1)
+    );
+    assert_eq!(
+        (s.action_low.clone(), s.action_high.clone()),
+        (vec![-3.0], vec![3.0])
+    );
     assert_eq!((s.max_episode_steps, s.default_start_steps), (1000, 1000));
     assert!((s.dt - 0.04).abs() < 1e-7, "{}", s.dt);
 
@@ -68,7 +87,10 @@ fn unknown_env_lists_the_known_ones() {
     assert_eq!(err.name, "hopper");
     let msg = err.to_string();
     assert!(msg.contains("unknown env `hopper`"), "{msg}");
-    assert!(msg.contains("pendulum") && msg.contains("inverted-pendulum"), "{msg}");
+    assert!(
+        msg.contains("pendulum") && msg.contains("inverted-pendulum"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -98,12 +120,23 @@ fn same_seed_is_bit_identical_and_seeds_differ() {
         rollout(a.as_mut(), 77, 5, max);
         let ra = rollout(a.as_mut(), 42, 9, max);
         let rb = rollout(b.as_mut(), 42, 9, max);
-        assert_eq!(bits(&ra), bits(&rb), "{name}: same seed, different trajectory");
+        assert_eq!(
+            bits(&ra),
+            bits(&rb),
+            "{name}: same seed, different trajectory"
+        );
         let last = ra.last().unwrap();
-        assert!(last.terminated || last.truncated, "{name}: episode did not end");
+        assert!(
+            last.terminated || last.truncated,
+            "{name}: episode did not end"
+        );
         let rc = rollout(b.as_mut(), 43, 9, max);
         assert_ne!(ra[0].obs, rc[0].obs, "{name}: seeds 42 and 43 start alike");
-        assert_ne!(bits(&ra), bits(&rc), "{name}: seeds 42 and 43 give one trajectory");
+        assert_ne!(
+            bits(&ra),
+            bits(&rc),
+            "{name}: seeds 42 and 43 give one trajectory"
+        );
     }
 }
 
@@ -119,7 +152,10 @@ fn no_nan_over_20k_random_steps() {
             assert!(obs.iter().all(|v| v.is_finite()), "{name}: {obs:?}");
             max_abs = obs.iter().fold(max_abs, |m, v| m.max(v.abs()));
             // Also out-of-range actions, which must be clipped.
-            let a: Vec<f32> = random_action(env.as_ref(), &mut rng).iter().map(|v| v * 1.5).collect();
+            let a: Vec<f32> = random_action(env.as_ref(), &mut rng)
+                .iter()
+                .map(|v| v * 1.5)
+                .collect();
             let s = env.step(&a).unwrap();
             assert!(s.reward.is_finite(), "{name}: reward {}", s.reward);
             obs = s.obs;
@@ -141,15 +177,34 @@ fn bad_actions_are_refused_and_leave_state_alone() {
         assert_eq!(a.reset(3), b.reset(3));
 
         let err = a.step(&[0.1, 0.2]).unwrap_err();
-        assert!(matches!(err, StepError::WrongActionDim { expected: 1, got: 2, .. }), "{err:?}");
+        assert!(
+            matches!(
+                err,
+                StepError::WrongActionDim {
+                    expected: 1,
+                    got: 2,
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
         let msg = err.to_string();
-        assert!(msg.contains(name) && msg.contains("2 values") && msg.contains("1 dim"), "{msg}");
+        assert!(
+            msg.contains(name) && msg.contains("2 values") && msg.contains("1 dim"),
+            "{msg}"
+        );
         assert!(a.step(&[]).is_err());
 
         let err = a.step(&[f32::NAN]).unwrap_err();
-        assert!(matches!(err, StepError::NonFiniteAction { index: 0, .. }), "{err:?}");
+        assert!(
+            matches!(err, StepError::NonFiniteAction { index: 0, .. }),
+            "{err:?}"
+        );
         let msg = err.to_string();
-        assert!(msg.contains(name) && msg.contains("NaN") && msg.contains("not a finite"), "{msg}");
+        assert!(
+            msg.contains(name) && msg.contains("NaN") && msg.contains("not a finite"),
+            "{msg}"
+        );
         let err = a.step(&[f32::INFINITY]).unwrap_err();
         assert!(err.to_string().contains("inf"), "{err}");
 
@@ -159,7 +214,11 @@ fn bad_actions_are_refused_and_leave_state_alone() {
         }
         // Out-of-range actions are clipped to the bound.
         let hi = a.spec().action_high[0];
-        assert_eq!(a.step(&[hi * 10.0]).unwrap(), b.step(&[hi]).unwrap(), "{name}");
+        assert_eq!(
+            a.step(&[hi * 10.0]).unwrap(),
+            b.step(&[hi]).unwrap(),
+            "{name}"
+        );
     }
 }
 
@@ -183,7 +242,9 @@ fn pendulum_truncates_at_200_and_never_terminates() {
         assert_eq!(steps.len(), 201, "reset obs + 200 steps");
         for s in &steps[1..200] {
             assert!(!s.terminated && !s.truncated);
-            assert!(s.reward <= 0.0 && s.reward >= -(std::f32::consts::PI.powi(2) + 6.4 + 0.004) - 1e-4);
+            assert!(
+                s.reward <= 0.0 && s.reward >= -(std::f32::consts::PI.powi(2) + 6.4 + 0.004) - 1e-4
+            );
         }
         let last = steps.last().unwrap();
         assert!(last.truncated && !last.terminated);

@@ -69,6 +69,9 @@ pub enum AgentBuildError {
     /// A thread count does not fit libtorch's `int`.
     #[error("torch thread count {0} is too large")]
     Threads(usize),
+    /// libtorch failed while building networks or optimisers.
+    #[error("libtorch failed to build the agent: {0}")]
+    Torch(#[from] tch::TchError),
 }
 
 /// libtorch's thread counts in effect.
@@ -82,7 +85,10 @@ pub struct TorchThreads {
 
 /// The thread counts libtorch uses now (intra-op as seen from the calling thread).
 pub fn torch_threads() -> TorchThreads {
-    TorchThreads { intra: tch::get_num_threads(), interop: tch::get_num_interop_threads() }
+    TorchThreads {
+        intra: tch::get_num_threads(),
+        interop: tch::get_num_interop_threads(),
+    }
 }
 
 /// Sets the intra-op thread count on the calling thread if it differs (cheap to call every
@@ -121,12 +127,17 @@ fn set_interop_once(n: i32) {
 ///
 /// # Errors
 /// [`AgentBuildError`] if the config is invalid, a width is zero, or a thread count overflows.
-pub fn build_agent(config: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Box<dyn Agent>, AgentBuildError> {
+pub fn build_agent(
+    config: &RunConfig,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<Box<dyn Agent>, AgentBuildError> {
     config.validate()?;
     if obs_dim == 0 || act_dim == 0 {
         return Err(AgentBuildError::Dimensions { obs_dim, act_dim });
     }
-    let intra = i32::try_from(config.torch_threads).map_err(|_| AgentBuildError::Threads(config.torch_threads))?;
+    let intra = i32::try_from(config.torch_threads)
+        .map_err(|_| AgentBuildError::Threads(config.torch_threads))?;
     let interop = i32::try_from(config.torch_interop_threads)
         .map_err(|_| AgentBuildError::Threads(config.torch_interop_threads))?;
     set_interop_once(interop);
@@ -138,7 +149,7 @@ pub fn build_agent(config: &RunConfig, obs_dim: usize, act_dim: usize) -> Result
         Algo::Td3 => Td3Mode::Td3,
         Algo::Ddpg => Td3Mode::OurDdpg,
     };
-    Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)))
+    Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
 }
 
 #[cfg(test)]
@@ -150,19 +161,28 @@ mod tests {
         let c = RunConfig::default();
         let err = build_agent(&c, 0, 1).err().expect("zero obs refused");
         assert!(err.to_string().contains("obs_dim 0"), "{err}");
-        let bad = RunConfig { tau: 0.0, ..RunConfig::default() };
+        let bad = RunConfig {
+            tau: 0.0,
+            ..RunConfig::default()
+        };
         let err = build_agent(&bad, 3, 1).err().expect("bad tau refused");
         assert!(err.to_string().contains("tau"), "{err}");
     }
 
     #[test]
     fn threads_follow_the_config() {
-        let c = RunConfig { torch_threads: 2, ..RunConfig::default() };
+        let c = RunConfig {
+            torch_threads: 2,
+            ..RunConfig::default()
+        };
         let agent = build_agent(&c, 3, 1).expect("agent");
         assert_eq!(tch::get_num_threads(), 2);
         assert_eq!(agent.updates(), 0);
         // A second agent asking for another inter-op count is still built.
-        let c2 = RunConfig { torch_interop_threads: 3, ..c };
+        let c2 = RunConfig {
+            torch_interop_threads: 3,
+            ..c
+        };
         assert!(build_agent(&c2, 3, 1).is_ok());
         // A fresh thread gets the intra-op count re-applied by `ensure_intra_threads`.
         std::thread::spawn(|| {

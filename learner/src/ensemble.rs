@@ -29,12 +29,21 @@ pub struct EnsembleLinear {
 impl EnsembleLinear {
     /// `heads` layers `in_dim → out_dim` registered in `path` as `weight` and `bias`, each head
     /// drawn like PyTorch's `nn.Linear` default from `rng`.
-    pub fn new(path: &nn::Path, heads: usize, in_dim: usize, out_dim: usize, rng: &mut ChaCha8Rng) -> Self {
+    pub fn new(
+        path: &nn::Path,
+        heads: usize,
+        in_dim: usize,
+        out_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
         let bound = pytorch_linear_bound(in_dim);
         let (n, i, o) = (heads as i64, in_dim as i64, out_dim as i64);
         let w = uniform_tensor(rng, &[n, i, o], bound);
         let b = uniform_tensor(rng, &[n, 1, o], bound);
-        EnsembleLinear { weight: path.var_copy("weight", &w), bias: path.var_copy("bias", &b) }
+        EnsembleLinear {
+            weight: path.var_copy("weight", &w),
+            bias: path.var_copy("bias", &b),
+        }
     }
 
     /// Number of heads.
@@ -55,7 +64,9 @@ impl EnsembleLinear {
 
     /// Head `head` alone: `[B, out]` for `x` of `[B, in]`.
     pub fn forward_head(&self, head: i64, x: &Tensor) -> Tensor {
-        self.bias.select(0, head).addmm(x, &self.weight.select(0, head))
+        self.bias
+            .select(0, head)
+            .addmm(x, &self.weight.select(0, head))
     }
 }
 
@@ -68,7 +79,13 @@ pub struct EnsembleCritic {
 impl EnsembleCritic {
     /// `heads` critics of input width `in_dim` (= obs + act) and the given hidden widths,
     /// registered in `path` as `l{i}.weight`, `l{i}.bias`.
-    pub fn new(path: &nn::Path, heads: usize, in_dim: usize, hidden: &[usize], rng: &mut ChaCha8Rng) -> Self {
+    pub fn new(
+        path: &nn::Path,
+        heads: usize,
+        in_dim: usize,
+        hidden: &[usize],
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
         let mut dims = vec![in_dim];
         dims.extend_from_slice(hidden);
         dims.push(1);
@@ -108,7 +125,10 @@ impl EnsembleCritic {
     /// Every parameter, `[w0, b0, w1, b1, …]`, in a fixed order (for Polyak updates and
     /// gradient switches).
     pub fn params(&self) -> Vec<Tensor> {
-        self.layers.iter().flat_map(|l| [l.weight.shallow_clone(), l.bias.shallow_clone()]).collect()
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.shallow_clone(), l.bias.shallow_clone()])
+            .collect()
     }
 
     /// Q values `[B, N]` of every head for states `[B, S]` and actions `[B, A]`.
@@ -173,9 +193,15 @@ mod tests {
                 }
             }
             let batched = q.select(1, h).unsqueeze(1);
-            assert!(max_abs_diff(&batched, &x) < 1e-5, "head {h} differs from its linear chain");
+            assert!(
+                max_abs_diff(&batched, &x) < 1e-5,
+                "head {h} differs from its linear chain"
+            );
             let single = tch::no_grad(|| critic.forward_head(h, &s, &a));
-            assert!(max_abs_diff(&single, &x) < 1e-5, "forward_head({h}) differs");
+            assert!(
+                max_abs_diff(&single, &x) < 1e-5,
+                "forward_head({h}) differs"
+            );
         }
         // Heads are independent draws, not copies.
         assert!(max_abs_diff(&q.select(1, 0), &q.select(1, 1)) > 1e-3);
@@ -189,10 +215,16 @@ mod tests {
         let bound = 1.0 / 20.0;
         for t in [&l.weight, &l.bias] {
             let max = t.abs().max().double_value(&[]);
-            assert!(max <= bound && max > 0.99 * bound, "max |w| {max} vs bound {bound}");
+            assert!(
+                max <= bound && max > 0.99 * bound,
+                "max |w| {max} vs bound {bound}"
+            );
             // U(-b, b) has variance b²/3.
             let var = t.square().mean(Kind::Float).double_value(&[]);
-            assert!((var / (bound * bound / 3.0) - 1.0).abs() < 0.1, "variance {var}");
+            assert!(
+                (var / (bound * bound / 3.0) - 1.0).abs() < 0.1,
+                "variance {var}"
+            );
         }
         assert_eq!(l.weight.size(), vec![2, 400, 300]);
         assert_eq!(l.bias.size(), vec![2, 1, 300]);
@@ -213,6 +245,9 @@ mod tests {
         }
         // The output layer's bias gradient is the batch size for every head.
         let gb = critic.layers()[1].bias.grad();
-        assert_eq!(Vec::<f32>::try_from(gb.flatten(0, -1)).unwrap(), vec![6.0, 6.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(gb.flatten(0, -1)).unwrap(),
+            vec![6.0, 6.0]
+        );
     }
 }

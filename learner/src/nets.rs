@@ -31,7 +31,11 @@ pub fn uniform_tensor(rng: &mut ChaCha8Rng, shape: &[i64], bound: f64) -> Tensor
 
 /// Weight `[out, in]` and bias `[out]` of one `nn.Linear(fan_in, fan_out)` with PyTorch's default
 /// init, on the CPU.
-pub fn pytorch_linear_init(rng: &mut ChaCha8Rng, fan_in: usize, fan_out: usize) -> (Tensor, Tensor) {
+pub fn pytorch_linear_init(
+    rng: &mut ChaCha8Rng,
+    fan_in: usize,
+    fan_out: usize,
+) -> (Tensor, Tensor) {
     let bound = pytorch_linear_bound(fan_in);
     let w = uniform_tensor(rng, &[fan_out as i64, fan_in as i64], bound);
     let b = uniform_tensor(rng, &[fan_out as i64], bound);
@@ -50,7 +54,7 @@ pub struct MlpActor {
 
 impl MlpActor {
     /// An actor of widths `dims` (`[obs, hidden…, act]`) whose parameters are registered in
-    /// `path` (named `l{i}.weight`, `l{i}.bias`, on the var store's device) and drawn with
+    /// `path` (named `l{i}.weight`, `l{i}.bias` below `path`, on the var store's device) and drawn with
     /// PyTorch's default init from `rng`.
     ///
     /// # Panics
@@ -60,15 +64,22 @@ impl MlpActor {
         let mut params = Vec::with_capacity(2 * (dims.len() - 1));
         for (i, w) in dims.windows(2).enumerate() {
             let (wt, bs) = pytorch_linear_init(rng, w[0], w[1]);
-            params.push(path.var_copy(&format!("l{i}.weight"), &wt));
-            params.push(path.var_copy(&format!("l{i}.bias"), &bs));
+            let layer = path / format!("l{i}");
+            params.push(layer.var_copy("weight", &wt));
+            params.push(layer.var_copy("bias", &bs));
         }
-        MlpActor { dims: dims.to_vec(), params }
+        MlpActor {
+            dims: dims.to_vec(),
+            params,
+        }
     }
 
     /// A copy with its own storage and no gradient tracking: a target network.
     pub fn detached_copy(&self) -> Self {
-        MlpActor { dims: self.dims.clone(), params: detached_copies(&self.params) }
+        MlpActor {
+            dims: self.dims.clone(),
+            params: detached_copies(&self.params),
+        }
     }
 
     /// Layer widths, input first.
@@ -130,7 +141,11 @@ pub fn detached_copies(params: &[Tensor]) -> Vec<Tensor> {
 
 /// Polyak averaging in place: target ← (1 − τ)·target + τ·online, for each pair.
 pub fn polyak_update(target: &[Tensor], online: &[Tensor], tau: f64) {
-    assert_eq!(target.len(), online.len(), "target and online parameter lists differ");
+    assert_eq!(
+        target.len(),
+        online.len(),
+        "target and online parameter lists differ"
+    );
     tch::no_grad(|| {
         for (t, o) in target.iter().zip(online) {
             let _ = t.shallow_clone().lerp_(o, tau);

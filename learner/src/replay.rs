@@ -105,7 +105,13 @@ impl ReplayBuffer {
     /// If `row` does not have [`RowLayout::row_len`] floats.
     pub fn push_row(&mut self, row: &[f32]) {
         let l = self.layout;
-        assert_eq!(row.len(), l.row_len(), "replay row length (obs {}, act {})", l.obs_dim, l.act_dim);
+        assert_eq!(
+            row.len(),
+            l.row_len(),
+            "replay row length (obs {}, act {})",
+            l.obs_dim,
+            l.act_dim
+        );
         let (o, a, i) = (l.obs_dim, l.act_dim, self.next);
         self.obs[i * o..(i + 1) * o].copy_from_slice(&row[..o]);
         self.action[i * a..(i + 1) * a].copy_from_slice(&row[l.action()..l.reward()]);
@@ -124,7 +130,11 @@ impl ReplayBuffer {
     /// If `rows.len()` is not a multiple of [`RowLayout::row_len`].
     pub fn push_rows(&mut self, rows: &[f32]) {
         let n = self.layout.row_len();
-        assert_eq!(rows.len() % n, 0, "replay rows length is not a multiple of the row length {n}");
+        assert_eq!(
+            rows.len() % n,
+            0,
+            "replay rows length is not a multiple of the row length {n}"
+        );
         for row in rows.chunks_exact(n) {
             self.push_row(row);
         }
@@ -149,15 +159,26 @@ impl ReplayBuffer {
     /// # Panics
     /// If an index is not a stored slot, or the sizes differ.
     pub fn gather_indices(&self, indices: &[usize], batch: &mut Batch) {
-        assert_eq!(indices.len(), batch.batch_size, "index count must equal the batch size");
-        assert!(indices.iter().all(|&i| i < self.len), "index beyond the stored transitions");
+        assert_eq!(
+            indices.len(),
+            batch.batch_size,
+            "index count must equal the batch size"
+        );
+        assert!(
+            indices.iter().all(|&i| i < self.len),
+            "index beyond the stored transitions"
+        );
         batch.indices.copy_from_slice(indices);
         self.gather(batch);
     }
 
     fn gather(&self, batch: &mut Batch) {
         let (o, a) = (self.layout.obs_dim, self.layout.act_dim);
-        assert_eq!((batch.obs_dim, batch.act_dim), (o, a), "batch widths differ from the replay's");
+        assert_eq!(
+            (batch.obs_dim, batch.act_dim),
+            (o, a),
+            "batch widths differ from the replay's"
+        );
         for (k, &i) in batch.indices.iter().enumerate() {
             batch.buf_state[k * o..(k + 1) * o].copy_from_slice(&self.obs[i * o..(i + 1) * o]);
             batch.buf_action[k * a..(k + 1) * a].copy_from_slice(&self.action[i * a..(i + 1) * a]);
@@ -258,7 +279,11 @@ impl Batch {
     }
 
     fn upload(&mut self) {
-        let (b, o, a) = (self.batch_size as i64, self.obs_dim as i64, self.act_dim as i64);
+        let (b, o, a) = (
+            self.batch_size as i64,
+            self.obs_dim as i64,
+            self.act_dim as i64,
+        );
         let dev = self.device;
         let make = |buf: &[f32], w: i64| Tensor::from_slice(buf).view([b, w]).to_device(dev);
         self.state = make(&self.buf_state, o);
@@ -275,10 +300,21 @@ mod tests {
 
     /// A row for obs 2 / act 1 whose every field encodes `id`.
     fn row(id: usize, terminated: bool, truncated: bool) -> Vec<f32> {
-        let l = RowLayout { obs_dim: 2, act_dim: 1 };
+        let l = RowLayout {
+            obs_dim: 2,
+            act_dim: 1,
+        };
         let v = id as f32;
         let mut r = Vec::new();
-        l.push(&mut r, &[v, v + 0.5], &[0.25], v * 10.0, &[v + 1.0, v + 1.5], terminated, truncated);
+        l.push(
+            &mut r,
+            &[v, v + 0.5],
+            &[0.25],
+            v * 10.0,
+            &[v + 1.0, v + 1.5],
+            terminated,
+            truncated,
+        );
         r
     }
 
@@ -295,7 +331,17 @@ mod tests {
         let ids: Vec<f32> = (0..3).map(|s| rb.slot(s).0[0]).collect();
         assert_eq!(ids, vec![3.0, 4.0, 2.0]);
         let (obs, act, rew, next, term, trunc) = rb.slot(1);
-        assert_eq!((obs, act, rew, next, term, trunc), (&[4.0, 4.5][..], &[0.25][..], 40.0, &[5.0, 5.5][..], false, false));
+        assert_eq!(
+            (obs, act, rew, next, term, trunc),
+            (
+                &[4.0, 4.5][..],
+                &[0.25][..],
+                40.0,
+                &[5.0, 5.5][..],
+                false,
+                false
+            )
+        );
         rb.push_row(&row(5, false, false));
         assert_eq!(rb.slot(2).0[0], 5.0);
         assert_eq!(rb.len(), 3);
@@ -309,8 +355,14 @@ mod tests {
         rb.push_row(&row(2, false, false)); // ordinary
         let mut b = Batch::new(2, 1, 3, Device::Cpu);
         rb.gather_indices(&[0, 1, 2], &mut b);
-        assert_eq!(Vec::<f32>::try_from(b.not_done.flatten(0, -1)).unwrap(), vec![0.0, 1.0, 1.0]);
-        assert_eq!(Vec::<f32>::try_from(b.reward.flatten(0, -1)).unwrap(), vec![0.0, 10.0, 20.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(b.not_done.flatten(0, -1)).unwrap(),
+            vec![0.0, 1.0, 1.0]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(b.reward.flatten(0, -1)).unwrap(),
+            vec![0.0, 10.0, 20.0]
+        );
         assert_eq!(b.state.size(), vec![3, 2]);
         assert_eq!(b.action.size(), vec![3, 1]);
         assert_eq!(b.not_done.size(), vec![3, 1]);
@@ -341,7 +393,10 @@ mod tests {
         // 51,200 draws over 50 slots: 1,024 expected each, std ≈ 31.7. ±20% is > 6 std.
         let expected = (rounds * 256 / n) as f64;
         for (i, &c) in counts.iter().enumerate() {
-            assert!((c as f64 - expected).abs() < 0.2 * expected, "slot {i} drawn {c} times, expected ≈{expected}");
+            assert!(
+                (c as f64 - expected).abs() < 0.2 * expected,
+                "slot {i} drawn {c} times, expected ≈{expected}"
+            );
         }
     }
 
@@ -355,8 +410,11 @@ mod tests {
                 rb.push_row(&row(id, false, false));
             }
         }
-        let (mut ba, mut bc, mut bd) =
-            (Batch::new(2, 1, 32, Device::Cpu), Batch::new(2, 1, 32, Device::Cpu), Batch::new(2, 1, 32, Device::Cpu));
+        let (mut ba, mut bc, mut bd) = (
+            Batch::new(2, 1, 32, Device::Cpu),
+            Batch::new(2, 1, 32, Device::Cpu),
+            Batch::new(2, 1, 32, Device::Cpu),
+        );
         a.sample(&mut ba);
         c.sample(&mut bc);
         d.sample(&mut bd);

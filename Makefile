@@ -1,0 +1,51 @@
+# Two commands do all the set-up on a fresh machine:
+#   make run    trains the embedded default (TD3 on pendulum, single process)
+#   make test   runs every test, the learning tests included (what CI runs)
+# Both create the git-ignored .venv with PyTorch's libtorch when it is missing.
+
+TORCH_VERSION := 2.13.0
+VENV := .venv
+TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)
+
+# tch's build script finds libtorch through the venv's python (LIBTORCH_USE_PYTORCH);
+# .cargo/config.toml sets the rpath to .venv/torch-lib so binaries need no LD_LIBRARY_PATH.
+export PATH := $(abspath $(VENV))/bin:$(PATH)
+export VIRTUAL_ENV := $(abspath $(VENV))
+export LIBTORCH_USE_PYTORCH := 1
+
+CARGO ?= cargo
+RUN_ARGS ?=
+
+.PHONY: run test test-learning bench build fmt clippy venv
+
+venv: $(TORCH_STAMP)
+
+$(TORCH_STAMP):
+	python3 -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check torch==$(TORCH_VERSION)
+	ln -sfn "$$($(VENV)/bin/python -c 'import os, torch; print(os.path.relpath(os.path.join(os.path.dirname(torch.__file__), "lib"), "$(VENV)"))')" $(VENV)/torch-lib
+	touch $@
+
+build: $(TORCH_STAMP)
+	$(CARGO) build --release --workspace --bins
+
+run: build
+	./target/release/sqt train --single-process $(RUN_ARGS)
+
+# Unit and integration tests, then the learning tests (ignored by a plain `cargo test`
+# because they train for minutes; they stop as soon as they pass their threshold).
+test: $(TORCH_STAMP)
+	$(CARGO) test --release --workspace
+	$(CARGO) test --release --test learning -- --ignored --test-threads 1
+
+test-learning: $(TORCH_STAMP)
+	$(CARGO) test --release --test learning -- --ignored --test-threads 1
+
+bench: $(TORCH_STAMP)
+	$(CARGO) bench --bench envs --bench learner
+
+fmt:
+	$(CARGO) fmt --all
+
+clippy: $(TORCH_STAMP)
+	$(CARGO) clippy --release --workspace --all-targets -- -D warnings

@@ -1,0 +1,451 @@
+//! The acting loop.
+
+use std::time::Duration;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use sqt_common::transport::{ActorTransport, TransportError};
+use sqt_common::{
+    derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
+    PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig, TransitionBatch,
+};
+use sqt_envs::{make_env, Env, StepError, UnknownEnv};
+
+/// Seed-path tag of the evaluation episodes: every evaluation of a run replays the same
+/// `eval_episodes` start states (as `sfujim/TD3` re-seeds its eval env with `seed + 100`), and
+/// no training episode shares them.
+pub const EVAL_SEED_STREAM: u64 = 0xe7a1;
+const EPISODE_SEED_STREAM: u64 = 0xe915;
+const NOISE_SEED_STREAM: u64 = 0x4015e;
+
+/// What one actor needs to know.
+#[derive(Clone, Debug)]
+pub struct ActorSettings {
+    /// This actor's id, from 0.
+    pub actor_id: u32,
+    /// Times this actor was restarted (part of every seed it derives).
+    pub restart: u64,
+    /// Task name.
+    pub env: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Env steps of uniform random actions before the policy acts.
+    pub start_steps: u64,
+    /// Gaussian exploration std, normalised action units.
+    pub exploration_noise: f64,
+    /// Episodes per evaluation.
+    pub eval_episodes: u32,
+    /// Rows per transition message.
+    pub transitions_per_batch: usize,
+    /// Longest wait for the learner.
+    pub peer_timeout: Duration,
+    /// The layout of the weights the learner broadcasts (checked by hash on every message).
+    pub policy_layout: PolicyLayout,
+}
+
+impl ActorSettings {
+    /// The settings of actor `actor_id` for a run configured by `config`.
+    pub fn from_config(config: &RunConfig, spec: &EnvSpec, actor_id: u32, restart: u64) -> Self {
+        ActorSettings {
+            policy_layout: config.policy_layout(spec.obs_dim, spec.act_dim),
+            start_steps: config.resolved_start_steps(spec.default_start_steps),
+            actor_id,
+            restart,
+            env: config.env.clone(),
+            seed: config.seed,
+            exploration_noise: config.exploration_noise,
+            eval_episodes: config.eval_episodes,
+            transitions_per_batch: if config.sync {
+                1
+            } else {
+                config.transitions_per_batch
+            },
+            peer_timeout: Duration::from_secs_f64(config.peer_timeout_s),
+        }
+    }
+}
+
+/// Why an actor stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The task name is not registered.
+    #[error(transparent)]
+    UnknownEnv(#[from] UnknownEnv),
+    /// The learner stopped answering or went away.
+    #[error("actor {actor_id}: {source}")]
+    Transport {
+        /// The actor.
+        actor_id: u32,
+        /// What failed.
+        source: TransportError,
+    },
+    /// The env refused an action (a bug: actions are produced in range).
+    #[error("actor {actor_id}: {source}")]
+    Step {
+        /// The actor.
+        actor_id: u32,
+        /// What the env said.
+        source: StepError,
+    },
+    /// The broadcast weights do not fit this actor's task.
+    #[error("actor {actor_id}: the learner's policy ({layout}) does not fit env `{env}` ({obs_dim} obs, {act_dim} act); start the actor with the learner's env")]
+    PolicyMismatch {
+        /// The actor.
+        actor_id: u32,
+        /// The policy layout received.
+        layout: String,
+        /// This actor's env.
+        env: String,
+        /// Its observation width.
+        obs_dim: usize,
+        /// Its action width.
+        act_dim: usize,
+    },
+    /// The weights do not match the layout they claim.
+    #[error("actor {actor_id}: {source}")]
+    BadPolicy {
+        /// The actor.
+        actor_id: u32,
+        /// What is wrong with them.
+        source: PolicyLoadError,
+    },
+}
+
+/// What an actor did, for the summary.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ActorStats {
+    /// Env steps taken.
+    pub env_steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Evaluations run.
+    pub evaluations: u64,
+}
+
+/// Runs one actor until the learner says stop.
+///
+/// The actor waits for the first policy (up to `peer_timeout`), then steps only on credits
+/// from the learner, so the learner's rate limiter decides the pace.
+///
+/// # Errors
+/// [`ActorError`]; before returning one the actor reports it to the learner (if reachable).
+pub fn run_actor<T: ActorTransport>(
+    transport: &mut T,
+    settings: &ActorSettings,
+) -> Result<ActorStats, ActorError> {
+    let result = Actor::new(transport, settings).and_then(|mut actor| actor.run());
+    if let Err(e) = &result {
+        let _ = transport.send_report(ActorReport::Failed {
+            actor_id: settings.actor_id,
+            message: e.to_string(),
+        });
+    }
+    result
+}
+
+struct Actor<'t, T> {
+    transport: &'t mut T,
+    settings: &'t ActorSettings,
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    spec: EnvSpec,
+    rows: RowLayout,
+    policy: PolicyNet,
+    policy_version: u64,
+    noise_rng: ChaCha8Rng,
+    noise: Normal<f64>,
+    stats: ActorStats,
+    pending: Vec<f32>,
+    pending_rows: usize,
+    sequence: u64,
+}
+
+impl<'t, T: ActorTransport> Actor<'t, T> {
+    fn new(transport: &'t mut T, settings: &'t ActorSettings) -> Result<Self, ActorError> {
+        let env = make_env(&settings.env)?;
+        let eval_env = make_env(&settings.env)?;
+        let spec = env.spec().clone();
+        let id = settings.actor_id;
+        let first = transport
+            .wait_policy(0, settings.peer_timeout)
+            .map_err(|source| ActorError::Transport {
+                actor_id: id,
+                source,
+            })?;
+        if settings.policy_layout.obs_dim() != spec.obs_dim
+            || settings.policy_layout.act_dim() != spec.act_dim
+        {
+            return Err(mismatch(&spec, id, &settings.policy_layout.describe()));
+        }
+        let mut policy = PolicyNet::new(
+            settings.policy_layout.clone(),
+            vec![0.0; settings.policy_layout.num_params()],
+        )
+        .map_err(|source| ActorError::BadPolicy {
+            actor_id: id,
+            source,
+        })?;
+        load_weights(&mut policy, &spec, id, &first)?;
+        let rows = RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        };
+        Ok(Actor {
+            noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(
+                settings.seed,
+                &[NOISE_SEED_STREAM, u64::from(id), settings.restart],
+            )),
+            noise: Normal::new(0.0, settings.exploration_noise)
+                .expect("exploration noise is finite and ≥ 0"),
+            policy_version: first.version,
+            pending: Vec::with_capacity(settings.transitions_per_batch * rows.row_len()),
+            pending_rows: 0,
+            sequence: 0,
+            stats: ActorStats::default(),
+            transport,
+            settings,
+            env,
+            eval_env,
+            spec,
+            rows,
+            policy,
+        })
+    }
+
+    fn transport_err(&self, source: TransportError) -> ActorError {
+        ActorError::Transport {
+            actor_id: self.settings.actor_id,
+            source,
+        }
+    }
+
+    fn run(&mut self) -> Result<ActorStats, ActorError> {
+        let id = u64::from(self.settings.actor_id);
+        let mut episode = 0u64;
+        let mut obs = self.env.reset(derive_seed(
+            self.settings.seed,
+            &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
+        ));
+        let (mut episode_return, mut episode_len) = (0.0f64, 0u32);
+        let mut credits = 0u64;
+        let mut required_version = 0u64;
+        let mut normalized = vec![0.0f32; self.spec.act_dim];
+        let mut env_action = vec![0.0f32; self.spec.act_dim];
+        loop {
+            // Commands first: block when out of credits, otherwise just look.
+            let control = if credits == 0 {
+                self.flush()?;
+                Some(
+                    self.transport
+                        .recv_control(self.settings.peer_timeout)
+                        .map_err(|e| self.transport_err(e))?,
+                )
+            } else {
+                self.transport
+                    .try_recv_control()
+                    .map_err(|e| self.transport_err(e))?
+            };
+            match control {
+                Some(Control::Credits {
+                    steps,
+                    min_policy_version,
+                }) => {
+                    credits += steps;
+                    required_version = required_version.max(min_policy_version);
+                    continue;
+                }
+                Some(Control::Evaluate {
+                    request,
+                    min_policy_version,
+                    env_steps,
+                }) => {
+                    self.flush()?;
+                    self.refresh_policy(min_policy_version)?;
+                    let report = self.evaluate(request, env_steps)?;
+                    self.transport
+                        .send_report(ActorReport::Evaluation(report))
+                        .map_err(|e| self.transport_err(e))?;
+                    continue;
+                }
+                Some(Control::Stop) => {
+                    self.flush()?;
+                    return Ok(self.stats.clone());
+                }
+                None => {}
+            }
+
+            self.refresh_policy(required_version)?;
+            if self.stats.env_steps < self.settings.start_steps {
+                normalized
+                    .iter_mut()
+                    .for_each(|a| *a = self.noise_rng.random_range(-1.0..=1.0));
+            } else {
+                self.policy.act(&obs, &mut normalized);
+                for a in &mut normalized {
+                    *a = (f64::from(*a) + self.noise.sample(&mut self.noise_rng)).clamp(-1.0, 1.0)
+                        as f32;
+                }
+            }
+            self.spec
+                .action_from_normalized(&normalized, &mut env_action);
+            let step = self
+                .env
+                .step(&env_action)
+                .map_err(|source| ActorError::Step {
+                    actor_id: self.settings.actor_id,
+                    source,
+                })?;
+            self.rows.push(
+                &mut self.pending,
+                &obs,
+                &normalized,
+                step.reward,
+                &step.obs,
+                step.terminated,
+                step.truncated,
+            );
+            self.pending_rows += 1;
+            self.stats.env_steps += 1;
+            credits -= 1;
+            episode_return += f64::from(step.reward);
+            episode_len += 1;
+            if step.terminated || step.truncated {
+                self.flush()?;
+                let summary = EpisodeSummary {
+                    actor_id: self.settings.actor_id,
+                    episode_return,
+                    length: episode_len,
+                    policy_version: self.policy_version,
+                    env_steps: self.stats.env_steps,
+                };
+                self.transport
+                    .send_report(ActorReport::Episode(summary))
+                    .map_err(|e| self.transport_err(e))?;
+                self.stats.episodes += 1;
+                episode += 1;
+                (episode_return, episode_len) = (0.0, 0);
+                obs = self.env.reset(derive_seed(
+                    self.settings.seed,
+                    &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
+                ));
+            } else {
+                obs = step.obs;
+            }
+            if self.pending_rows >= self.settings.transitions_per_batch || credits == 0 {
+                self.flush()?;
+            }
+        }
+    }
+
+    /// Takes the newest published weights, waiting for `min_version` if the current ones are
+    /// older.
+    fn refresh_policy(&mut self, min_version: u64) -> Result<(), ActorError> {
+        let message = if self.policy_version < min_version {
+            Some(
+                self.transport
+                    .wait_policy(min_version, self.settings.peer_timeout)
+                    .map_err(|e| self.transport_err(e))?,
+            )
+        } else {
+            self.transport
+                .latest_policy(Some(self.policy_version))
+                .map_err(|e| self.transport_err(e))?
+        };
+        if let Some(m) = message {
+            load_weights(&mut self.policy, &self.spec, self.settings.actor_id, &m)?;
+            self.policy_version = m.version;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), ActorError> {
+        if self.pending_rows == 0 {
+            return Ok(());
+        }
+        let header = BatchHeader {
+            actor_id: self.settings.actor_id,
+            sequence: self.sequence,
+            policy_version: self.policy_version,
+            obs_dim: self.spec.obs_dim as u32,
+            act_dim: self.spec.act_dim as u32,
+            env_steps: self.stats.env_steps,
+        };
+        let capacity = self.pending.capacity();
+        let rows = std::mem::replace(&mut self.pending, Vec::with_capacity(capacity));
+        self.transport
+            .send_transitions(TransitionBatch { header, rows })
+            .map_err(|e| self.transport_err(e))?;
+        self.sequence += 1;
+        self.pending_rows = 0;
+        Ok(())
+    }
+
+    /// `eval_episodes` deterministic episodes (no exploration noise) from the fixed eval seeds.
+    fn evaluate(&mut self, request: u64, env_steps: u64) -> Result<EvaluationReport, ActorError> {
+        let mut normalized = vec![0.0f32; self.spec.act_dim];
+        let mut env_action = vec![0.0f32; self.spec.act_dim];
+        let mut returns = Vec::with_capacity(self.settings.eval_episodes as usize);
+        for k in 0..u64::from(self.settings.eval_episodes) {
+            let mut obs = self
+                .eval_env
+                .reset(derive_seed(self.settings.seed, &[EVAL_SEED_STREAM, k]));
+            let mut total = 0.0f64;
+            loop {
+                self.policy.act(&obs, &mut normalized);
+                self.spec
+                    .action_from_normalized(&normalized, &mut env_action);
+                let step = self
+                    .eval_env
+                    .step(&env_action)
+                    .map_err(|source| ActorError::Step {
+                        actor_id: self.settings.actor_id,
+                        source,
+                    })?;
+                total += f64::from(step.reward);
+                if step.terminated || step.truncated {
+                    break;
+                }
+                obs = step.obs;
+            }
+            returns.push(total);
+        }
+        self.stats.evaluations += 1;
+        Ok(EvaluationReport {
+            request,
+            policy_version: self.policy_version,
+            env_steps,
+            returns,
+        })
+    }
+}
+
+/// Loads broadcast weights into `policy`, refusing a message of another layout.
+fn load_weights(
+    policy: &mut PolicyNet,
+    spec: &EnvSpec,
+    actor_id: u32,
+    message: &PolicyMessage,
+) -> Result<(), ActorError> {
+    if message.layout_hash != policy.layout().layout_hash() {
+        let got = format!(
+            "layout hash {:#x}, {} weights",
+            message.layout_hash,
+            message.weights.len()
+        );
+        return Err(mismatch(spec, actor_id, &got));
+    }
+    policy
+        .set_weights(&message.weights)
+        .map_err(|source| ActorError::BadPolicy { actor_id, source })
+}
+
+fn mismatch(spec: &EnvSpec, actor_id: u32, layout: &str) -> ActorError {
+    ActorError::PolicyMismatch {
+        actor_id,
+        layout: layout.to_owned(),
+        env: spec.name.clone(),
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+    }
+}

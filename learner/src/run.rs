@@ -1,0 +1,508 @@
+//! The learner loop: receive transitions, validate and store them, train at the rate the
+//! limiter allows, broadcast weights, and run the evaluation schedule. It knows the actors only
+//! through [`LearnerTransport`], so the same loop serves threads and processes.
+
+use std::time::{Duration, Instant};
+
+use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
+use sqt_common::{
+    derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport, PolicyMessage, RowLayout,
+    RunConfig, TransitionBatch,
+};
+
+use crate::{Agent, ReplayBuffer, UpdateMetrics};
+
+const REPLAY_SEED_STREAM: u64 = 0x5e91a;
+
+/// The actor that runs evaluations.
+const EVAL_ACTOR: u32 = 0;
+
+/// Why the learner stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// An actor or the channel to it failed.
+    #[error("learner: {0}")]
+    Transport(#[from] TransportError),
+    /// An actor reported that it failed.
+    #[error("actor {actor_id} failed: {message}")]
+    ActorFailed {
+        /// The actor.
+        actor_id: u32,
+        /// Its message.
+        message: String,
+    },
+}
+
+/// Things worth showing while a run goes on.
+#[derive(Clone, Debug)]
+pub enum LearnerEvent<'a> {
+    /// An evaluation finished.
+    Evaluation(&'a EvaluationReport),
+    /// A training episode finished.
+    Episode(&'a EpisodeSummary),
+    /// A batch failed validation and was dropped.
+    Rejected {
+        /// Sender.
+        actor_id: u32,
+        /// Why.
+        reason: &'a str,
+    },
+}
+
+/// How the run went.
+#[derive(Clone, Debug, Default)]
+pub struct LearnerOutcome {
+    /// Transitions stored.
+    pub env_steps: u64,
+    /// Training iterations done.
+    pub updates: u64,
+    /// Policy broadcasts after the initial one.
+    pub policy_version: u64,
+    /// Every evaluation, in order.
+    pub evaluations: Vec<EvaluationReport>,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Batches refused by validation.
+    pub rejected_batches: u64,
+    /// Whether `stop_at_return` ended the run.
+    pub stopped_early: bool,
+    /// Metrics of the last update.
+    pub last_metrics: Option<UpdateMetrics>,
+    /// Final actor weights in the exported flat layout.
+    pub final_policy: Vec<f32>,
+}
+
+impl LearnerOutcome {
+    /// The last evaluation (the final one).
+    pub fn final_evaluation(&self) -> Option<&EvaluationReport> {
+        self.evaluations.last()
+    }
+
+    /// The best evaluation mean.
+    pub fn best_eval_return(&self) -> Option<f64> {
+        self.evaluations
+            .iter()
+            .map(EvaluationReport::mean)
+            .reduce(f64::max)
+    }
+}
+
+/// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`): after `start_steps`
+/// inserts, updates × batch_size stays within `samples_per_insert` × inserts ± `tolerance`.
+#[derive(Clone, Copy, Debug)]
+struct RateLimiter {
+    start_steps: u64,
+    updates_per_insert: f64,
+    tolerance: f64,
+    slack_inserts: u64,
+}
+
+impl RateLimiter {
+    fn new(config: &RunConfig, start_steps: u64) -> Self {
+        RateLimiter {
+            start_steps,
+            updates_per_insert: config.samples_per_insert / config.batch_size as f64,
+            tolerance: config.rate_tolerance,
+            slack_inserts: config.transitions_per_batch as u64,
+        }
+    }
+
+    /// Inserts the actors may have made when `updates` updates are done.
+    fn allowed_inserts(&self, updates: u64) -> u64 {
+        let ahead =
+            (updates as f64 / self.updates_per_insert * (1.0 + self.tolerance)).ceil() as u64;
+        self.start_steps + ahead + self.slack_inserts
+    }
+
+    /// Whether one more update keeps the ratio once `inserts` transitions are stored.
+    fn may_update(&self, updates: u64, inserts: u64) -> bool {
+        inserts >= self.start_steps
+            && ((updates + 1) as f64)
+                <= (inserts - self.start_steps + 1) as f64
+                    * self.updates_per_insert
+                    * (1.0 + self.tolerance)
+    }
+}
+
+/// Runs the learner until `config.steps` transitions are stored and the final evaluation is in,
+/// or until an evaluation reaches `config.stop_at_return`.
+///
+/// With `config.sync` the run is step-locked: the actor gets one credit at a time, each step is
+/// followed by exactly one update (after `start_steps`) and each credit names the policy version
+/// the actor must use, so the whole run is a deterministic function of the seed.
+///
+/// # Errors
+/// [`LearnerError`] if an actor fails or disappears before the run is complete.
+pub fn run_learner<T: LearnerTransport>(
+    transport: &mut T,
+    agent: &mut dyn Agent,
+    config: &RunConfig,
+    start_steps: u64,
+    on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+) -> Result<LearnerOutcome, LearnerError> {
+    let layout = agent.policy_layout();
+    let rows = RowLayout {
+        obs_dim: layout.obs_dim(),
+        act_dim: layout.act_dim(),
+    };
+    let mut learner = Learner {
+        replay: ReplayBuffer::new(
+            rows.obs_dim,
+            rows.act_dim,
+            config.replay_capacity,
+            derive_seed(config.seed, &[REPLAY_SEED_STREAM]),
+        ),
+        layout_hash: layout.layout_hash(),
+        rows,
+        limiter: RateLimiter::new(config, start_steps),
+        outcome: LearnerOutcome::default(),
+        next_request: 0,
+        pending_eval: None,
+        config,
+        agent,
+    };
+    learner.publish(transport);
+    let result = if config.sync {
+        learner.run_sync(transport, on_event)
+    } else {
+        learner.run_async(transport, on_event)
+    };
+    for id in 0..transport.num_actors() as u32 {
+        let _ = transport.send_control(id, Control::Stop);
+    }
+    result?;
+    learner.outcome.updates = learner.agent.updates();
+    learner.outcome.final_policy = learner.agent.policy_weights();
+    Ok(learner.outcome)
+}
+
+struct Learner<'a> {
+    agent: &'a mut dyn Agent,
+    config: &'a RunConfig,
+    replay: ReplayBuffer,
+    rows: RowLayout,
+    layout_hash: u64,
+    limiter: RateLimiter,
+    outcome: LearnerOutcome,
+    next_request: u64,
+    /// The evaluation asked for and not yet reported.
+    pending_eval: Option<u64>,
+}
+
+impl Learner<'_> {
+    fn timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.config.peer_timeout_s)
+    }
+
+    fn publish<T: LearnerTransport>(&mut self, transport: &mut T) {
+        let weights = self.agent.policy_weights();
+        transport.publish_policy(PolicyMessage {
+            version: self.outcome.policy_version,
+            learner_step: self.agent.updates(),
+            layout_hash: self.layout_hash,
+            weights: weights.into(),
+        });
+    }
+
+    /// One training iteration, and a broadcast every `policy_every` of them.
+    fn train<T: LearnerTransport>(&mut self, transport: &mut T) {
+        self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
+        if self.agent.updates() % self.config.policy_every == 0 {
+            self.outcome.policy_version += 1;
+            self.publish(transport);
+        }
+    }
+
+    fn request_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        let request = self.next_request;
+        self.next_request += 1;
+        self.pending_eval = Some(request);
+        transport.send_control(
+            EVAL_ACTOR,
+            Control::Evaluate {
+                request,
+                min_policy_version: self.outcome.policy_version,
+                env_steps: self.outcome.env_steps,
+            },
+        )?;
+        Ok(())
+    }
+
+    /// Stores the batch's rows if every row passes validation; otherwise drops it whole.
+    fn insert(
+        &mut self,
+        batch: &TransitionBatch,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> u64 {
+        let h = &batch.header;
+        let row_len = self.rows.row_len();
+        let reason =
+            if h.obs_dim as usize != self.rows.obs_dim || h.act_dim as usize != self.rows.act_dim {
+                Some(format!(
+                    "dimension mismatch: batch has {} obs / {} act, the learner's env has {} / {}",
+                    h.obs_dim, h.act_dim, self.rows.obs_dim, self.rows.act_dim
+                ))
+            } else if batch.rows.len() % row_len != 0 {
+                Some(format!(
+                    "{} floats is not a whole number of {row_len}-float rows",
+                    batch.rows.len()
+                ))
+            } else {
+                batch
+                    .rows
+                    .chunks_exact(row_len)
+                    .find_map(|row| self.rows.check_row(row))
+            };
+        if let Some(reason) = reason {
+            self.outcome.rejected_batches += 1;
+            on_event(&LearnerEvent::Rejected {
+                actor_id: h.actor_id,
+                reason: &reason,
+            });
+            return 0;
+        }
+        for row in batch.rows.chunks_exact(row_len) {
+            self.replay.push_row(row);
+        }
+        let n = (batch.rows.len() / row_len) as u64;
+        self.outcome.env_steps += n;
+        n
+    }
+
+    /// Handles an actor report; returns true when it is the evaluation being waited for.
+    fn report(
+        &mut self,
+        report: ActorReport,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<bool, LearnerError> {
+        match report {
+            ActorReport::Episode(e) => {
+                self.outcome.episodes += 1;
+                on_event(&LearnerEvent::Episode(&e));
+                Ok(false)
+            }
+            ActorReport::Evaluation(e) => {
+                let answered = self.pending_eval == Some(e.request);
+                if answered {
+                    self.pending_eval = None;
+                }
+                on_event(&LearnerEvent::Evaluation(&e));
+                if self.config.stop_at_return.is_some_and(|r| e.mean() >= r) {
+                    self.outcome.stopped_early = true;
+                }
+                self.outcome.evaluations.push(e);
+                Ok(answered)
+            }
+            ActorReport::Failed { actor_id, message } => {
+                Err(LearnerError::ActorFailed { actor_id, message })
+            }
+        }
+    }
+
+    /// Waits for the outstanding evaluation, storing whatever else arrives meanwhile.
+    fn await_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        while self.pending_eval.is_some() {
+            match transport.recv(self.timeout())? {
+                Some(Incoming::Report(r)) => {
+                    self.report(r, on_event)?;
+                }
+                Some(Incoming::Transitions(b)) => {
+                    self.insert(&b, on_event);
+                }
+                None => {
+                    return Err(TransportError::Timeout {
+                        what: "an evaluation report",
+                        peer: format!("actor {EVAL_ACTOR}"),
+                        waited: self.timeout(),
+                    }
+                    .into())
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn eval_due(&self, before: u64) -> bool {
+        let every = self.config.eval_every;
+        self.outcome.env_steps / every > before / every
+            || self.outcome.env_steps >= self.config.steps
+    }
+
+    fn run_sync<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        self.request_evaluation(transport)?;
+        self.await_evaluation(transport, on_event)?;
+        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+            transport.send_control(
+                0,
+                Control::Credits {
+                    steps: 1,
+                    min_policy_version: self.outcome.policy_version,
+                },
+            )?;
+            let before = self.outcome.env_steps;
+            // The actor flushes its row before asking for more, and reports an episode end
+            // right after its last row: take messages until this step's row is in.
+            while self.outcome.env_steps == before {
+                match transport.recv(self.timeout())? {
+                    Some(Incoming::Transitions(b)) => {
+                        if self.insert(&b, on_event) == 0 {
+                            // A refused row still used the credit.
+                            transport.send_control(
+                                0,
+                                Control::Credits {
+                                    steps: 1,
+                                    min_policy_version: self.outcome.policy_version,
+                                },
+                            )?;
+                        }
+                    }
+                    Some(Incoming::Report(r)) => {
+                        self.report(r, on_event)?;
+                    }
+                    None => {
+                        return Err(TransportError::Timeout {
+                            what: "a transition",
+                            peer: "actor 0".into(),
+                            waited: self.timeout(),
+                        }
+                        .into())
+                    }
+                }
+            }
+            if self.outcome.env_steps >= self.limiter.start_steps {
+                self.train(transport);
+            }
+            if self.eval_due(before) {
+                self.request_evaluation(transport)?;
+                self.await_evaluation(transport, on_event)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn run_async<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        let actors = transport.num_actors() as u64;
+        let mut granted = 0u64;
+        self.request_evaluation(transport)?;
+        let mut last_progress = Instant::now();
+        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+            // Credits up to what the limiter allows for the updates done, shared out evenly.
+            let allowed = self
+                .limiter
+                .allowed_inserts(self.agent.updates())
+                .min(self.config.steps);
+            if allowed > granted {
+                let extra = allowed - granted;
+                for id in 0..actors {
+                    let share = extra / actors + u64::from(id < extra % actors);
+                    if share > 0 {
+                        transport.send_control(
+                            id as u32,
+                            Control::Credits {
+                                steps: share,
+                                min_policy_version: 0,
+                            },
+                        )?;
+                    }
+                }
+                granted = allowed;
+            }
+            // Take everything queued, then train if the ratio allows, else wait for data.
+            let mut progressed = false;
+            while let Some(m) = transport.try_recv()? {
+                progressed = true;
+                self.take(m, transport, on_event)?;
+            }
+            if self
+                .limiter
+                .may_update(self.agent.updates(), self.outcome.env_steps)
+            {
+                self.train(transport);
+            } else if !progressed {
+                match transport.recv(self.timeout())? {
+                    Some(m) => self.take(m, transport, on_event)?,
+                    None if last_progress.elapsed() > self.timeout() => {
+                        return Err(TransportError::Timeout {
+                            what: "transitions",
+                            peer: "actors".into(),
+                            waited: self.timeout(),
+                        }
+                        .into())
+                    }
+                    None => {}
+                }
+                last_progress = Instant::now();
+            }
+        }
+        if !self.outcome.stopped_early {
+            self.await_evaluation(transport, on_event)?;
+            if !self.outcome.stopped_early {
+                self.request_evaluation(transport)?;
+                self.await_evaluation(transport, on_event)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn take<T: LearnerTransport>(
+        &mut self,
+        m: Incoming,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        match m {
+            Incoming::Transitions(b) => {
+                let before = self.outcome.env_steps;
+                self.insert(&b, on_event);
+                if self.eval_due(before)
+                    && self.outcome.env_steps < self.config.steps
+                    && self.pending_eval.is_none()
+                {
+                    self.request_evaluation(transport)?;
+                }
+            }
+            Incoming::Report(r) => {
+                self.report(r, on_event)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_limiter_keeps_one_update_per_insert_within_tolerance() {
+        let config = RunConfig {
+            transitions_per_batch: 4,
+            ..RunConfig::default()
+        };
+        let l = RateLimiter::new(&config, 100);
+        // Before start-up only the random steps (and the batch slack) are granted.
+        assert_eq!(l.allowed_inserts(0), 104);
+        assert!(!l.may_update(0, 99));
+        assert!(l.may_update(0, 100));
+        // 1000 updates allow at most 1100 inserts past start-up (+10%), plus slack.
+        assert_eq!(l.allowed_inserts(1000), 100 + 1100 + 4);
+        // 1000 inserts past start-up allow at most 1100 updates.
+        assert!(l.may_update(1099, 1100));
+        assert!(!l.may_update(1101, 1100));
+    }
+}

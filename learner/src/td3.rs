@@ -1,0 +1,651 @@
+//! TD3 exactly as `sfujim/TD3/TD3.py` does it, and "OurDDPG" (`sfujim/TD3/OurDDPG.py`) as a mode
+//! of the same agent, since OurDDPG is TD3 with one critic, no target smoothing and no delay.
+//!
+//! Networks (hidden width `hidden_dim`, 256 by default): actor `S → 256 → 256 → A` (ReLU,
+//! tanh; actions normalised to [-1, 1], so max_action = 1); critic heads
+//! `concat(s, a) → 256 → 256 → 1` (ReLU), evaluated as one [`EnsembleCritic`] (2 heads for TD3,
+//! 1 for OurDDPG). Adam with default betas, `actor_lr` / `critic_lr` (3e-4).
+//!
+//! One iteration ([`Agent::train`]):
+//! 1. sample a uniform batch of `batch_size`;
+//! 2. target, no grad: ε ~ N(0, policy_noise²) clipped to ±noise_clip,
+//!    a' = clip(π'(s') + ε, −1, 1), y = r + not_done·γ·min_i Q'_i(s', a')
+//!    ([`smoothed_target_action`], [`bootstrap_target`]); OurDDPG: a' = π'(s'), y = r +
+//!    not_done·γ·Q'(s', a');
+//! 3. critic loss Σ_i MSE(Q_i(s, a), y), one Adam step;
+//! 4. the iteration counter is incremented, and when it is a multiple of `policy_freq`
+//!    (iterations 2, 4, 6, … for TD3; every iteration for OurDDPG): actor loss
+//!    −mean Q_1(s, π(s)), one Adam step, then Polyak τ updates of the critic and actor targets.
+//!
+//! During the actor step the critic's parameters have gradient tracking switched off, so the
+//! backward pass computes only what the actor needs (no critic weight gradients) and the
+//! critic's stored gradients are left alone. Only head 1 is evaluated there, as in TD3's `Q1`.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use sqt_common::{derive_seed, PolicyLayout, RunConfig};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+use crate::agent::{
+    ensure_intra_threads, Agent, AgentBuildError, UpdateMetrics, AGENT_SEED_STREAM,
+};
+use crate::ensemble::EnsembleCritic;
+use crate::nets::{polyak_update, set_requires_grad, MlpActor};
+use crate::replay::{Batch, ReplayBuffer};
+
+/// Which of the two `sfujim/TD3` algorithms the agent runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Td3Mode {
+    /// TD3: twin critics, clipped target-policy noise, actor and targets every `policy_freq`.
+    Td3,
+    /// OurDDPG: one critic, no target noise, actor and targets every iteration.
+    OurDdpg,
+}
+
+impl Td3Mode {
+    /// Critic heads of this mode.
+    pub fn heads(self) -> usize {
+        match self {
+            Td3Mode::Td3 => 2,
+            Td3Mode::OurDdpg => 1,
+        }
+    }
+}
+
+/// a' = clip(next_action + clip(noise, −noise_clip, noise_clip), −1, 1); without noise, a' =
+/// next_action (already in [-1, 1] from the tanh). `noise` is ε ~ N(0, policy_noise²), shaped
+/// like `next_action`.
+pub fn smoothed_target_action(
+    next_action: &Tensor,
+    noise: Option<&Tensor>,
+    noise_clip: f64,
+) -> Tensor {
+    match noise {
+        Some(eps) => (next_action + eps.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0),
+        None => next_action.shallow_clone(),
+    }
+}
+
+/// y = r + not_done·γ·min_i target_q[:, i], shape `[B, 1]`, from `reward` and `not_done` of
+/// `[B, 1]` and the target critic's `[B, N]` values.
+pub fn bootstrap_target(
+    reward: &Tensor,
+    not_done: &Tensor,
+    target_q: &Tensor,
+    discount: f64,
+) -> Tensor {
+    let min_q = if target_q.size()[1] == 1 {
+        target_q.shallow_clone()
+    } else {
+        target_q.amin(1, true)
+    };
+    reward + not_done * discount * min_q
+}
+
+/// The TD3 / OurDDPG agent.
+pub struct Td3 {
+    mode: Td3Mode,
+    device: Device,
+    obs_dim: usize,
+    act_dim: usize,
+    hidden_dim: usize,
+    discount: f64,
+    tau: f64,
+    policy_noise: f64,
+    noise_clip: f64,
+    policy_freq: u64,
+    intra_threads: i32,
+    actor: MlpActor,
+    actor_target: MlpActor,
+    actor_opt: nn::Optimizer,
+    critic: EnsembleCritic,
+    critic_params: Vec<Tensor>,
+    critic_target: EnsembleCritic,
+    critic_target_params: Vec<Tensor>,
+    critic_opt: nn::Optimizer,
+    // The var stores own the optimisers' variable lists; kept alive with the agent.
+    _actor_vs: nn::VarStore,
+    _critic_vs: nn::VarStore,
+    batch: Batch,
+    noise_rng: ChaCha8Rng,
+    noise_buf: Vec<f32>,
+    total_it: u64,
+}
+
+impl std::fmt::Debug for Td3 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Td3")
+            .field("mode", &self.mode)
+            .field("obs_dim", &self.obs_dim)
+            .field("act_dim", &self.act_dim)
+            .field("hidden_dim", &self.hidden_dim)
+            .field("total_it", &self.total_it)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Td3 {
+    /// A fresh agent of `mode` on `device` with the hyperparameters of `config` (batch size,
+    /// γ, τ, policy noise and clip, policy_freq (TD3 only), learning rates, hidden width,
+    /// torch threads). Networks are drawn from `derive_seed(config.seed, [AGENT_SEED_STREAM, 0])`,
+    /// target noise from `[AGENT_SEED_STREAM, 1]`. Does not validate `config`
+    /// ([`crate::build_agent`] does).
+    ///
+    /// # Errors
+    /// [`AgentBuildError::Torch`] if libtorch cannot build an optimiser.
+    pub fn new(
+        config: &RunConfig,
+        mode: Td3Mode,
+        obs_dim: usize,
+        act_dim: usize,
+        device: Device,
+    ) -> Result<Self, AgentBuildError> {
+        let h = config.hidden_dim;
+        let mut init_rng =
+            ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 0]));
+        let noise_rng =
+            ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 1]));
+        let actor_vs = nn::VarStore::new(device);
+        let actor = MlpActor::new(&actor_vs.root(), &[obs_dim, h, h, act_dim], &mut init_rng);
+        let critic_vs = nn::VarStore::new(device);
+        let critic = EnsembleCritic::new(
+            &critic_vs.root(),
+            mode.heads(),
+            obs_dim + act_dim,
+            &[h, h],
+            &mut init_rng,
+        );
+        let actor_opt = nn::Adam::default().build(&actor_vs, config.actor_lr)?;
+        let critic_opt = nn::Adam::default().build(&critic_vs, config.critic_lr)?;
+        let actor_target = actor.detached_copy();
+        let critic_target = critic.detached_copy();
+        let policy_freq = match mode {
+            Td3Mode::Td3 => config.policy_freq.max(1),
+            Td3Mode::OurDdpg => 1,
+        };
+        Ok(Td3 {
+            mode,
+            device,
+            obs_dim,
+            act_dim,
+            hidden_dim: h,
+            discount: config.discount,
+            tau: config.tau,
+            policy_noise: config.policy_noise,
+            noise_clip: config.noise_clip,
+            policy_freq,
+            intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
+            critic_params: critic.params(),
+            critic_target_params: critic_target.params(),
+            actor,
+            actor_target,
+            actor_opt,
+            critic,
+            critic_target,
+            critic_opt,
+            _actor_vs: actor_vs,
+            _critic_vs: critic_vs,
+            batch: Batch::new(obs_dim, act_dim, config.batch_size, device),
+            noise_rng,
+            noise_buf: vec![0.0; config.batch_size * act_dim],
+            total_it: 0,
+        })
+    }
+
+    /// The mode.
+    pub fn mode(&self) -> Td3Mode {
+        self.mode
+    }
+
+    /// The online actor.
+    pub fn actor(&self) -> &MlpActor {
+        &self.actor
+    }
+
+    /// The target actor.
+    pub fn actor_target(&self) -> &MlpActor {
+        &self.actor_target
+    }
+
+    /// The online critic ensemble.
+    pub fn critic(&self) -> &EnsembleCritic {
+        &self.critic
+    }
+
+    /// The target critic ensemble.
+    pub fn critic_target(&self) -> &EnsembleCritic {
+        &self.critic_target
+    }
+
+    /// The batch of the last iteration.
+    pub fn last_batch(&self) -> &Batch {
+        &self.batch
+    }
+
+    /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG (TD3 only).
+    fn target_noise(&mut self) -> Option<Tensor> {
+        if self.mode != Td3Mode::Td3 {
+            return None;
+        }
+        let sigma = self.policy_noise as f32;
+        for v in self.noise_buf.iter_mut() {
+            *v = self.noise_rng.sample::<f32, _>(StandardNormal) * sigma;
+        }
+        let (b, a) = (self.batch.batch_size() as i64, self.act_dim as i64);
+        Some(
+            Tensor::from_slice(&self.noise_buf)
+                .view([b, a])
+                .to_device(self.device),
+        )
+    }
+
+    /// Step 2–3 on the current batch: returns (critic loss, mean Q), both detached scalars.
+    fn critic_step(&mut self) -> (Tensor, Tensor) {
+        let noise = self.target_noise();
+        let b = &self.batch;
+        let target = tch::no_grad(|| {
+            let next_action = self.actor_target.forward(&b.next_state);
+            let next_action = smoothed_target_action(&next_action, noise.as_ref(), self.noise_clip);
+            let target_q = self.critic_target.forward(&b.next_state, &next_action);
+            bootstrap_target(&b.reward, &b.not_done, &target_q, self.discount)
+        });
+        let q = self.critic.forward(&b.state, &b.action);
+        // Σ_i mean_b (Q_i − y)² = N · mean over [B, N].
+        let loss = (&q - &target).square().mean(Kind::Float) * (self.mode.heads() as f64);
+        self.critic_opt.backward_step(&loss);
+        (loss.detach(), q.detach().mean(Kind::Float))
+    }
+
+    /// The actor step on the current batch, critic gradients off; returns the detached loss.
+    fn actor_step(&mut self) -> Tensor {
+        set_requires_grad(&self.critic_params, false);
+        let b = &self.batch;
+        let pi = self.actor.forward(&b.state);
+        let loss = -self.critic.forward_head(0, &b.state, &pi).mean(Kind::Float);
+        self.actor_opt.backward_step(&loss);
+        set_requires_grad(&self.critic_params, true);
+        loss.detach()
+    }
+
+    fn update_targets(&mut self) {
+        polyak_update(&self.critic_target_params, &self.critic_params, self.tau);
+        polyak_update(self.actor_target.params(), self.actor.params(), self.tau);
+    }
+}
+
+impl Agent for Td3 {
+    fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
+        ensure_intra_threads(self.intra_threads);
+        replay.sample(&mut self.batch);
+        let (critic_loss, mean_q) = self.critic_step();
+        self.total_it += 1;
+        let actor_loss = if self.total_it % self.policy_freq == 0 {
+            let loss = self.actor_step();
+            self.update_targets();
+            Some(loss)
+        } else {
+            None
+        };
+        // One host copy for all the scalars.
+        let mut parts = vec![critic_loss, mean_q];
+        parts.extend(actor_loss);
+        let values = Vec::<f32>::try_from(Tensor::stack(&parts, 0).to_device(Device::Cpu))
+            .expect("f32 metrics");
+        UpdateMetrics {
+            critic_loss: f64::from(values[0]),
+            mean_q: f64::from(values[1]),
+            actor_loss: values.get(2).map(|&v| f64::from(v)),
+        }
+    }
+
+    fn policy_layout(&self) -> PolicyLayout {
+        PolicyLayout::mlp(
+            self.obs_dim,
+            &[self.hidden_dim, self.hidden_dim],
+            self.act_dim,
+        )
+    }
+
+    fn policy_weights(&self) -> Vec<f32> {
+        self.actor.flat_weights()
+    }
+
+    fn updates(&self) -> u64 {
+        self.total_it
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sqt_common::{PolicyNet, RowLayout};
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], tol: f32) {
+        assert_eq!(got.len(), want.len());
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= tol, "element {i}: got {g}, want {w}");
+        }
+    }
+
+    fn small_config(seed: u64) -> RunConfig {
+        RunConfig {
+            seed,
+            hidden_dim: 32,
+            batch_size: 64,
+            torch_threads: 2,
+            ..RunConfig::default()
+        }
+    }
+
+    /// A replay of `n` random rows: reward = −(a₀ − s₀)², every third row terminated, every
+    /// fifth truncated.
+    fn synthetic_replay(obs: usize, act: usize, n: usize, seed: u64) -> ReplayBuffer {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let layout = RowLayout {
+            obs_dim: obs,
+            act_dim: act,
+        };
+        let mut rb = ReplayBuffer::new(obs, act, n, seed);
+        let mut row = Vec::new();
+        for k in 0..n {
+            let s: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let s2: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let r = -(a[0] - s[0]).powi(2);
+            row.clear();
+            layout.push(&mut row, &s, &a, r, &s2, k % 3 == 0, k % 5 == 0);
+            rb.push_row(&row);
+        }
+        rb
+    }
+
+    fn snapshot(params: &[Tensor]) -> Vec<Vec<f32>> {
+        params.iter().map(values).collect()
+    }
+
+    #[test]
+    fn target_matches_a_hand_computed_example() {
+        // Smoothing: noise beyond ±0.5 is clipped, then the action is clipped to [-1, 1].
+        let next_action = Tensor::from_slice(&[0.9f32, -0.2, 0.0, -0.95]).view([2, 2]);
+        let noise = Tensor::from_slice(&[0.3f32, 0.7, -0.6, -0.1]).view([2, 2]);
+        let a = smoothed_target_action(&next_action, Some(&noise), 0.5);
+        // [0.9+0.3, -0.2+0.5, 0-0.5, -0.95-0.1] = [1.2, 0.3, -0.5, -1.05] → clip
+        assert_close(&values(&a), &[1.0, 0.3, -0.5, -1.0], 1e-6);
+        assert_close(
+            &values(&smoothed_target_action(&next_action, None, 0.5)),
+            &values(&next_action),
+            0.0,
+        );
+
+        // Rows: ordinary, terminated, truncated, read back through the replay buffer.
+        let layout = RowLayout {
+            obs_dim: 1,
+            act_dim: 1,
+        };
+        let mut rows = Vec::new();
+        layout.push(&mut rows, &[0.0], &[0.0], 1.0, &[0.0], false, false);
+        layout.push(&mut rows, &[0.0], &[0.0], 2.0, &[0.0], true, false);
+        layout.push(&mut rows, &[0.0], &[0.0], -1.0, &[0.0], false, true);
+        let mut rb = ReplayBuffer::new(1, 1, 3, 0);
+        rb.push_rows(&rows);
+        let mut batch = Batch::new(1, 1, 3, Device::Cpu);
+        rb.gather_indices(&[0, 1, 2], &mut batch);
+        let target_q = Tensor::from_slice(&[5.0f32, 3.0, 4.0, 8.0, -2.0, 6.0]).view([3, 2]);
+        let y = bootstrap_target(&batch.reward, &batch.not_done, &target_q, 0.9);
+        assert_eq!(y.size(), vec![3, 1]);
+        // min(5, 3) = 3 → 1 + 0.9·3; terminated → 2; truncated bootstraps: −1 + 0.9·(−2).
+        assert_close(&values(&y), &[3.7, 2.0, -2.8], 1e-6);
+        // One head (OurDDPG): no min.
+        let y1 = bootstrap_target(
+            &batch.reward,
+            &batch.not_done,
+            &target_q.narrow(1, 1, 1),
+            0.9,
+        );
+        assert_close(
+            &values(&y1),
+            &[1.0 + 0.9 * 3.0, 2.0, -1.0 + 0.9 * 6.0],
+            1e-6,
+        );
+    }
+
+    #[test]
+    fn exported_weights_drive_policy_net_like_the_tch_actor() {
+        for (obs, act) in [(3usize, 1usize), (17, 6)] {
+            let config = RunConfig {
+                seed: 4,
+                ..RunConfig::default()
+            };
+            let agent = Td3::new(&config, Td3Mode::Td3, obs, act, Device::Cpu).unwrap();
+            let layout = agent.policy_layout();
+            let weights = agent.policy_weights();
+            assert_eq!(weights.len(), layout.num_params());
+            let mut net = PolicyNet::new(layout, weights).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let n = 64;
+            let inputs: Vec<f32> = (0..n * obs).map(|_| rng.random_range(-3.0..3.0)).collect();
+            let want = tch::no_grad(|| {
+                agent
+                    .actor()
+                    .forward(&Tensor::from_slice(&inputs).view([n as i64, obs as i64]))
+            });
+            let want = values(&want);
+            let mut action = vec![0.0; act];
+            let mut max_diff = 0.0f32;
+            for k in 0..n {
+                net.act(&inputs[k * obs..(k + 1) * obs], &mut action);
+                for j in 0..act {
+                    max_diff = max_diff.max((action[j] - want[k * act + j]).abs());
+                }
+            }
+            assert!(
+                max_diff <= 1e-5,
+                "obs {obs} act {act}: max abs diff {max_diff}"
+            );
+            // Not a trivial pass: the actions vary.
+            assert!(want.iter().any(|v| v.abs() > 0.01));
+        }
+    }
+
+    #[test]
+    fn actor_and_targets_update_on_even_iterations_only() {
+        let config = small_config(1);
+        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 500, 2);
+        let actor0 = snapshot(agent.actor().params());
+        let actor_t0 = snapshot(agent.actor_target().params());
+        let critic0 = snapshot(&agent.critic().params());
+        let critic_t0 = snapshot(&agent.critic_target().params());
+        assert_eq!(actor0, actor_t0, "targets start as copies");
+        assert_eq!(critic0, critic_t0);
+
+        let m1 = agent.train(&mut rb);
+        assert_eq!(agent.updates(), 1);
+        assert!(m1.actor_loss.is_none());
+        assert_eq!(
+            snapshot(agent.actor().params()),
+            actor0,
+            "actor moved on iteration 1"
+        );
+        assert_eq!(snapshot(agent.actor_target().params()), actor_t0);
+        assert_eq!(snapshot(&agent.critic_target().params()), critic_t0);
+        assert_ne!(
+            snapshot(&agent.critic().params()),
+            critic0,
+            "critic did not move"
+        );
+
+        let m2 = agent.train(&mut rb);
+        assert!(m2.actor_loss.is_some());
+        let actor2 = snapshot(agent.actor().params());
+        let critic2 = snapshot(&agent.critic().params());
+        assert_ne!(actor2, actor0, "actor did not move on iteration 2");
+        // Polyak: target ← target + τ (online − target), from the copies of iteration 0.
+        let tau = config.tau as f32;
+        for (before, (online, after)) in [
+            (
+                &actor_t0,
+                (&actor2, snapshot(agent.actor_target().params())),
+            ),
+            (
+                &critic_t0,
+                (&critic2, snapshot(&agent.critic_target().params())),
+            ),
+        ] {
+            for ((b, o), a) in before.iter().zip(online.iter()).zip(after.iter()) {
+                let want: Vec<f32> = b.iter().zip(o).map(|(b, o)| b + tau * (o - b)).collect();
+                assert_close(a, &want, 1e-6);
+                assert_ne!(a, b);
+            }
+        }
+
+        let m3 = agent.train(&mut rb);
+        assert!(m3.actor_loss.is_none());
+        assert_eq!(snapshot(agent.actor().params()), actor2);
+        assert!(agent.train(&mut rb).actor_loss.is_some());
+        assert!(m1.critic_loss.is_finite() && m1.mean_q.is_finite());
+    }
+
+    #[test]
+    fn actor_step_leaves_critic_weights_and_gradients_alone() {
+        let mut agent = Td3::new(&small_config(3), Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 200, 5);
+        agent.train(&mut rb);
+        let weights = snapshot(&agent.critic().params());
+        let grads: Vec<Vec<f32>> = agent
+            .critic()
+            .params()
+            .iter()
+            .map(|p| values(&p.grad()))
+            .collect();
+        let _ = agent.actor_step();
+        assert_eq!(snapshot(&agent.critic().params()), weights);
+        let grads_after: Vec<Vec<f32>> = agent
+            .critic()
+            .params()
+            .iter()
+            .map(|p| values(&p.grad()))
+            .collect();
+        assert_eq!(
+            grads_after, grads,
+            "the actor step touched the critic's gradients"
+        );
+        assert!(
+            agent.critic().params().iter().all(|p| p.requires_grad()),
+            "critic left frozen"
+        );
+        assert!(agent.actor().params().iter().all(|p| p.grad().defined()));
+    }
+
+    #[test]
+    fn updates_reduce_the_critic_loss_on_a_synthetic_problem() {
+        let config = RunConfig {
+            critic_lr: 1e-3,
+            ..small_config(0)
+        };
+        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 2000, 1);
+        let losses: Vec<f64> = (0..300).map(|_| agent.train(&mut rb).critic_loss).collect();
+        let first: f64 = losses[..20].iter().sum::<f64>() / 20.0;
+        let last: f64 = losses[280..].iter().sum::<f64>() / 20.0;
+        assert!(
+            last < 0.5 * first,
+            "critic loss {first:.4} → {last:.4} did not halve"
+        );
+        assert!(losses.iter().all(|l| l.is_finite()));
+    }
+
+    #[test]
+    fn same_seed_same_weights_other_seed_other_weights() {
+        let run = |seed: u64| {
+            let mut agent = Td3::new(&small_config(seed), Td3Mode::Td3, 4, 2, Device::Cpu).unwrap();
+            let mut rb = synthetic_replay(4, 2, 300, 8);
+            for _ in 0..10 {
+                agent.train(&mut rb);
+            }
+            (
+                agent.policy_weights(),
+                snapshot(&agent.critic().params()),
+                snapshot(&agent.critic_target().params()),
+            )
+        };
+        let a = run(7);
+        let b = run(7);
+        assert!(a == b, "same seed, same data gave different weights");
+        let c = run(8);
+        assert_ne!(a.0, c.0);
+        assert_ne!(a.1, c.1);
+    }
+
+    #[test]
+    fn our_ddpg_has_one_critic_and_updates_the_actor_every_iteration() {
+        let config = small_config(2);
+        let mut agent = Td3::new(&config, Td3Mode::OurDdpg, 3, 1, Device::Cpu).unwrap();
+        assert_eq!(agent.critic().heads(), 1);
+        let mut rb = synthetic_replay(3, 1, 200, 3);
+        let actor0 = snapshot(agent.actor().params());
+        let actor_t0 = snapshot(agent.actor_target().params());
+        let m = agent.train(&mut rb);
+        assert!(m.actor_loss.is_some());
+        assert_ne!(snapshot(agent.actor().params()), actor0);
+        assert_ne!(snapshot(agent.actor_target().params()), actor_t0);
+        assert!(agent.train(&mut rb).actor_loss.is_some());
+    }
+
+    #[test]
+    fn build_agent_picks_the_algorithm() {
+        use sqt_common::Algo;
+        let agent = crate::build_agent(
+            &RunConfig {
+                algo: Algo::Ddpg,
+                ..small_config(0)
+            },
+            3,
+            1,
+        )
+        .unwrap();
+        assert_eq!(agent.policy_layout(), PolicyLayout::mlp(3, &[32, 32], 1));
+        let mut agent = crate::build_agent(&small_config(0), 5, 2).unwrap();
+        let mut rb = synthetic_replay(5, 2, 100, 0);
+        assert!(agent.train(&mut rb).actor_loss.is_none());
+        assert!(agent.train(&mut rb).actor_loss.is_some());
+        assert_eq!(agent.updates(), 2);
+        assert_eq!(
+            agent.policy_weights().len(),
+            agent.policy_layout().num_params()
+        );
+    }
+
+    /// `SQT_TORCH_THREADS=2 cargo test -p sqt-learner --release --lib -- --ignored --nocapture update_timing`
+    #[test]
+    #[ignore = "timing, not a check"]
+    fn update_timing() {
+        let threads = std::env::var("SQT_TORCH_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(2);
+        for (obs, act) in [(3usize, 1usize), (17, 6)] {
+            let config = RunConfig {
+                torch_threads: threads,
+                ..RunConfig::default()
+            };
+            let mut agent = crate::build_agent(&config, obs, act).unwrap();
+            let mut rb = synthetic_replay(obs, act, 100_000, 0);
+            for _ in 0..50 {
+                agent.train(&mut rb);
+            }
+            let n = 400;
+            let t = std::time::Instant::now();
+            for _ in 0..n {
+                agent.train(&mut rb);
+            }
+            let ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+            println!("TD3 obs {obs} act {act} batch 256, {threads} threads: {ms:.3} ms/update ({:.0} updates/s)", 1e3 / ms);
+        }
+    }
+}

@@ -1,0 +1,184 @@
+//! The `sqt train` command line: a tiny complete run, and clear errors for bad input.
+
+mod util;
+
+use util::{fresh_dir, sqt_err, sqt_ok, summary};
+
+#[test]
+fn tiny_sync_run_writes_a_consistent_summary() {
+    let dir = fresh_dir("tiny");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let stdout = sqt_ok(&[
+        "train",
+        "--run",
+        run_s,
+        "--env",
+        "pendulum",
+        "--algo",
+        "td3",
+        "--steps",
+        "300",
+        "--start-steps",
+        "200",
+        "--eval-every",
+        "100",
+        "--eval-episodes",
+        "2",
+        "--sync",
+        "--hidden-dim",
+        "32",
+        "--batch-size",
+        "32",
+    ]);
+    assert!(stdout.contains("final evaluation return:"), "{stdout}");
+    let s = summary(&run);
+    assert_eq!(s["env"], "pendulum");
+    assert_eq!(s["algo"], "td3");
+    assert_eq!(s["env_steps"], 300);
+    // One update per env step from the 200th on (step-locked).
+    assert_eq!(s["updates"], 101);
+    // Pendulum episodes are 200 steps: one finished by step 300.
+    assert_eq!(s["episodes"], 1);
+    assert_eq!(s["stopped_early"], false);
+    let evals = s["evaluations"].as_array().unwrap();
+    let at: Vec<u64> = evals
+        .iter()
+        .map(|e| e["env_steps"].as_u64().unwrap())
+        .collect();
+    assert_eq!(at, vec![0, 100, 200, 300]);
+    for e in evals {
+        assert_eq!(e["returns"].as_array().unwrap().len(), 2);
+        // A pendulum return lies in [-16.3 * 200, 0].
+        let mean = e["mean"].as_f64().unwrap();
+        assert!((-3300.0..=0.0).contains(&mean), "{mean}");
+    }
+    assert_eq!(s["final_eval_return"], evals[3]["mean"]);
+    let best = evals
+        .iter()
+        .map(|e| e["mean"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    assert_eq!(s["best_eval_return"].as_f64().unwrap(), best);
+    // The resolved config is written back, start_steps included.
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("start_steps = 200"), "{config}");
+    assert!(config.contains("hidden_dim = 32"), "{config}");
+    // Final weights: 3-32-32-1 MLP.
+    let weights = std::fs::metadata(run.join("final_policy.bin"))
+        .unwrap()
+        .len();
+    assert_eq!(weights, 4 * (3 * 32 + 32 + 32 * 32 + 32 + 32 + 1));
+}
+
+#[test]
+fn a_written_config_reloads_and_flags_override_it() {
+    let dir = fresh_dir("reload");
+    let config = dir.join("my.toml");
+    std::fs::write(&config, "env = \"pendulum\"\nsteps = 50\nstart_steps = 50\neval_every = 50\neval_episodes = 1\nsync = true\nhidden_dim = 8\n").unwrap();
+    let run = dir.join("run");
+    sqt_ok(&[
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--run",
+        run.to_str().unwrap(),
+        "--steps",
+        "60",
+    ]);
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 60);
+    // The written config reloads as a config file to the same run.
+    let again = dir.join("again");
+    sqt_ok(&[
+        "train",
+        "--config",
+        run.join("config.toml").to_str().unwrap(),
+        "--run",
+        again.to_str().unwrap(),
+    ]);
+    assert_eq!(summary(&again)["evaluations"], s["evaluations"]);
+}
+
+#[test]
+fn unknown_env_is_named_with_the_known_ones() {
+    let err = sqt_err(&[
+        "train",
+        "--env",
+        "moon-lander",
+        "--run",
+        fresh_dir("env").join("r").to_str().unwrap(),
+    ]);
+    assert!(err.contains("unknown env `moon-lander`"), "{err}");
+    assert!(
+        err.contains("pendulum") && err.contains("inverted-pendulum"),
+        "{err}"
+    );
+}
+
+#[test]
+fn unknown_algo_is_refused_with_the_choices() {
+    let err = sqt_err(&["train", "--algo", "sac"]);
+    assert!(err.contains("invalid value 'sac'"), "{err}");
+    assert!(err.contains("td3") && err.contains("ddpg"), "{err}");
+}
+
+#[test]
+fn zero_or_negative_counts_are_refused() {
+    for (flag, value) in [
+        ("--batch-size", "0"),
+        ("--batch-size", "-8"),
+        ("--steps", "0"),
+        ("--steps", "-100"),
+    ] {
+        let err = sqt_err(&["train", flag, value]);
+        assert!(
+            err.contains(flag) && err.contains("must be a positive integer"),
+            "{flag} {value}: {err}"
+        );
+    }
+}
+
+#[test]
+fn bad_config_files_are_refused_with_the_reason() {
+    let dir = fresh_dir("configs");
+    let cases = [
+        ("malformed.toml", "steps = = 3\n", "line 1"),
+        ("unknown.toml", "stepz = 3\n", "unknown field `stepz`"),
+        ("mistyped.toml", "batch_size = \"big\"\n", "batch_size"),
+        (
+            "zero.toml",
+            "batch_size = 0\n",
+            "`batch_size` = 0 is invalid",
+        ),
+        ("negative.toml", "steps = -4\n", "steps"),
+    ];
+    for (name, text, expected) in cases {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        let err = sqt_err(&["train", "--config", path.to_str().unwrap()]);
+        assert!(err.contains(expected), "{name}: {err}");
+        assert!(
+            err.contains(name) || name == "zero.toml",
+            "{name}: the error names the file: {err}"
+        );
+    }
+    let err = sqt_err(&[
+        "train",
+        "--config",
+        dir.join("missing.toml").to_str().unwrap(),
+    ]);
+    assert!(err.contains("cannot read config file"), "{err}");
+}
+
+#[test]
+fn a_non_empty_run_directory_is_left_alone() {
+    let dir = fresh_dir("nonempty");
+    std::fs::write(dir.join("notes.txt"), "keep me").unwrap();
+    let err = sqt_err(&["train", "--run", dir.to_str().unwrap(), "--steps", "10"]);
+    assert!(err.contains("is not empty"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("notes.txt")).unwrap(),
+        "keep me"
+    );
+    assert!(!dir.join("config.toml").exists());
+}

@@ -1,0 +1,69 @@
+//! Learning tests: real training runs with the thresholds of the issue tracker. They take
+//! minutes, so a plain `cargo test` skips them; `make test` (CI) and `make test-learning` run
+//! them. Each run stops as soon as an evaluation reaches its threshold (`--stop-at-return`), and
+//! each test stops launching seeds once the verdict is known.
+
+mod util;
+
+use util::{fresh_dir, sqt_ok, summary};
+
+/// Trains `algo` on `env` for at most `steps` env steps per seed and asserts that at least
+/// `needed` of `seeds` reach `threshold` (mean of 10 deterministic evaluation episodes).
+fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], needed: usize) {
+    let dir = fresh_dir(&format!("learn-{env}-{algo}"));
+    let mut passed = 0;
+    let mut report = Vec::new();
+    for (tried, seed) in seeds.iter().enumerate() {
+        if passed >= needed || needed - passed > seeds.len() - tried {
+            break;
+        }
+        let run = dir.join(format!("seed{seed}"));
+        sqt_ok(&[
+            "train",
+            "--run",
+            run.to_str().unwrap(),
+            "--env",
+            env,
+            "--algo",
+            algo,
+            "--seed",
+            &seed.to_string(),
+            "--steps",
+            &steps.to_string(),
+            "--eval-every",
+            "1000",
+            "--eval-episodes",
+            "10",
+            "--stop-at-return",
+            &threshold.to_string(),
+        ]);
+        let s = summary(&run);
+        let best = s["best_eval_return"].as_f64().unwrap();
+        let reached = best >= threshold;
+        assert_eq!(
+            s["stopped_early"].as_bool().unwrap(),
+            reached,
+            "stop-at-return must stop exactly when reached"
+        );
+        if reached {
+            assert!(s["env_steps"].as_u64().unwrap() <= steps);
+            passed += 1;
+        }
+        report.push(format!(
+            "seed {seed}: best {best:.1} after {} env steps",
+            s["env_steps"]
+        ));
+        eprintln!("{env} {algo} {}", report.last().unwrap());
+    }
+    assert!(
+        passed >= needed,
+        "{algo} on {env}: {passed} of {} seeds reached {threshold}: {report:?}",
+        seeds.len()
+    );
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test` and `make test-learning`"]
+fn td3_swings_up_the_pendulum() {
+    learns("pendulum", "td3", 20_000, -250.0, &[0, 1, 2], 2);
+}

@@ -1,0 +1,59 @@
+//! Shared harness of the integration tests: each test gets its own directory and runs the real
+//! `sqt` binary, as ripgrep's `tests/util.rs` does.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A new empty directory for one test, under cargo's per-target scratch space.
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+    let dir =
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}-{}-{n}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Runs `sqt` with `args` and returns its output.
+pub fn sqt(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sqt"))
+        .args(args)
+        .output()
+        .expect("sqt runs")
+}
+
+/// Runs `sqt`, asserting success; returns stdout.
+pub fn sqt_ok(args: &[&str]) -> String {
+    let out = sqt(args);
+    assert!(
+        out.status.success(),
+        "sqt {args:?} failed ({}):\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs `sqt`, asserting it fails with exit code 2; returns stderr.
+pub fn sqt_err(args: &[&str]) -> String {
+    let out = sqt(args);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "sqt {args:?} should fail with exit code 2:\nstdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stderr).unwrap()
+}
+
+/// The run's summary.json.
+pub fn summary(run: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run.join("summary.json")).expect("summary.json exists");
+    serde_json::from_str(&text).expect("summary.json is JSON")
+}
