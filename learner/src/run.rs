@@ -87,8 +87,11 @@ impl LearnerOutcome {
     }
 }
 
-/// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`): after `start_steps`
-/// inserts, updates × batch_size stays within `samples_per_insert` × inserts ± `tolerance`.
+/// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). After `start_steps`
+/// inserts, updates × batch_size follows `samples_per_insert` × inserts: actors may run ahead of
+/// the ratio by one message's worth of rows (`slack_inserts`), the learner by `tolerance`
+/// (relative). So the measured ratio stays within [1 − slack/inserts, 1 + tolerance] of the
+/// target whichever side is faster, instead of settling at the slow side's edge of a ±band.
 #[derive(Clone, Copy, Debug)]
 struct RateLimiter {
     start_steps: u64,
@@ -109,9 +112,8 @@ impl RateLimiter {
 
     /// Inserts the actors may have made when `updates` updates are done.
     fn allowed_inserts(&self, updates: u64) -> u64 {
-        let ahead =
-            (updates as f64 / self.updates_per_insert * (1.0 + self.tolerance)).ceil() as u64;
-        self.start_steps + ahead + self.slack_inserts
+        let paid_for = (updates as f64 / self.updates_per_insert).ceil() as u64;
+        self.start_steps + paid_for + self.slack_inserts
     }
 
     /// Whether one more update keeps the ratio once `inserts` transitions are stored.
@@ -489,7 +491,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn rate_limiter_keeps_one_update_per_insert_within_tolerance() {
+    fn rate_limiter_keeps_one_update_per_insert() {
         let config = RunConfig {
             transitions_per_batch: 4,
             ..RunConfig::default()
@@ -499,8 +501,8 @@ mod tests {
         assert_eq!(l.allowed_inserts(0), 104);
         assert!(!l.may_update(0, 99));
         assert!(l.may_update(0, 100));
-        // 1000 updates allow at most 1100 inserts past start-up (+10%), plus slack.
-        assert_eq!(l.allowed_inserts(1000), 100 + 1100 + 4);
+        // 1000 updates pay for 1000 inserts past start-up, plus one message of slack.
+        assert_eq!(l.allowed_inserts(1000), 100 + 1000 + 4);
         // 1000 inserts past start-up allow at most 1100 updates.
         assert!(l.may_update(1099, 1100));
         assert!(!l.may_update(1101, 1100));

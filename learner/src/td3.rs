@@ -449,6 +449,18 @@ mod tests {
             );
             // Not a trivial pass: the actions vary.
             assert!(want.iter().any(|v| v.abs() > 0.01));
+            // The flat format loads back into another actor unchanged.
+            let other = Td3::new(
+                &RunConfig { seed: 5, ..config },
+                Td3Mode::Td3,
+                obs,
+                act,
+                Device::Cpu,
+            )
+            .unwrap();
+            assert_ne!(other.policy_weights(), agent.policy_weights());
+            other.actor().load_flat_weights(&agent.policy_weights());
+            assert_eq!(other.policy_weights(), agent.policy_weights());
         }
     }
 
@@ -619,33 +631,5 @@ mod tests {
             agent.policy_weights().len(),
             agent.policy_layout().num_params()
         );
-    }
-
-    /// `SQT_TORCH_THREADS=2 cargo test -p sqt-learner --release --lib -- --ignored --nocapture update_timing`
-    #[test]
-    #[ignore = "timing, not a check"]
-    fn update_timing() {
-        let threads = std::env::var("SQT_TORCH_THREADS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(2);
-        for (obs, act) in [(3usize, 1usize), (17, 6)] {
-            let config = RunConfig {
-                torch_threads: threads,
-                ..RunConfig::default()
-            };
-            let mut agent = crate::build_agent(&config, obs, act).unwrap();
-            let mut rb = synthetic_replay(obs, act, 100_000, 0);
-            for _ in 0..50 {
-                agent.train(&mut rb);
-            }
-            let n = 400;
-            let t = std::time::Instant::now();
-            for _ in 0..n {
-                agent.train(&mut rb);
-            }
-            let ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
-            println!("TD3 obs {obs} act {act} batch 256, {threads} threads: {ms:.3} ms/update ({:.0} updates/s)", 1e3 / ms);
-        }
     }
 }
