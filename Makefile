@@ -32,11 +32,11 @@ build: $(TORCH_STAMP)
 run: build
 	./target/release/sqt train --single-process $(RUN_ARGS)
 
-# Unit and integration tests, then the learning tests (ignored by a plain `cargo test`
-# because they train for minutes; they stop as soon as they pass their threshold).
+# Unit and integration tests, then CI's subset of the learning tests (`ci_*`; ignored by a plain
+# `cargo test` because they train for minutes; they stop as soon as they pass their threshold).
 test: $(TORCH_STAMP)
 	$(CARGO) test --release --workspace
-	$(CARGO) test --release --test learning -- --ignored --test-threads 1
+	$(CARGO) test --release --test learning -- --ignored --test-threads 1 ci_
 
 test-learning: $(TORCH_STAMP)
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1

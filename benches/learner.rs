@@ -5,36 +5,9 @@
 //! second one, so the mean covers TD3's full schedule).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use sqt_common::{Algo, RowLayout, RunConfig};
-use sqt_learner::{build_agent, ReplayBuffer};
-
-/// A replay of `n` uniformly random rows (actions in [-1, 1], a few terminated).
-fn random_replay(obs_dim: usize, act_dim: usize, n: usize) -> ReplayBuffer {
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let layout = RowLayout { obs_dim, act_dim };
-    let mut rb = ReplayBuffer::new(obs_dim, act_dim, n, 1);
-    let mut row = Vec::with_capacity(layout.row_len());
-    for _ in 0..n {
-        let obs: Vec<f32> = (0..obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let act: Vec<f32> = (0..act_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let next: Vec<f32> = (0..obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let reward = rng.random_range(-1.0..1.0);
-        row.clear();
-        layout.push(
-            &mut row,
-            &obs,
-            &act,
-            reward,
-            &next,
-            rng.random_bool(0.01),
-            false,
-        );
-        rb.push_row(&row);
-    }
-    rb
-}
+use sqt_common::{Algo, RunConfig};
+use sqt_learner::bench::random_replay;
+use sqt_learner::build_agent;
 
 fn td3_updates(c: &mut Criterion) {
     let mut group = c.benchmark_group("learner/td3_update_b256_t2");
@@ -47,7 +20,7 @@ fn td3_updates(c: &mut Criterion) {
             ..RunConfig::default()
         };
         let mut agent = build_agent(&config, obs_dim, act_dim).expect("agent");
-        let mut replay = random_replay(obs_dim, act_dim, 100_000);
+        let mut replay = random_replay(obs_dim, act_dim, 100_000, 0);
         // Warm libtorch's allocator and the Adam state.
         for _ in 0..20 {
             agent.train(&mut replay);

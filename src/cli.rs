@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use sqt_common::RunConfigOverrides;
+use sqt_common::{Algo, RunConfigOverrides};
 
 /// Train continuous-control policies (DDPG, TD3) on rapier3d tasks.
 #[derive(Debug, Parser)]
@@ -20,6 +20,49 @@ pub enum Command {
     /// Train a policy; writes config.toml, summary.json and final_policy.bin into the run
     /// directory.
     Train(TrainArgs),
+    /// Measure a component.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+/// `sqt bench`.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Learner training iterations per second on random data; prints one JSON line with
+    /// `updates_per_s`, `flop_per_update` (from the layer shapes) and `gflops`.
+    Learner(BenchLearnerArgs),
+}
+
+/// `sqt bench learner`.
+#[derive(Debug, clap::Args)]
+pub struct BenchLearnerArgs {
+    /// Algorithm.
+    #[arg(long, default_value = "td3")]
+    pub algo: Algo,
+    /// Observation width.
+    #[arg(long, default_value_t = 17)]
+    pub obs: usize,
+    /// Action width.
+    #[arg(long, default_value_t = 6)]
+    pub act: usize,
+    /// Minibatch size.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Critic heads (SQT variants; default: the config's 2).
+    #[arg(long)]
+    pub ensemble: Option<usize>,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Timed iterations.
+    #[arg(long, default_value_t = 300)]
+    pub updates: u64,
+    /// Untimed iterations first (allocator and optimiser warm-up).
+    #[arg(long, default_value_t = 30)]
+    pub warmup: u64,
+    /// Rows in the random replay.
+    #[arg(long, default_value_t = 100_000)]
+    pub replay: usize,
 }
 
 /// `sqt train`.

@@ -1,6 +1,7 @@
 //! `sqt`: train continuous-control policies with TD3-family ensemble actor-critics on rapier3d
 //! robots. Thin: parse arguments, run the subcommand, map its result to an exit code.
 
+mod bench;
 mod cli;
 mod train;
 
@@ -10,6 +11,7 @@ fn main() {
     let cli = cli::Cli::parse();
     let result = match cli.command {
         cli::Command::Train(args) => train::train(&args),
+        cli::Command::Bench(cli::BenchCommand::Learner(args)) => bench::bench_learner(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

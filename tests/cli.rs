@@ -182,3 +182,62 @@ fn a_non_empty_run_directory_is_left_alone() {
     );
     assert!(!dir.join("config.toml").exists());
 }
+
+#[test]
+fn bench_learner_prints_one_json_line_with_rates_and_flops() {
+    let stdout = sqt_ok(&[
+        "bench",
+        "learner",
+        "--algo",
+        "td3",
+        "--obs",
+        "3",
+        "--act",
+        "1",
+        "--batch",
+        "8",
+        "--updates",
+        "5",
+        "--warmup",
+        "1",
+        "--replay",
+        "100",
+    ]);
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
+    assert_eq!(v["algo"], "td3");
+    assert!(v["updates_per_s"].as_f64().unwrap() > 0.0);
+    // TD3, batch 8, 3 obs, 1 act, 256 hidden: actor 3·256 + 256·256 + 256 MACs, a critic head
+    // 4·256 + 256·256 + 256 MACs; target (actor + 2 heads), critic fwd+bwd (3 × 2 heads), actor
+    // step (3 × actor + 2 × head 1) every second iteration.
+    let actor = 2 * 8 * (3 * 256 + 256 * 256 + 256);
+    let head = 2 * 8 * (4 * 256 + 256 * 256 + 256);
+    let expected = actor + 2 * head + 6 * head + (3 * actor + 2 * head) / 2;
+    assert_eq!(v["flop_per_update"].as_u64().unwrap(), expected as u64);
+    let gflops = v["gflops"].as_f64().unwrap();
+    let implied = expected as f64 * v["updates_per_s"].as_f64().unwrap() / 1e9;
+    assert!(
+        (gflops - implied).abs() < 1e-9 * implied.max(1.0),
+        "{gflops} vs {implied}"
+    );
+    assert!(v["sgemm_256x768x256_gflops"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn sqt_with_one_head_is_refused() {
+    let err = sqt_err(&[
+        "train",
+        "--algo",
+        "sqt-td7",
+        "--ensemble",
+        "1",
+        "--steps",
+        "10",
+    ]);
+    assert!(err.contains("ensemble") && err.contains("std"), "{err}");
+    let err = sqt_err(&[
+        "train", "--algo", "sqt-td3", "--alpha", "1.5", "--steps", "10",
+    ]);
+    assert!(err.contains("alpha"), "{err}");
+}

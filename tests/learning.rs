@@ -1,7 +1,8 @@
 //! Learning tests: real training runs with the thresholds of the issue tracker. They take
-//! minutes, so a plain `cargo test` skips them; `make test` (CI) and `make test-learning` run
-//! them. Each run stops as soon as an evaluation reaches its threshold (`--stop-at-return`), and
-//! each test stops launching seeds once the verdict is known.
+//! minutes, so a plain `cargo test` skips them (`#[ignore]`). `make test` (CI) runs the ones
+//! named `ci_*`; `make test-learning` runs them all. Each run stops as soon as an evaluation
+//! reaches its threshold (`--stop-at-return`), and each test stops launching seeds once the
+//! verdict is known.
 
 mod util;
 
@@ -64,6 +65,30 @@ fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], need
 
 #[test]
 #[ignore = "trains for minutes; run by `make test` and `make test-learning`"]
-fn td3_swings_up_the_pendulum() {
+fn ci_td3_swings_up_the_pendulum() {
     learns("pendulum", "td3", 20_000, -250.0, &[0, 1, 2], 2);
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test` and `make test-learning`"]
+fn ci_td7_swings_up_the_pendulum() {
+    learns("pendulum", "td7", 15_000, -250.0, &[0, 1, 2], 2);
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test` and `make test-learning`"]
+fn ci_sqt_td7_swings_up_the_pendulum() {
+    learns("pendulum", "sqt-td7", 15_000, -250.0, &[0, 1, 2], 2);
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test-learning`"]
+fn td7_balances_the_inverted_pendulum() {
+    learns("inverted-pendulum", "td7", 20_000, 900.0, &[0, 1, 2], 2);
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test-learning`"]
+fn sqt_td7_balances_the_inverted_pendulum() {
+    learns("inverted-pendulum", "sqt-td7", 20_000, 900.0, &[0, 1, 2], 2);
 }

@@ -17,6 +17,15 @@ pub enum Algo {
     Ddpg,
     /// Fujimoto's TD3 (`sfujim/TD3/TD3.py`): twin critics, clipped target noise, delayed actor.
     Td3,
+    /// TD7 (`sfujim/TD7/TD7.py`): TD3 + SALE embeddings, LAP replay, value clipping, hard
+    /// target copies every `target_interval` updates; `ensemble` critic heads (default 2).
+    Td7,
+    /// SQT on TD7 (`reference/algorithms.md` §1): TD7 with `ensemble` heads, the SQT penalty
+    /// in the critic target, actor loss over the mean of all heads.
+    SqtTd7,
+    /// SQT on Fujimoto's TD3 (§9, last item): TD3 with `ensemble` heads, min over all of them,
+    /// the SQT penalty in the target, actor loss over the mean of all heads.
+    SqtTd3,
 }
 
 impl Algo {
@@ -25,7 +34,95 @@ impl Algo {
         match self {
             Algo::Ddpg => "ddpg",
             Algo::Td3 => "td3",
+            Algo::Td7 => "td7",
+            Algo::SqtTd7 => "sqt-td7",
+            Algo::SqtTd3 => "sqt-td3",
         }
+    }
+
+    /// Whether this is one of the SQT algorithms (`sqt-td3`, `sqt-td7`): their penalty defaults
+    /// to [`Penalty::Sqt`] and their actor loss averages all critic heads.
+    pub fn is_sqt(self) -> bool {
+        matches!(self, Algo::SqtTd3 | Algo::SqtTd7)
+    }
+
+    /// Whether this algorithm is built on TD7 (`td7`, `sqt-td7`).
+    pub fn is_td7(self) -> bool {
+        matches!(self, Algo::Td7 | Algo::SqtTd7)
+    }
+}
+
+/// The SQT penalty subtracted from the critic target (`reference/algorithms.md` §1 items 2–7,
+/// 12). The statistic is the unbiased (Bessel) std of the target-critic values across the
+/// heads, per sample.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Penalty {
+    /// SQT: one scalar per minibatch, α · mean over the batch of the per-sample std.
+    Sqt,
+    /// SQTA (the ablation): per sample, α · std of that sample's head values.
+    Sqta,
+    /// No penalty: the plain min-over-heads target.
+    None,
+}
+
+impl Penalty {
+    /// The name used on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Penalty::Sqt => "sqt",
+            Penalty::Sqta => "sqta",
+            Penalty::None => "none",
+        }
+    }
+}
+
+impl std::fmt::Display for Penalty {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Where the SQT penalty sits relative to γ·not_done (`reference/algorithms.md` §1 item 8).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PenaltyPlacement {
+    /// y = r + γ·not_done·Q_min − pen: the SQT paper's equation; undiscounted, applied at
+    /// terminal transitions too.
+    Outside,
+    /// y = r + γ·not_done·(Q_min − pen): every version of the reference code; discounted and
+    /// masked at terminals.
+    Inside,
+}
+
+impl std::fmt::Display for PenaltyPlacement {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PenaltyPlacement::Outside => "outside",
+            PenaltyPlacement::Inside => "inside",
+        })
+    }
+}
+
+/// Order of the SQT penalty and TD7's value clip (`reference/algorithms.md` §1 item 9). Only
+/// matters where there is a value clip (TD7-based algorithms).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClipOrder {
+    /// clamp(Q_min, lo, hi), then subtract the penalty (SQT HEAD and `ES`, 2025): the penalty
+    /// can push targets below the clip floor.
+    ClipThenPenalty,
+    /// clamp(Q_min − pen, lo, hi) (`SQT__old__`, 2023): the bootstrap term never leaves the
+    /// clip range.
+    PenaltyThenClip,
+}
+
+impl std::fmt::Display for ClipOrder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ClipOrder::ClipThenPenalty => "clip-then-penalty",
+            ClipOrder::PenaltyThenClip => "penalty-then-clip",
+        })
     }
 }
 
@@ -71,7 +168,7 @@ run_config! {
     // ---- run ----
     /// Task name from the env registry (default `pendulum`).
     env: String = "pendulum".to_owned();
-    /// Learning algorithm (default `td3`).
+    /// Learning algorithm: `ddpg`, `td3`, `td7`, `sqt-td3` or `sqt-td7` (default `td3`).
     algo: Algo = Algo::Td3;
     /// Total env steps of the run (default 20,000: enough for TD3 on `pendulum`).
     #[arg(value_parser = parse_positive_u64)]
@@ -111,22 +208,64 @@ run_config! {
     batch_size: usize = 256;
     /// Discount γ (default 0.99).
     discount: f64 = 0.99;
-    /// Polyak rate of the target networks (default 0.005).
+    /// Polyak rate of the target networks of `ddpg`, `td3`, `sqt-td3` (default 0.005; TD7
+    /// copies its targets every `target_interval` instead).
     tau: f64 = 0.005;
     /// Std of the target-policy smoothing noise, normalised actions (default 0.2).
     policy_noise: f64 = 0.2;
     /// Clip of the target-policy smoothing noise, normalised actions (default 0.5).
     noise_clip: f64 = 0.5;
-    /// Critic updates per actor and target update (TD3 default 2; DDPG ignores it).
+    /// Critic updates per actor update (default 2, TD3 / TD7 `policy_freq`; TD3 also updates
+    /// its targets then; DDPG ignores it).
     #[arg(value_parser = parse_positive_u64)]
     policy_freq: u64 = 2;
     /// Actor Adam learning rate (default 3e-4).
     actor_lr: f64 = 3e-4;
     /// Critic Adam learning rate (default 3e-4).
     critic_lr: f64 = 3e-4;
-    /// Width of every hidden layer of actor and critics (default 256).
+    /// Width of every hidden layer of actor, critics and (TD7) encoder (default 256; TD7's
+    /// `actor_hdim` = `critic_hdim` = `enc_hdim` = 256).
     #[arg(value_parser = parse_positive_usize)]
     hidden_dim: usize = 256;
+
+    // ---- ensemble and SQT (reference/algorithms.md §1) ----
+    /// Critic heads N (default 2, SQT HEAD `--N`). Used by `td7`, `sqt-td7` and `sqt-td3`;
+    /// `td3` (2 heads) and `ddpg` (1 head) ignore it unless a `penalty` is set. A penalty needs
+    /// N ≥ 2 (the std of one head is undefined).
+    #[arg(value_parser = parse_positive_usize)]
+    ensemble: usize = 2;
+    /// SQT α, the weight of the std penalty, in [0, 1] (default 1.0: SQT HEAD `--alpha`, old
+    /// code `--alpha_unknown`; the paper's range). Not the LAP exponent (`lap_alpha`).
+    alpha: f64 = 1.0;
+    /// Penalty in the critic target: `sqt` (batch-mean std), `sqta` (per-sample std) or `none`
+    /// (default: from the algo, `sqt` for `sqt-td3` / `sqt-td7`, `none` otherwise).
+    penalty: Option<Penalty> = None;
+    /// Where the penalty sits: `outside` γ·not_done (the SQT paper's equation) or `inside`
+    /// (the reference code) (default `outside`; §1 item 8).
+    penalty_placement: PenaltyPlacement = PenaltyPlacement::Outside;
+    /// Order of penalty and TD7 value clip: `clip-then-penalty` (SQT HEAD / `ES`) or
+    /// `penalty-then-clip` (`SQT__old__`) (default `clip-then-penalty`; §1 item 9).
+    clip_order: ClipOrder = ClipOrder::ClipThenPenalty;
+    /// Training updates without the penalty before it applies (default 0, SQT HEAD; the old
+    /// code's `--min_known_training_steps` was 100,000; §1 item 11).
+    penalty_start: u64 = 0;
+
+    // ---- TD7 (reference/algorithms.md §4) ----
+    /// Training updates between TD7's hard target copies, max-priority resets and value-clip
+    /// refreshes (default 250, TD7 `target_update_rate`). `sqt-td3` keeps TD3's Polyak `tau`.
+    #[arg(value_parser = parse_positive_u64)]
+    target_interval: u64 = 250;
+    /// LAP exponent: priority = max(|δ|, `lap_min_priority`)^`lap_alpha` (default 0.4, TD7's
+    /// dataclass `alpha`; not the SQT α).
+    lap_alpha: f64 = 0.4;
+    /// LAP minimum priority, also the threshold of the LAP-Huber loss (default 1, TD7
+    /// `min_priority`).
+    lap_min_priority: f64 = 1.0;
+    /// Width of the SALE embeddings z_s and z_sa (default 256, TD7 `zs_dim`).
+    #[arg(value_parser = parse_positive_usize)]
+    zs_dim: usize = 256;
+    /// Adam learning rate of the SALE encoder (default 3e-4, TD7 `encoder_lr`).
+    encoder_lr: f64 = 3e-4;
 
     // ---- replay and rate limiting ----
     /// Replay capacity in transitions, oldest overwritten first (default 1,000,000).
@@ -358,6 +497,51 @@ impl RunConfig {
             self.peer_timeout_s,
             pos,
         )?;
+        check(
+            self.ensemble > 0,
+            "ensemble",
+            self.ensemble,
+            "must be at least 1",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.alpha),
+            "alpha",
+            self.alpha,
+            "the SQT penalty weight α must lie in [0, 1] (the paper's range; the LAP exponent \
+             is `lap_alpha`)",
+        )?;
+        check(
+            self.resolved_penalty() == Penalty::None || self.ensemble >= 2,
+            "ensemble",
+            self.ensemble,
+            "a penalty (sqt, sqta) needs at least 2 critic heads: the std of one head is \
+             undefined; use --ensemble 2 or more, or --penalty none",
+        )?;
+        check(
+            self.target_interval > 0,
+            "target_interval",
+            self.target_interval,
+            "must be at least 1",
+        )?;
+        check(
+            self.lap_alpha >= 0.0 && self.lap_alpha.is_finite(),
+            "lap_alpha",
+            self.lap_alpha,
+            "must be zero or positive",
+        )?;
+        check(
+            self.lap_min_priority > 0.0 && self.lap_min_priority.is_finite(),
+            "lap_min_priority",
+            self.lap_min_priority,
+            pos,
+        )?;
+        check(self.zs_dim > 0, "zs_dim", self.zs_dim, "must be at least 1")?;
+        check(
+            self.encoder_lr > 0.0 && self.encoder_lr.is_finite(),
+            "encoder_lr",
+            self.encoder_lr,
+            pos,
+        )?;
         if let Some(r) = self.stop_at_return {
             check(
                 r.is_finite(),
@@ -373,9 +557,40 @@ impl RunConfig {
     /// Actors build their nalgebra policy from it and check every broadcast's hash against it.
     pub fn policy_layout(&self, obs_dim: usize, act_dim: usize) -> PolicyLayout {
         match self.algo {
-            Algo::Ddpg | Algo::Td3 => {
+            Algo::Ddpg | Algo::Td3 | Algo::SqtTd3 => {
                 PolicyLayout::mlp(obs_dim, &[self.hidden_dim, self.hidden_dim], act_dim)
             }
+            Algo::Td7 | Algo::SqtTd7 => PolicyLayout::Td7 {
+                obs_dim,
+                act_dim,
+                hidden: self.hidden_dim,
+                zs_dim: self.zs_dim,
+            },
+        }
+    }
+
+    /// The penalty this run applies: `penalty`, or the algo's default ([`Penalty::Sqt`] for
+    /// `sqt-td3` / `sqt-td7`, [`Penalty::None`] otherwise).
+    pub fn resolved_penalty(&self) -> Penalty {
+        self.penalty.unwrap_or(if self.algo.is_sqt() {
+            Penalty::Sqt
+        } else {
+            Penalty::None
+        })
+    }
+
+    /// Critic heads of this run: `ensemble` for `td7`, `sqt-td7`, `sqt-td3` and for any algo
+    /// with a penalty; otherwise 2 for `td3` and 1 for `ddpg`.
+    pub fn critic_heads(&self) -> usize {
+        match self.algo {
+            Algo::Td3 | Algo::Ddpg if self.resolved_penalty() == Penalty::None => {
+                if self.algo == Algo::Td3 {
+                    2
+                } else {
+                    1
+                }
+            }
+            _ => self.ensemble,
         }
     }
 
@@ -413,10 +628,23 @@ mod tests {
 
     #[test]
     fn toml_round_trip_keeps_every_field() {
-        let mut c = RunConfig::default();
-        c.stop_at_return = Some(-250.0);
-        c.start_steps = Some(7);
-        c.algo = Algo::Ddpg;
+        let c = RunConfig {
+            stop_at_return: Some(-250.0),
+            start_steps: Some(7),
+            algo: Algo::Ddpg,
+            penalty: Some(Penalty::Sqta),
+            penalty_placement: PenaltyPlacement::Inside,
+            clip_order: ClipOrder::PenaltyThenClip,
+            ensemble: 4,
+            alpha: 0.25,
+            penalty_start: 100_000,
+            target_interval: 100,
+            lap_alpha: 0.6,
+            lap_min_priority: 2.0,
+            zs_dim: 64,
+            encoder_lr: 1e-3,
+            ..RunConfig::default()
+        };
         let back = RunConfig::from_toml_str(&c.to_toml()).unwrap();
         assert_eq!(back, c);
     }
@@ -457,6 +685,244 @@ mod tests {
         };
         assert!(c.validate().unwrap_err().to_string().contains("discount"));
         assert!(RunConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn new_algo_and_sqt_names_parse_from_toml() {
+        let c = RunConfig::from_toml_str(
+            "algo = \"sqt-td7\"\npenalty = \"sqta\"\npenalty_placement = \"inside\"\n\
+             clip_order = \"penalty-then-clip\"\nensemble = 5\nalpha = 0.5",
+        )
+        .unwrap();
+        assert_eq!(c.algo, Algo::SqtTd7);
+        assert_eq!(c.penalty, Some(Penalty::Sqta));
+        assert_eq!(c.penalty_placement, PenaltyPlacement::Inside);
+        assert_eq!(c.clip_order, ClipOrder::PenaltyThenClip);
+        assert_eq!((c.ensemble, c.alpha), (5, 0.5));
+        for (name, algo) in [
+            ("ddpg", Algo::Ddpg),
+            ("td3", Algo::Td3),
+            ("td7", Algo::Td7),
+            ("sqt-td7", Algo::SqtTd7),
+            ("sqt-td3", Algo::SqtTd3),
+        ] {
+            let c = RunConfig::from_toml_str(&format!("algo = \"{name}\"")).unwrap();
+            assert_eq!(c.algo, algo);
+            assert_eq!(algo.name(), name);
+            let back = RunConfig::from_toml_str(&c.to_toml()).unwrap();
+            assert_eq!(back, c);
+        }
+        let c = RunConfig {
+            penalty: Some(Penalty::None),
+            clip_order: ClipOrder::PenaltyThenClip,
+            ..RunConfig::default()
+        };
+        assert_eq!(RunConfig::from_toml_str(&c.to_toml()).unwrap(), c);
+        let err = RunConfig::from_toml_str("penalty = \"std\"").unwrap_err();
+        assert!(err.contains("std"), "{err}");
+    }
+
+    #[test]
+    fn cli_flags_use_the_kebab_case_names() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            overrides: RunConfigOverrides,
+        }
+        let cli = Cli::try_parse_from([
+            "sqt",
+            "--algo",
+            "sqt-td3",
+            "--penalty",
+            "none",
+            "--penalty-placement",
+            "inside",
+            "--clip-order",
+            "penalty-then-clip",
+            "--ensemble",
+            "3",
+            "--penalty-start",
+            "100000",
+            "--lap-alpha",
+            "0.5",
+        ])
+        .unwrap();
+        let mut c = RunConfig::default();
+        cli.overrides.apply(&mut c);
+        assert_eq!(c.algo, Algo::SqtTd3);
+        assert_eq!(c.penalty, Some(Penalty::None));
+        assert_eq!(c.penalty_placement, PenaltyPlacement::Inside);
+        assert_eq!(c.clip_order, ClipOrder::PenaltyThenClip);
+        assert_eq!(
+            (c.ensemble, c.penalty_start, c.lap_alpha),
+            (3, 100_000, 0.5)
+        );
+        assert!(Cli::try_parse_from(["sqt", "--ensemble", "0"]).is_err());
+        assert!(Cli::try_parse_from(["sqt", "--algo", "td4"]).is_err());
+    }
+
+    #[test]
+    fn sqt_alpha_outside_0_1_is_refused() {
+        for bad in [1.5, -0.1, f64::NAN, f64::INFINITY] {
+            let c = RunConfig {
+                algo: Algo::SqtTd7,
+                alpha: bad,
+                ..RunConfig::default()
+            };
+            let err = c.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("`alpha`") && err.contains("[0, 1]") && err.contains("lap_alpha"),
+                "{err}"
+            );
+        }
+        for ok in [0.0, 0.1, 1.0] {
+            let c = RunConfig {
+                algo: Algo::SqtTd7,
+                alpha: ok,
+                ..RunConfig::default()
+            };
+            assert!(c.validate().is_ok(), "alpha {ok}");
+        }
+    }
+
+    #[test]
+    fn a_penalty_needs_two_heads() {
+        let one_head = |algo, penalty| RunConfig {
+            algo,
+            penalty,
+            ensemble: 1,
+            ..RunConfig::default()
+        };
+        for c in [
+            one_head(Algo::SqtTd7, None),
+            one_head(Algo::SqtTd3, Some(Penalty::Sqta)),
+            one_head(Algo::Td3, Some(Penalty::Sqt)),
+            one_head(Algo::Td7, Some(Penalty::Sqt)),
+            one_head(Algo::Ddpg, Some(Penalty::Sqt)),
+        ] {
+            let err = c.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("`ensemble` = 1")
+                    && err.contains("std of one head is undefined")
+                    && err.contains("--ensemble 2 or more"),
+                "{err}"
+            );
+        }
+        // Without a penalty one head is fine; td3 / ddpg ignore `ensemble` then.
+        for c in [
+            one_head(Algo::SqtTd7, Some(Penalty::None)),
+            one_head(Algo::Td7, None),
+            one_head(Algo::Td3, None),
+            one_head(Algo::Ddpg, None),
+        ] {
+            assert!(c.validate().is_ok(), "{:?}", c.algo);
+        }
+        let zero = RunConfig {
+            algo: Algo::Td7,
+            ensemble: 0,
+            penalty: Some(Penalty::None),
+            ..RunConfig::default()
+        };
+        let err = zero.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("ensemble") && err.contains("at least 1"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn td7_fields_are_range_checked() {
+        for (c, field) in [
+            (
+                RunConfig {
+                    target_interval: 0,
+                    ..RunConfig::default()
+                },
+                "target_interval",
+            ),
+            (
+                RunConfig {
+                    lap_alpha: -1.0,
+                    ..RunConfig::default()
+                },
+                "lap_alpha",
+            ),
+            (
+                RunConfig {
+                    lap_min_priority: 0.0,
+                    ..RunConfig::default()
+                },
+                "lap_min_priority",
+            ),
+            (
+                RunConfig {
+                    zs_dim: 0,
+                    ..RunConfig::default()
+                },
+                "zs_dim",
+            ),
+            (
+                RunConfig {
+                    encoder_lr: f64::NAN,
+                    ..RunConfig::default()
+                },
+                "encoder_lr",
+            ),
+        ] {
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(&format!("`{field}`")), "{err}");
+        }
+    }
+
+    #[test]
+    fn penalty_and_heads_resolve_from_the_algo() {
+        let with = |algo, penalty, ensemble| RunConfig {
+            algo,
+            penalty,
+            ensemble,
+            ..RunConfig::default()
+        };
+        assert_eq!(with(Algo::SqtTd7, None, 2).resolved_penalty(), Penalty::Sqt);
+        assert_eq!(with(Algo::SqtTd3, None, 2).resolved_penalty(), Penalty::Sqt);
+        assert_eq!(with(Algo::Td7, None, 2).resolved_penalty(), Penalty::None);
+        assert_eq!(with(Algo::Td3, None, 2).resolved_penalty(), Penalty::None);
+        assert_eq!(
+            with(Algo::SqtTd7, Some(Penalty::None), 2).resolved_penalty(),
+            Penalty::None
+        );
+        assert_eq!(
+            with(Algo::Td7, Some(Penalty::Sqta), 2).resolved_penalty(),
+            Penalty::Sqta
+        );
+        assert_eq!(with(Algo::Td3, None, 5).critic_heads(), 2);
+        assert_eq!(with(Algo::Ddpg, None, 5).critic_heads(), 1);
+        assert_eq!(with(Algo::Td3, Some(Penalty::Sqt), 5).critic_heads(), 5);
+        assert_eq!(with(Algo::SqtTd3, None, 5).critic_heads(), 5);
+        assert_eq!(with(Algo::Td7, None, 3).critic_heads(), 3);
+        assert_eq!(with(Algo::SqtTd7, None, 4).critic_heads(), 4);
+    }
+
+    #[test]
+    fn td7_algos_export_the_td7_policy_layout() {
+        let c = RunConfig {
+            algo: Algo::SqtTd7,
+            ..RunConfig::default()
+        };
+        assert_eq!(
+            c.policy_layout(17, 6),
+            PolicyLayout::Td7 {
+                obs_dim: 17,
+                act_dim: 6,
+                hidden: 256,
+                zs_dim: 256
+            }
+        );
+        let c = RunConfig {
+            algo: Algo::SqtTd3,
+            ..RunConfig::default()
+        };
+        assert_eq!(c.policy_layout(3, 1), PolicyLayout::mlp(3, &[256, 256], 1));
     }
 
     #[test]

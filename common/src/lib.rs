@@ -10,7 +10,9 @@ mod spec;
 pub mod transport;
 mod wire;
 
-pub use config::{Algo, ConfigError, RunConfig, RunConfigOverrides};
+pub use config::{
+    Algo, ClipOrder, ConfigError, Penalty, PenaltyPlacement, RunConfig, RunConfigOverrides,
+};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
 pub use seed::derive_seed;
 pub use spec::EnvSpec;

@@ -1,14 +1,22 @@
 //! The flat policy-weight layout the learner exports and the actors read, and the nalgebra
 //! forward pass over it (actors never link libtorch).
 //!
-//! Layout of an [`PolicyLayout::Mlp`]: for each linear layer in order, the weight matrix in
-//! PyTorch's `[out, in]` row-major order, then its bias `[out]`. Hidden layers use
-//! [`Activation`]; the output goes through tanh, so actions come out normalised to [-1, 1].
+//! Every linear layer is stored as its weight matrix in PyTorch's `[out, in]` row-major order,
+//! then its bias `[out]`.
+//!
+//! - [`PolicyLayout::Mlp`] (TD3, DDPG): the layers in order. Hidden layers use [`Activation`];
+//!   the output goes through tanh, so actions come out normalised to [-1, 1].
+//! - [`PolicyLayout::Td7`] (TD7, SQT-TD7; `reference/algorithms.md` §4.2): the state encoder f
+//!   of TD7's `fixed_encoder` — Linear(S,h) ELU Linear(h,h) ELU Linear(h,zs) AvgL1Norm, giving
+//!   z_s — then the TD7 actor: Linear(S,h) AvgL1Norm; concat [that, z_s] → Linear(h+zs,h) ReLU
+//!   → Linear(h,h) ReLU → Linear(h,A) tanh. Seven layers, f's three first.
+//!
+//! AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8), ELU(x) = x for x > 0, else eᵡ − 1.
 
-use nalgebra::{DMatrixView, DVector, DVectorView, DVectorViewMut};
+use nalgebra::{DMatrixView, DVectorView, DVectorViewMut};
 use serde::{Deserialize, Serialize};
 
-/// Activation of the hidden layers.
+/// Activation of the hidden layers of an [`PolicyLayout::Mlp`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Activation {
@@ -17,9 +25,9 @@ pub enum Activation {
 }
 
 impl Activation {
-    fn apply(self, x: &mut DVector<f32>) {
+    fn apply(self, x: &mut [f32]) {
         match self {
-            Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::Relu => relu(x),
         }
     }
 
@@ -28,6 +36,42 @@ impl Activation {
             Activation::Relu => "relu",
         }
     }
+}
+
+fn relu(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = v.max(0.0));
+}
+
+fn elu(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| {
+        if *v <= 0.0 {
+            *v = v.exp_m1();
+        }
+    });
+}
+
+/// AvgL1Norm in place: x / max(mean |x|, 1e-8) (TD7's `AvgL1Norm`, eps 1e-8).
+fn avg_l1_norm(x: &mut [f32]) {
+    let mean = x.iter().map(|v| v.abs()).sum::<f32>() / x.len() as f32;
+    let d = mean.max(1e-8);
+    x.iter_mut().for_each(|v| *v /= d);
+}
+
+/// y = W x + b for the layer starting at `*offset` of `weights` (W `[y.len(), x.len()]`
+/// row-major, then b), advancing `*offset` past it.
+fn dense(weights: &[f32], offset: &mut usize, x: &[f32], y: &mut [f32]) {
+    let (inputs, outputs) = (x.len(), y.len());
+    // A row-major [out, in] block read column-major is its transpose, [in, out].
+    let wt = DMatrixView::from_slice(
+        &weights[*offset..*offset + inputs * outputs],
+        inputs,
+        outputs,
+    );
+    *offset += inputs * outputs;
+    y.copy_from_slice(&weights[*offset..*offset + outputs]);
+    *offset += outputs;
+    let mut yv = DVectorViewMut::from_slice(y, outputs);
+    yv.gemv_tr(1.0, &wt, &DVectorView::from_slice(x, inputs), 1.0);
 }
 
 /// The shape of an exported actor network.
@@ -39,6 +83,17 @@ pub enum PolicyLayout {
         dims: Vec<usize>,
         /// Activation after every hidden layer.
         hidden: Activation,
+    },
+    /// TD7's acting policy: the fixed encoder's f, then the actor (see the module doc).
+    Td7 {
+        /// Observation width S.
+        obs_dim: usize,
+        /// Action width A.
+        act_dim: usize,
+        /// Hidden width h of the encoder and the actor (TD7: 256).
+        hidden: usize,
+        /// Width of the state embedding z_s (TD7 `zs_dim`: 256).
+        zs_dim: usize,
     },
 }
 
@@ -76,6 +131,16 @@ impl PolicyLayout {
     pub fn num_params(&self) -> usize {
         match self {
             PolicyLayout::Mlp { dims, .. } => dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum(),
+            &PolicyLayout::Td7 {
+                obs_dim: s,
+                act_dim: a,
+                hidden: h,
+                zs_dim: z,
+            } => {
+                let encoder_f = (s * h + h) + (h * h + h) + (h * z + z);
+                let actor = (s * h + h) + ((h + z) * h + h) + (h * h + h) + (h * a + a);
+                encoder_f + actor
+            }
         }
     }
 
@@ -83,6 +148,7 @@ impl PolicyLayout {
     pub fn obs_dim(&self) -> usize {
         match self {
             PolicyLayout::Mlp { dims, .. } => dims[0],
+            PolicyLayout::Td7 { obs_dim, .. } => *obs_dim,
         }
     }
 
@@ -90,16 +156,24 @@ impl PolicyLayout {
     pub fn act_dim(&self) -> usize {
         match self {
             PolicyLayout::Mlp { dims, .. } => *dims.last().expect("layout has dims"),
+            PolicyLayout::Td7 { act_dim, .. } => *act_dim,
         }
     }
 
-    /// A canonical text form, e.g. `mlp:3-256-256-1:relu:tanh`.
+    /// A canonical text form, e.g. `mlp:3-256-256-1:relu:tanh` or
+    /// `td7:17-6:h256:zs256:elu-avgl1:relu:tanh`.
     pub fn describe(&self) -> String {
         match self {
             PolicyLayout::Mlp { dims, hidden } => {
                 let widths: Vec<String> = dims.iter().map(|d| d.to_string()).collect();
                 format!("mlp:{}:{}:tanh", widths.join("-"), hidden.name())
             }
+            PolicyLayout::Td7 {
+                obs_dim,
+                act_dim,
+                hidden,
+                zs_dim,
+            } => format!("td7:{obs_dim}-{act_dim}:h{hidden}:zs{zs_dim}:elu-avgl1:relu:tanh"),
         }
     }
 
@@ -107,6 +181,33 @@ impl PolicyLayout {
     /// broadcast so an actor refuses weights it would misread.
     pub fn layout_hash(&self) -> u64 {
         fnv1a(self.describe().as_bytes())
+    }
+
+    /// Whether every width is usable (non-zero; an MLP has an input and an output).
+    fn is_valid(&self) -> bool {
+        match self {
+            PolicyLayout::Mlp { dims, .. } => dims.len() >= 2 && !dims.contains(&0),
+            PolicyLayout::Td7 {
+                obs_dim,
+                act_dim,
+                hidden,
+                zs_dim,
+            } => [obs_dim, act_dim, hidden, zs_dim].iter().all(|&&d| d > 0),
+        }
+    }
+
+    /// Widths of the scratch buffers of [`PolicyNet::act`].
+    fn scratch_widths(&self) -> Vec<usize> {
+        match self {
+            PolicyLayout::Mlp { dims, .. } => dims.clone(),
+            // f: e1, e2; cat = [actor l0 | z_s]; actor: a1, a2, out.
+            &PolicyLayout::Td7 {
+                act_dim,
+                hidden,
+                zs_dim,
+                ..
+            } => vec![hidden, hidden, hidden + zs_dim, hidden, hidden, act_dim],
+        }
     }
 }
 
@@ -126,7 +227,7 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 pub struct PolicyNet {
     layout: PolicyLayout,
     weights: Vec<f32>,
-    scratch: Vec<DVector<f32>>,
+    scratch: Vec<Vec<f32>>,
 }
 
 impl PolicyNet {
@@ -135,8 +236,7 @@ impl PolicyNet {
     /// # Errors
     /// [`PolicyLoadError`] if the layout is degenerate or the length does not match.
     pub fn new(layout: PolicyLayout, weights: Vec<f32>) -> Result<Self, PolicyLoadError> {
-        let PolicyLayout::Mlp { dims, .. } = &layout;
-        if dims.len() < 2 || dims.contains(&0) {
+        if !layout.is_valid() {
             return Err(PolicyLoadError::BadLayout(layout.describe()));
         }
         let expected = layout.num_params();
@@ -147,7 +247,11 @@ impl PolicyNet {
                 layout: layout.describe(),
             });
         }
-        let scratch = dims.iter().map(|&d| DVector::zeros(d)).collect();
+        let scratch = layout
+            .scratch_widths()
+            .into_iter()
+            .map(|d| vec![0.0; d])
+            .collect();
         Ok(PolicyNet {
             layout,
             weights,
@@ -187,33 +291,47 @@ impl PolicyNet {
     /// If `obs` or `action` do not have the layout's widths (a programming error: callers
     /// check dimensions once, when they pair a policy with an env).
     pub fn act(&mut self, obs: &[f32], action: &mut [f32]) {
-        let PolicyLayout::Mlp { dims, hidden } = &self.layout;
-        assert_eq!(obs.len(), dims[0], "observation width");
-        assert_eq!(action.len(), *dims.last().unwrap(), "action width");
-        self.scratch[0].as_mut_slice().copy_from_slice(obs);
+        assert_eq!(obs.len(), self.layout.obs_dim(), "observation width");
+        assert_eq!(action.len(), self.layout.act_dim(), "action width");
+        let w = &self.weights;
         let mut offset = 0;
-        let last = dims.len() - 2;
-        for (layer, w) in dims.windows(2).enumerate() {
-            let (inputs, outputs) = (w[0], w[1]);
-            // A row-major [out, in] block read column-major is its transpose, [in, out].
-            let wt = DMatrixView::from_slice(
-                &self.weights[offset..offset + inputs * outputs],
-                inputs,
-                outputs,
-            );
-            offset += inputs * outputs;
-            let bias = DVectorView::from_slice(&self.weights[offset..offset + outputs], outputs);
-            offset += outputs;
-            let (before, after) = self.scratch.split_at_mut(layer + 1);
-            let (x, y) = (&before[layer], &mut after[0]);
-            y.copy_from(&bias);
-            y.gemv_tr(1.0, &wt, x, 1.0);
-            if layer < last {
-                hidden.apply(y);
+        match &self.layout {
+            PolicyLayout::Mlp { dims, hidden } => {
+                self.scratch[0].copy_from_slice(obs);
+                let last = dims.len() - 2;
+                for layer in 0..dims.len() - 1 {
+                    let (before, after) = self.scratch.split_at_mut(layer + 1);
+                    let y = &mut after[0];
+                    dense(w, &mut offset, &before[layer], y);
+                    if layer < last {
+                        hidden.apply(y);
+                    }
+                }
+            }
+            &PolicyLayout::Td7 { hidden, .. } => {
+                let [e1, e2, cat, a1, a2, out] = &mut self.scratch[..] else {
+                    unreachable!("a TD7 policy has six scratch buffers")
+                };
+                let (pre, zs) = cat.split_at_mut(hidden);
+                // Fixed encoder f: z_s = AvgL1Norm(L(ELU(L(ELU(L(s)))))).
+                dense(w, &mut offset, obs, e1);
+                elu(e1);
+                dense(w, &mut offset, e1, e2);
+                elu(e2);
+                dense(w, &mut offset, e2, zs);
+                avg_l1_norm(zs);
+                // Actor: AvgL1Norm(L(s)), concat z_s (already in place), ReLU, ReLU, tanh.
+                dense(w, &mut offset, obs, pre);
+                avg_l1_norm(pre);
+                dense(w, &mut offset, cat, a1);
+                relu(a1);
+                dense(w, &mut offset, a1, a2);
+                relu(a2);
+                dense(w, &mut offset, a2, out);
             }
         }
-        let out = &self.scratch[dims.len() - 1];
-        let mut action = DVectorViewMut::from_slice(action, out.len());
+        debug_assert_eq!(offset, w.len());
+        let out = self.scratch.last().expect("scratch has an output buffer");
         for (a, y) in action.iter_mut().zip(out.iter()) {
             *a = y.tanh();
         }
@@ -259,6 +377,97 @@ mod tests {
         net.act(&[3.0, 0.0], &mut a);
         // h = relu([3.1, 1.3]); y = tanh(3.1 - 3.9 + 0.05)
         assert!((a[0] - (-0.75f32).tanh()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn td7_layout_counts_encoder_f_and_actor() {
+        let l = PolicyLayout::Td7 {
+            obs_dim: 17,
+            act_dim: 6,
+            hidden: 256,
+            zs_dim: 256,
+        };
+        // f: 17·256+256 + 256·256+256 + 256·256+256 = 136,192; actor (algorithms.md §4.2
+        // table): 203,270.
+        assert_eq!(l.num_params(), 136_192 + 203_270);
+        assert_eq!((l.obs_dim(), l.act_dim()), (17, 6));
+        assert_eq!(l.describe(), "td7:17-6:h256:zs256:elu-avgl1:relu:tanh");
+        assert_ne!(
+            l.layout_hash(),
+            PolicyLayout::Td7 {
+                obs_dim: 17,
+                act_dim: 6,
+                hidden: 256,
+                zs_dim: 128
+            }
+            .layout_hash()
+        );
+        let bad = PolicyLayout::Td7 {
+            obs_dim: 17,
+            act_dim: 6,
+            hidden: 0,
+            zs_dim: 256,
+        };
+        assert!(matches!(
+            PolicyNet::new(bad, vec![]),
+            Err(PolicyLoadError::BadLayout(_))
+        ));
+    }
+
+    #[test]
+    fn td7_forward_pass_matches_a_hand_computed_net() {
+        // S = 2, A = 1, h = 2, zs = 2.
+        let l = PolicyLayout::Td7 {
+            obs_dim: 2,
+            act_dim: 1,
+            hidden: 2,
+            zs_dim: 2,
+        };
+        #[rustfmt::skip]
+        let w = vec![
+            // f.l0 (2→2): W, b
+            1.0, 0.0,  0.0, 1.0,   0.0, 0.5,
+            // f.l1 (2→2)
+            1.0, 1.0,  1.0, -1.0,  0.0, 0.0,
+            // f.l2 (2→2)
+            2.0, 0.0,  0.0, -1.0,  0.0, 0.0,
+            // actor.l0 (2→2)
+            1.0, 1.0,  0.0, 2.0,   0.0, 0.0,
+            // actor.l1 (4→2), input [pre0, pre1, zs0, zs1]
+            1.0, 0.0, 1.0, 0.0,   0.0, -1.0, 0.0, -1.0,   0.1, 0.0,
+            // actor.l2 (2→2)
+            1.0, 1.0,  -1.0, 0.0,  0.0, 0.0,
+            // actor.l3 (2→1)
+            0.5, 3.0,  -1.0,
+        ];
+        assert_eq!(w.len(), l.num_params());
+        let mut net = PolicyNet::new(l, w).unwrap();
+        let mut a = [0.0];
+        net.act(&[1.0, -2.0], &mut a);
+        // f.l0: [1, -2 + 0.5] = [1, -1.5]; ELU → [1, u] with u = e^-1.5 − 1 ≈ -0.7769.
+        let u = (-1.5f32).exp_m1();
+        // f.l1: [1 + u, 1 − u] = [0.2231, 1.7769], both > 0, ELU leaves them.
+        // f.l2: [2(1 + u), −(1 − u)]; mean |·| = (2(1 + u) + (1 − u)) / 2 = (3 + u) / 2.
+        let m = (3.0 + u) / 2.0;
+        let zs = [2.0 * (1.0 + u) / m, -(1.0 - u) / m]; // ≈ [0.4015, -1.5985]
+                                                        // actor.l0: [1 − 2, −4] = [−1, −4]; AvgL1Norm: mean 2.5 → [−0.4, −1.6].
+                                                        // actor.l1 on [−0.4, −1.6, zs0, zs1]: [−0.4 + zs0 + 0.1, 1.6 − zs1]
+                                                        //   = [0.1015, 3.1985], ReLU keeps both.
+        let h1 = [(-0.4 + zs[0] + 0.1f32).max(0.0), (1.6 - zs[1]).max(0.0)];
+        assert!(h1[0] > 0.0 && h1[1] > 0.0);
+        // actor.l2: [h1₀ + h1₁, −h1₀] → ReLU → [h1₀ + h1₁, 0].
+        let h2 = [h1[0] + h1[1], 0.0];
+        // actor.l3: tanh(0.5·(h1₀ + h1₁) + 3·0 − 1) = tanh(0.65) ≈ 0.5717.
+        let want = (0.5 * h2[0] + 3.0 * h2[1] - 1.0f32).tanh();
+        assert!((a[0] - want).abs() < 1e-6, "got {}, want {want}", a[0]);
+        assert!((a[0] - 0.5717).abs() < 1e-3);
+        // AvgL1Norm of an all-zero pre-activation divides by 1e-8, not by zero.
+        let mut z = [0.0f32, 0.0];
+        avg_l1_norm(&mut z);
+        assert_eq!(z, [0.0, 0.0]);
+        let mut v = [1.0f32, -3.0, 2.0];
+        avg_l1_norm(&mut v);
+        assert_eq!(v, [0.5, -1.5, 1.0]);
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! The [`Agent`] trait every learning algorithm implements, its per-iteration metrics, and
 //! [`build_agent`], which configures libtorch (threads, seed) and builds the agent a
-//! [`RunConfig`] asks for.
+//! [`RunConfig`] asks for: [`Td3`] for `ddpg`, `td3` and `sqt-td3`, [`Td7`] for `td7` and
+//! `sqt-td7`.
 //!
 //! libtorch's thread settings are process-wide and awkward: the intra-op count of an OpenMP
 //! build is an OpenMP per-thread setting (so agents re-apply it on the thread that trains, see
@@ -12,24 +13,72 @@
 use std::sync::{Mutex, OnceLock};
 
 use sqt_common::{Algo, ConfigError, PolicyLayout, RunConfig};
-use tch::Device;
+use tch::{Device, Tensor};
 
 use crate::replay::ReplayBuffer;
 use crate::td3::{Td3, Td3Mode};
+use crate::td7::Td7;
 
 /// Seed stream of the agent's own randomness (network init, target noise), as the first element
 /// of the [`sqt_common::derive_seed`] path. The replay sampler should use another path.
 pub const AGENT_SEED_STREAM: u64 = 0x4147_454e_5400; // "AGENT"
 
-/// What one training iteration measured.
+/// What one training iteration measured. Fields an algorithm does not have are `None`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct UpdateMetrics {
-    /// The critic loss of this iteration (TD3: MSE(Q1, y) + MSE(Q2, y)).
+    /// The critic loss of this iteration (TD3: Σ_i MSE(Q_i, y); TD7: LAP-Huber summed over
+    /// the heads, mean over the batch).
     pub critic_loss: f64,
-    /// The actor loss (−mean Q1(s, π(s))) if the actor was updated this iteration.
+    /// The actor loss if the actor was updated this iteration (TD3: −mean Q1(s, π(s)); TD7
+    /// and the SQT variants: −mean over the batch and all heads).
     pub actor_loss: Option<f64>,
     /// Mean over the batch and the heads of the online Q(s, a) of the critic step.
     pub mean_q: f64,
+    /// TD7: the SALE encoder loss, MSE(g(f(s), a), f(s')).
+    pub encoder_loss: Option<f64>,
+    /// With a penalty (`sqt`, `sqta`): the mean over the batch of the penalty term pen_b
+    /// (α·SQT\[B\] for `sqt`), 0 before `penalty_start`.
+    pub penalty: Option<f64>,
+    /// With N ≥ 2 heads: the mean over the batch of the unbiased across-head std of the
+    /// target Q values, std_i Q'_{b,i}.
+    pub target_std: Option<f64>,
+    /// TD7: the value-clip bounds (lo, hi) this iteration's target used.
+    pub clip_bounds: Option<(f64, f64)>,
+    /// TD7: LAP's max priority (the priority of new transitions) after this iteration.
+    pub max_priority: Option<f64>,
+}
+
+/// Gathers the scalars and small vectors an update reports, so that they reach the host in
+/// one copy (one device synchronisation per update).
+#[derive(Debug, Default)]
+pub(crate) struct HostSync {
+    parts: Vec<Tensor>,
+    len: usize,
+}
+
+impl HostSync {
+    /// Queues `t` (any shape, f32); returns the range its values will occupy.
+    pub(crate) fn add(&mut self, t: &Tensor) -> std::ops::Range<usize> {
+        let flat = t.detach().reshape([-1]);
+        let n = flat.numel();
+        self.parts.push(flat);
+        self.len += n;
+        self.len - n..self.len
+    }
+
+    /// Queues an optional scalar; returns its position.
+    pub(crate) fn add_opt(&mut self, t: Option<&Tensor>) -> Option<usize> {
+        t.map(|t| self.add(t).start)
+    }
+
+    /// Every queued value, in order, as f32 on the host.
+    pub(crate) fn fetch(self) -> Vec<f32> {
+        if self.parts.is_empty() {
+            return Vec::new();
+        }
+        let all = Tensor::cat(&self.parts, 0).to_device(Device::Cpu);
+        Vec::<f32>::try_from(&all).expect("f32 metrics")
+    }
 }
 
 /// A learning algorithm: owns its networks, optimisers and targets.
@@ -145,11 +194,15 @@ pub fn build_agent(
     // Wrapping into i64 keeps every u64 seed distinct.
     tch::manual_seed(config.seed as i64);
     let device = Device::Cpu;
-    let mode = match config.algo {
-        Algo::Td3 => Td3Mode::Td3,
-        Algo::Ddpg => Td3Mode::OurDdpg,
+    let td3 = |mode| -> Result<Box<dyn Agent>, AgentBuildError> {
+        Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
     };
-    Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
+    match config.algo {
+        Algo::Ddpg => td3(Td3Mode::OurDdpg),
+        Algo::Td3 => td3(Td3Mode::Td3),
+        Algo::SqtTd3 => td3(Td3Mode::SqtTd3),
+        Algo::Td7 | Algo::SqtTd7 => Ok(Box::new(Td7::new(config, obs_dim, act_dim, device)?)),
+    }
 }
 
 #[cfg(test)]
@@ -167,6 +220,45 @@ mod tests {
         };
         let err = build_agent(&bad, 3, 1).err().expect("bad tau refused");
         assert!(err.to_string().contains("tau"), "{err}");
+    }
+
+    #[test]
+    fn build_agent_dispatches_all_five_algos() {
+        use crate::test_util::synthetic_replay;
+        for algo in [Algo::Ddpg, Algo::Td3, Algo::SqtTd3, Algo::Td7, Algo::SqtTd7] {
+            let c = RunConfig {
+                algo,
+                hidden_dim: 16,
+                zs_dim: 8,
+                batch_size: 16,
+                torch_threads: 1,
+                ..RunConfig::default()
+            };
+            let mut agent = build_agent(&c, 4, 2).expect("agent");
+            assert_eq!(agent.policy_layout(), c.policy_layout(4, 2), "{algo}");
+            let mut rb = synthetic_replay(4, 2, 64, 1);
+            let m1 = agent.train(&mut rb);
+            let m2 = agent.train(&mut rb);
+            assert_eq!(agent.updates(), 2);
+            assert_eq!(m1.actor_loss.is_some(), algo == Algo::Ddpg, "{algo}");
+            assert!(m2.actor_loss.is_some(), "{algo}");
+            assert_eq!(m1.penalty.is_some(), algo.is_sqt(), "{algo}");
+            assert_eq!(m1.clip_bounds.is_some(), algo.is_td7(), "{algo}");
+            assert_eq!(m1.max_priority.is_some(), algo.is_td7(), "{algo}");
+            assert_eq!(m1.encoder_loss.is_some(), algo.is_td7(), "{algo}");
+            assert_eq!(m1.target_std.is_some(), algo != Algo::Ddpg, "{algo}");
+            assert_eq!(
+                agent.policy_weights().len(),
+                agent.policy_layout().num_params()
+            );
+        }
+        let one_head = RunConfig {
+            algo: Algo::SqtTd7,
+            ensemble: 1,
+            ..RunConfig::default()
+        };
+        let err = build_agent(&one_head, 3, 1).err().expect("refused");
+        assert!(err.to_string().contains("std of one head"), "{err}");
     }
 
     #[test]

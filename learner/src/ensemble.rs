@@ -8,14 +8,19 @@
 //! U(−1/√in, 1/√in). Note the weight is stored transposed relative to `nn.Linear` (`[in, out]`
 //! per head, so the product needs no transpose).
 //!
-//! [`EnsembleCritic`] is the TD3 critic family: `concat(s, a) → Linear → ReLU → … → Linear(·, 1)`
-//! per head, returning `[B, N]`. TD3 uses N = 2, OurDDPG N = 1; TD7/SQT reuse the layer with
-//! their own head shapes.
+//! Two critic families are built from it, both returning `[B, N]` for any N:
+//! - [`EnsembleCritic`], the TD3 critic: `concat(s, a) → Linear → ReLU → … → Linear(·, 1)` per
+//!   head. TD3 uses N = 2, OurDDPG N = 1, SQT-TD3 N = `ensemble`.
+//! - [`Td7Critic`], the TD7 critic (`reference/algorithms.md` §4.2): per head
+//!   `concat(s, a) → Linear(S+A, h) → AvgL1Norm`, concatenated with `[z_sa, z_s]` →
+//!   `Linear(h + 2zs, h) → ELU → Linear(h, h) → ELU → Linear(h, 1)`. TD7 uses N = 2, SQT-TD7
+//!   N = `ensemble`. The embeddings are shared by all heads and broadcast as stride-0 views.
 
 use rand_chacha::ChaCha8Rng;
 use tch::{nn, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_bound, uniform_tensor};
+use crate::sale::avg_l1_norm;
 
 /// N independent linear layers with stacked parameters.
 #[derive(Debug)]
@@ -36,7 +41,26 @@ impl EnsembleLinear {
         out_dim: usize,
         rng: &mut ChaCha8Rng,
     ) -> Self {
-        let bound = pytorch_linear_bound(in_dim);
+        Self::with_bound(
+            path,
+            heads,
+            in_dim,
+            out_dim,
+            pytorch_linear_bound(in_dim),
+            rng,
+        )
+    }
+
+    /// Like [`EnsembleLinear::new`], drawing weights and biases from U(−bound, bound): for a
+    /// layer that is one part of a wider `nn.Linear` (whose fan-in sets the bound).
+    pub fn with_bound(
+        path: &nn::Path,
+        heads: usize,
+        in_dim: usize,
+        out_dim: usize,
+        bound: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
         let (n, i, o) = (heads as i64, in_dim as i64, out_dim as i64);
         let w = uniform_tensor(rng, &[n, i, o], bound);
         let b = uniform_tensor(rng, &[n, 1, o], bound);
@@ -60,6 +84,19 @@ impl EnsembleLinear {
             x.shallow_clone()
         };
         self.bias.baddbmm(&x, &self.weight, 1.0, 1.0)
+    }
+
+    /// A copy with its own storage and no gradient tracking.
+    pub fn detached_copy(&self) -> Self {
+        let mut p = detached_copies(&[self.weight.shallow_clone(), self.bias.shallow_clone()]);
+        let bias = p.pop().expect("bias");
+        let weight = p.pop().expect("weight");
+        EnsembleLinear { weight, bias }
+    }
+
+    /// `[weight, bias]`.
+    pub fn params(&self) -> [Tensor; 2] {
+        [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
     /// Head `head` alone: `[B, out]` for `x` of `[B, in]`.
@@ -102,12 +139,7 @@ impl EnsembleCritic {
         let layers = self
             .layers
             .iter()
-            .map(|l| {
-                let mut p = detached_copies(&[l.weight.shallow_clone(), l.bias.shallow_clone()]);
-                let bias = p.pop().expect("bias");
-                let weight = p.pop().expect("weight");
-                EnsembleLinear { weight, bias }
-            })
+            .map(EnsembleLinear::detached_copy)
             .collect();
         EnsembleCritic { layers }
     }
@@ -159,6 +191,133 @@ impl EnsembleCritic {
     }
 }
 
+/// The TD7 critic ensemble: N TD7 critic heads as one batched network.
+///
+/// Head i's second layer is one `nn.Linear(h + 2zs, h)` on `[AvgL1Norm(sa_i), z_sa, z_s]`.
+/// Its weight is kept in three column blocks: `l1` (the per-head part, on `sa_i`, batched like
+/// every [`EnsembleLinear`]) and `l1_zsa`, `l1_zs` (on the embeddings, which every head
+/// shares), stored `[zs, N·h]` so that one matrix product serves all heads. This gives the
+/// same function as the concatenation, without materialising `[N, B, h + 2zs]`, and lets
+/// autograd skip the gradient with respect to an embedding that does not need one (both in
+/// the critic step, z_s in the actor step). Every block is drawn from U(±1/√(h + 2zs)), as
+/// the one `nn.Linear` would be.
+#[derive(Debug)]
+pub struct Td7Critic {
+    heads: i64,
+    hidden: i64,
+    /// `concat(s, a) → h`, then AvgL1Norm.
+    sa: EnsembleLinear,
+    /// The `AvgL1Norm(sa)` block of the second layer, with the layer's bias.
+    l1: EnsembleLinear,
+    /// The z_sa block of the second layer: `[zs, N·h]`, head i in columns `i·h..(i+1)·h`.
+    l1_zsa: Tensor,
+    /// The z_s block of the second layer, laid out like `l1_zsa`.
+    l1_zs: Tensor,
+    /// `h → h`, ELU.
+    l2: EnsembleLinear,
+    /// `h → 1`.
+    out: EnsembleLinear,
+}
+
+impl Td7Critic {
+    /// `heads` TD7 critic heads for the given widths, registered in `path` as `sa`, `l1`,
+    /// `l1_zsa`, `l1_zs`, `l2`, `out`, every head drawn like its own `nn.Linear`s.
+    pub fn new(
+        path: &nn::Path,
+        heads: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        zs_dim: usize,
+        hidden: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
+        let bound = pytorch_linear_bound(hidden + 2 * zs_dim);
+        let emb = |name: &str, rng: &mut ChaCha8Rng| {
+            let w = uniform_tensor(rng, &[zs_dim as i64, (heads * hidden) as i64], bound);
+            path.var_copy(name, &w)
+        };
+        Td7Critic {
+            heads: heads as i64,
+            hidden: hidden as i64,
+            sa: EnsembleLinear::new(&(path / "sa"), heads, obs_dim + act_dim, hidden, rng),
+            l1: EnsembleLinear::with_bound(&(path / "l1"), heads, hidden, hidden, bound, rng),
+            l1_zsa: emb("l1_zsa", rng),
+            l1_zs: emb("l1_zs", rng),
+            l2: EnsembleLinear::new(&(path / "l2"), heads, hidden, hidden, rng),
+            out: EnsembleLinear::new(&(path / "out"), heads, hidden, 1, rng),
+        }
+    }
+
+    /// Number of heads.
+    pub fn heads(&self) -> i64 {
+        self.heads
+    }
+
+    /// The per-head layers, input first: `[sa, l1, l2, out]` (`l1` without its embedding
+    /// blocks, see [`Td7Critic::embedding_blocks`]).
+    pub fn layers(&self) -> [&EnsembleLinear; 4] {
+        [&self.sa, &self.l1, &self.l2, &self.out]
+    }
+
+    /// The second layer's z_sa and z_s weight blocks, each `[zs, N·h]`.
+    pub fn embedding_blocks(&self) -> [&Tensor; 2] {
+        [&self.l1_zsa, &self.l1_zs]
+    }
+
+    /// Every parameter in a fixed order: `sa` w, b; `l1` w, b; `l1_zsa`; `l1_zs`; `l2` w, b;
+    /// `out` w, b.
+    pub fn params(&self) -> Vec<Tensor> {
+        let [sa_w, sa_b] = self.sa.params();
+        let [l1_w, l1_b] = self.l1.params();
+        let [l2_w, l2_b] = self.l2.params();
+        let [out_w, out_b] = self.out.params();
+        vec![
+            sa_w,
+            sa_b,
+            l1_w,
+            l1_b,
+            self.l1_zsa.shallow_clone(),
+            self.l1_zs.shallow_clone(),
+            l2_w,
+            l2_b,
+            out_w,
+            out_b,
+        ]
+    }
+
+    /// A copy with its own storage and no gradient tracking: a target network.
+    pub fn detached_copy(&self) -> Self {
+        let mut emb = detached_copies(&[self.l1_zsa.shallow_clone(), self.l1_zs.shallow_clone()]);
+        let l1_zs = emb.pop().expect("l1_zs");
+        let l1_zsa = emb.pop().expect("l1_zsa");
+        Td7Critic {
+            heads: self.heads,
+            hidden: self.hidden,
+            sa: self.sa.detached_copy(),
+            l1: self.l1.detached_copy(),
+            l1_zsa,
+            l1_zs,
+            l2: self.l2.detached_copy(),
+            out: self.out.detached_copy(),
+        }
+    }
+
+    /// Q values `[B, N]` of every head for states `[B, S]`, actions `[B, A]` and their
+    /// embeddings z_sa, z_s (`[B, zs]` each).
+    pub fn forward(&self, state: &Tensor, action: &Tensor, zsa: &Tensor, zs: &Tensor) -> Tensor {
+        let x = avg_l1_norm(&self.sa.forward(&Tensor::cat(&[state, action], 1)));
+        let b = x.size()[1];
+        // The embeddings' share of the second layer for all heads at once: [B, N·h] →
+        // [N, B, h] (a permuted view; the batched product below adds the per-head block).
+        let emb = zsa.mm(&self.l1_zsa).addmm(zs, &self.l1_zs);
+        let emb = emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + &self.l1.bias;
+        let x = emb.baddbmm(&x, &self.l1.weight, 1.0, 1.0).elu();
+        let x = self.l2.forward(&x).elu();
+        // [N, B, 1] → [B, N]
+        self.out.forward(&x).squeeze_dim(-1).transpose(0, 1)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -205,6 +364,59 @@ mod tests {
         }
         // Heads are independent draws, not copies.
         assert!(max_abs_diff(&q.select(1, 0), &q.select(1, 1)) > 1e-3);
+    }
+
+    #[test]
+    fn each_td7_head_equals_its_own_td7_critic_chain() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let vs = VarStore::new(Device::Cpu);
+        let (s_dim, a_dim, zs_dim, hidden, heads) = (5, 2, 4, 8, 3);
+        let critic = Td7Critic::new(&vs.root(), heads, s_dim, a_dim, zs_dim, hidden, &mut rng);
+        tch::manual_seed(6);
+        let opts = (Kind::Float, Device::Cpu);
+        let s = Tensor::randn([7, s_dim as i64], opts);
+        let a = Tensor::randn([7, a_dim as i64], opts).tanh();
+        let zsa = Tensor::randn([7, zs_dim as i64], opts);
+        let zs = Tensor::randn([7, zs_dim as i64], opts);
+        let q = tch::no_grad(|| critic.forward(&s, &a, &zsa, &zs));
+        assert_eq!(q.size(), vec![7, heads as i64]);
+        let linear = |l: &EnsembleLinear, h: i64, x: &Tensor| {
+            let w = l.weight.select(0, h).transpose(0, 1).contiguous();
+            let b = l.bias.select(0, h).squeeze_dim(0);
+            tch::no_grad(|| x.linear(&w, Some(&b)))
+        };
+        for h in 0..heads as i64 {
+            // TD7.py's Critic head: AvgL1Norm(q01(sa)), cat [·, zsa, zs], ELU, ELU, linear.
+            let [sa, l1, l2, out] = critic.layers();
+            let x = linear(sa, h, &Tensor::cat(&[&s, &a], 1));
+            let x = &x / x.abs().mean_dim(-1, true, Kind::Float).clamp_min(1e-8);
+            // The second layer as one nn.Linear(h + 2zs, h): weight [h, h + 2zs] from the
+            // three blocks, head h's columns of the embedding blocks.
+            let [w_zsa, w_zs] = critic.embedding_blocks();
+            let cols = |w: &Tensor| w.narrow(1, h * hidden as i64, hidden as i64);
+            let w1 = Tensor::cat(&[l1.weight.select(0, h), cols(w_zsa), cols(w_zs)], 0)
+                .transpose(0, 1)
+                .contiguous();
+            assert_eq!(w1.size(), vec![hidden as i64, (hidden + 2 * zs_dim) as i64]);
+            let b1 = l1.bias.select(0, h).squeeze_dim(0);
+            let x = tch::no_grad(|| Tensor::cat(&[&x, &zsa, &zs], 1).linear(&w1, Some(&b1))).elu();
+            let x = linear(l2, h, &x).elu();
+            let x = linear(out, h, &x);
+            assert!(
+                max_abs_diff(&q.select(1, h).unsqueeze(1), &x) < 1e-5,
+                "head {h} differs from its chain"
+            );
+        }
+        assert!(max_abs_diff(&q.select(1, 0), &q.select(1, 2)) > 1e-3);
+        // S = 17, A = 6, zs = h = 256: 269,057 parameters per head (algorithms.md §4.2).
+        let big = Td7Critic::new(&(vs.root() / "big"), 2, 17, 6, 256, 256, &mut rng);
+        let per_head: i64 = big.params().iter().map(|p| p.numel() as i64).sum::<i64>() / 2;
+        assert_eq!(per_head, 269_057);
+        assert!(big
+            .detached_copy()
+            .params()
+            .iter()
+            .all(|p| !p.requires_grad()));
     }
 
     #[test]

@@ -1,27 +1,45 @@
-//! sqt-learner: the learner side of sqt — the replay buffer, the tch networks (the MLP actor and
-//! the batched critic ensemble), and the agents (TD3 and OurDDPG) behind one [`Agent`] trait.
+//! sqt-learner: the learner side of sqt — the replay buffer and its LAP priorities, the tch
+//! networks (the MLP actor, TD7's SALE encoder and actor, the batched critic ensembles), the SQT
+//! target rule, and the agents (OurDDPG, TD3, SQT-TD3, TD7, SQT-TD7) behind one [`Agent`]
+//! trait.
 //!
 //! Everything here runs on libtorch through tch; the actors never link it and read the policy
 //! through [`Agent::policy_weights`] in [`sqt_common::PolicyLayout`]'s flat format.
 #![warn(missing_docs)]
 
+mod adam;
 mod agent;
 mod ensemble;
+mod lap;
 mod nets;
 mod replay;
+mod sale;
+mod sqt;
+mod sum_tree;
 mod td3;
+mod td7;
+#[cfg(test)]
+mod test_util;
 
+pub use adam::Adam;
 pub use agent::{
     build_agent, ensure_intra_threads, torch_threads, Agent, AgentBuildError, TorchThreads,
     UpdateMetrics, AGENT_SEED_STREAM,
 };
-pub use ensemble::{EnsembleCritic, EnsembleLinear};
+pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
+pub use lap::{lap_huber, LapSampler};
 pub use nets::{
     detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init, set_requires_grad,
     uniform_tensor, MlpActor,
 };
 pub use replay::{Batch, ReplayBuffer};
+pub use sale::{avg_l1_norm, flatten_params, num_params, Linear, SaleEncoder, Td7Actor};
+pub use sqt::{sqt_target, SqtRule, SqtTarget};
+pub use sum_tree::SumTree;
 pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
+pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 
 mod run;
 pub use run::{run_learner, LearnerError, LearnerEvent, LearnerOutcome};
+/// Shared by `sqt bench learner` and the criterion benches.
+pub mod bench;

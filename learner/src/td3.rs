@@ -1,5 +1,7 @@
-//! TD3 exactly as `sfujim/TD3/TD3.py` does it, and "OurDDPG" (`sfujim/TD3/OurDDPG.py`) as a mode
-//! of the same agent, since OurDDPG is TD3 with one critic, no target smoothing and no delay.
+//! TD3 exactly as `sfujim/TD3/TD3.py` does it, "OurDDPG" (`sfujim/TD3/OurDDPG.py`) as a mode
+//! of the same agent, since OurDDPG is TD3 with one critic, no target smoothing and no delay,
+//! and SQT on TD3 (`reference/algorithms.md` §9, last item: the SQT penalty added to TD3's
+//! min-of-heads target), with `ensemble` heads and the actor loss over all of them.
 //!
 //! Networks (hidden width `hidden_dim`, 256 by default): actor `S → 256 → 256 → A` (ReLU,
 //! tanh; actions normalised to [-1, 1], so max_action = 1); critic heads
@@ -20,35 +22,54 @@
 //! During the actor step the critic's parameters have gradient tracking switched off, so the
 //! backward pass computes only what the actor needs (no critic weight gradients) and the
 //! critic's stored gradients are left alone. Only head 1 is evaluated there, as in TD3's `Q1`.
+//!
+//! SQT-TD3 ([`Td3Mode::SqtTd3`]) is TD3 with N = `ensemble` heads: y is [`sqt_target`] of the
+//! N target values (min over all N, minus the penalty; no value clip, so the clip order does
+//! not matter), the critic loss Σ_i MSE(Q_i, y), the actor loss −mean over the batch and all
+//! N heads; delay, smoothing and Polyak targets stay TD3's. A `penalty` set on `td3` or `ddpg`
+//! applies the same target with N = `ensemble` heads but keeps their actor loss (head 1).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use sqt_common::{derive_seed, PolicyLayout, RunConfig};
+use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 use crate::agent::{
-    ensure_intra_threads, Agent, AgentBuildError, UpdateMetrics, AGENT_SEED_STREAM,
+    ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
 };
 use crate::ensemble::EnsembleCritic;
 use crate::nets::{polyak_update, set_requires_grad, MlpActor};
 use crate::replay::{Batch, ReplayBuffer};
+use crate::sqt::{sqt_target, SqtRule};
 
-/// Which of the two `sfujim/TD3` algorithms the agent runs.
+/// Which algorithm of the TD3 family the agent runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Td3Mode {
     /// TD3: twin critics, clipped target-policy noise, actor and targets every `policy_freq`.
     Td3,
     /// OurDDPG: one critic, no target noise, actor and targets every iteration.
     OurDdpg,
+    /// SQT-TD3: TD3 with `ensemble` heads, the SQT penalty (by default) and the actor loss
+    /// over the mean of all heads.
+    SqtTd3,
 }
 
 impl Td3Mode {
-    /// Critic heads of this mode.
-    pub fn heads(self) -> usize {
+    /// Critic heads of this mode without a penalty: TD3 2, OurDDPG 1; SQT-TD3 `ensemble`.
+    pub fn heads(self, ensemble: usize) -> usize {
         match self {
             Td3Mode::Td3 => 2,
             Td3Mode::OurDdpg => 1,
+            Td3Mode::SqtTd3 => ensemble,
+        }
+    }
+
+    /// The penalty when the config leaves it to the algorithm: SQT for SQT-TD3, else none.
+    fn default_penalty(self) -> Penalty {
+        match self {
+            Td3Mode::SqtTd3 => Penalty::Sqt,
+            Td3Mode::Td3 | Td3Mode::OurDdpg => Penalty::None,
         }
     }
 }
@@ -90,11 +111,12 @@ pub struct Td3 {
     obs_dim: usize,
     act_dim: usize,
     hidden_dim: usize,
-    discount: f64,
     tau: f64,
     policy_noise: f64,
     noise_clip: f64,
     policy_freq: u64,
+    heads: usize,
+    rule: SqtRule,
     intra_threads: i32,
     actor: MlpActor,
     actor_target: MlpActor,
@@ -127,10 +149,11 @@ impl std::fmt::Debug for Td3 {
 
 impl Td3 {
     /// A fresh agent of `mode` on `device` with the hyperparameters of `config` (batch size,
-    /// γ, τ, policy noise and clip, policy_freq (TD3 only), learning rates, hidden width,
-    /// torch threads). Networks are drawn from `derive_seed(config.seed, [AGENT_SEED_STREAM, 0])`,
-    /// target noise from `[AGENT_SEED_STREAM, 1]`. Does not validate `config`
-    /// ([`crate::build_agent`] does).
+    /// γ, τ, policy noise and clip, policy_freq (TD3, SQT-TD3), learning rates, hidden width,
+    /// torch threads, and the SQT fields: `penalty` (default from `mode`), `alpha`,
+    /// `penalty_placement`, `penalty_start`, `ensemble` for SQT-TD3 or with a penalty).
+    /// Networks are drawn from `derive_seed(config.seed, [AGENT_SEED_STREAM, 0])`, target noise
+    /// from `[AGENT_SEED_STREAM, 1]`. Does not validate `config` ([`crate::build_agent`] does).
     ///
     /// # Errors
     /// [`AgentBuildError::Torch`] if libtorch cannot build an optimiser.
@@ -142,6 +165,15 @@ impl Td3 {
         device: Device,
     ) -> Result<Self, AgentBuildError> {
         let h = config.hidden_dim;
+        let rule = SqtRule {
+            penalty: config.penalty.unwrap_or(mode.default_penalty()),
+            ..SqtRule::from_config(config)
+        };
+        let heads = if rule.penalty == Penalty::None {
+            mode.heads(config.ensemble)
+        } else {
+            config.ensemble
+        };
         let mut init_rng =
             ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 0]));
         let noise_rng =
@@ -151,7 +183,7 @@ impl Td3 {
         let critic_vs = nn::VarStore::new(device);
         let critic = EnsembleCritic::new(
             &critic_vs.root(),
-            mode.heads(),
+            heads,
             obs_dim + act_dim,
             &[h, h],
             &mut init_rng,
@@ -161,7 +193,7 @@ impl Td3 {
         let actor_target = actor.detached_copy();
         let critic_target = critic.detached_copy();
         let policy_freq = match mode {
-            Td3Mode::Td3 => config.policy_freq.max(1),
+            Td3Mode::Td3 | Td3Mode::SqtTd3 => config.policy_freq.max(1),
             Td3Mode::OurDdpg => 1,
         };
         Ok(Td3 {
@@ -170,11 +202,12 @@ impl Td3 {
             obs_dim,
             act_dim,
             hidden_dim: h,
-            discount: config.discount,
             tau: config.tau,
             policy_noise: config.policy_noise,
             noise_clip: config.noise_clip,
             policy_freq,
+            heads,
+            rule,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
             critic_params: critic.params(),
             critic_target_params: critic_target.params(),
@@ -196,6 +229,11 @@ impl Td3 {
     /// The mode.
     pub fn mode(&self) -> Td3Mode {
         self.mode
+    }
+
+    /// The target rule ([`Penalty::None`] for TD3 / OurDDPG proper).
+    pub fn rule(&self) -> &SqtRule {
+        &self.rule
     }
 
     /// The online actor.
@@ -223,9 +261,9 @@ impl Td3 {
         &self.batch
     }
 
-    /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG (TD3 only).
+    /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG (TD3, SQT-TD3).
     fn target_noise(&mut self) -> Option<Tensor> {
-        if self.mode != Td3Mode::Td3 {
+        if self.mode == Td3Mode::OurDdpg {
             return None;
         }
         let sigma = self.policy_noise as f32;
@@ -240,21 +278,38 @@ impl Td3 {
         )
     }
 
-    /// Step 2–3 on the current batch: returns (critic loss, mean Q), both detached scalars.
-    fn critic_step(&mut self) -> (Tensor, Tensor) {
+    /// Step 2–3 on the current batch, after `updates_done` earlier updates: returns (critic
+    /// loss, mean Q, the target's mean penalty and mean std), all detached scalars.
+    fn critic_step(
+        &mut self,
+        updates_done: u64,
+    ) -> (Tensor, Tensor, Option<Tensor>, Option<Tensor>) {
         let noise = self.target_noise();
         let b = &self.batch;
         let target = tch::no_grad(|| {
             let next_action = self.actor_target.forward(&b.next_state);
             let next_action = smoothed_target_action(&next_action, noise.as_ref(), self.noise_clip);
             let target_q = self.critic_target.forward(&b.next_state, &next_action);
-            bootstrap_target(&b.reward, &b.not_done, &target_q, self.discount)
+            // Without a penalty this is exactly `bootstrap_target`.
+            sqt_target(
+                &target_q,
+                &b.reward,
+                &b.not_done,
+                &self.rule,
+                None,
+                updates_done,
+            )
         });
         let q = self.critic.forward(&b.state, &b.action);
         // Σ_i mean_b (Q_i − y)² = N · mean over [B, N].
-        let loss = (&q - &target).square().mean(Kind::Float) * (self.mode.heads() as f64);
+        let loss = (&q - &target.y).square().mean(Kind::Float) * (self.heads as f64);
         self.critic_opt.backward_step(&loss);
-        (loss.detach(), q.detach().mean(Kind::Float))
+        (
+            loss.detach(),
+            q.detach().mean(Kind::Float),
+            target.mean_penalty,
+            target.mean_std,
+        )
     }
 
     /// The actor step on the current batch, critic gradients off; returns the detached loss.
@@ -262,7 +317,13 @@ impl Td3 {
         set_requires_grad(&self.critic_params, false);
         let b = &self.batch;
         let pi = self.actor.forward(&b.state);
-        let loss = -self.critic.forward_head(0, &b.state, &pi).mean(Kind::Float);
+        let q = match self.mode {
+            // SQT: the mean over the batch and all N heads.
+            Td3Mode::SqtTd3 => self.critic.forward(&b.state, &pi),
+            // TD3 / OurDDPG: head 1 only.
+            Td3Mode::Td3 | Td3Mode::OurDdpg => self.critic.forward_head(0, &b.state, &pi),
+        };
+        let loss = -q.mean(Kind::Float);
         self.actor_opt.backward_step(&loss);
         set_requires_grad(&self.critic_params, true);
         loss.detach()
@@ -278,7 +339,7 @@ impl Agent for Td3 {
     fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
         ensure_intra_threads(self.intra_threads);
         replay.sample(&mut self.batch);
-        let (critic_loss, mean_q) = self.critic_step();
+        let (critic_loss, mean_q, mean_penalty, mean_std) = self.critic_step(self.total_it);
         self.total_it += 1;
         let actor_loss = if self.total_it % self.policy_freq == 0 {
             let loss = self.actor_step();
@@ -288,14 +349,23 @@ impl Agent for Td3 {
             None
         };
         // One host copy for all the scalars.
-        let mut parts = vec![critic_loss, mean_q];
-        parts.extend(actor_loss);
-        let values = Vec::<f32>::try_from(Tensor::stack(&parts, 0).to_device(Device::Cpu))
-            .expect("f32 metrics");
+        let mut host = HostSync::default();
+        let at_loss = host.add(&critic_loss).start;
+        let at_q = host.add(&mean_q).start;
+        let at_actor = host.add_opt(actor_loss.as_ref());
+        let at_penalty = host.add_opt(mean_penalty.as_ref());
+        let at_std = host.add_opt(mean_std.as_ref());
+        let values = host.fetch();
+        let value = |i: usize| f64::from(values[i]);
         UpdateMetrics {
-            critic_loss: f64::from(values[0]),
-            mean_q: f64::from(values[1]),
-            actor_loss: values.get(2).map(|&v| f64::from(v)),
+            critic_loss: value(at_loss),
+            mean_q: value(at_q),
+            actor_loss: at_actor.map(value),
+            encoder_loss: None,
+            penalty: (self.rule.penalty != Penalty::None).then(|| at_penalty.map_or(0.0, value)),
+            target_std: at_std.map(value),
+            clip_bounds: None,
+            max_priority: None,
         }
     }
 
@@ -607,6 +677,85 @@ mod tests {
         assert_ne!(snapshot(agent.actor().params()), actor0);
         assert_ne!(snapshot(agent.actor_target().params()), actor_t0);
         assert!(agent.train(&mut rb).actor_loss.is_some());
+    }
+
+    /// −mean over the batch and all heads (SQT-TD3) or of head 1 (TD3, also with a penalty)
+    /// of Q(s, π(s)), computed before the step, against the loss the actor step reports.
+    fn check_actor_loss(agent: &mut Td3, all_heads: bool) {
+        let want = tch::no_grad(|| {
+            let b = agent.last_batch();
+            let pi = agent.actor().forward(&b.state);
+            let q = agent.critic().forward(&b.state, &pi);
+            let q = if all_heads { q } else { q.narrow(1, 0, 1) };
+            -q.mean(Kind::Float).double_value(&[])
+        });
+        let got = agent.actor_step().double_value(&[]);
+        assert!((got - want).abs() < 1e-6, "actor loss {got}, want {want}");
+    }
+
+    #[test]
+    fn sqt_td3_uses_n_heads_the_penalty_and_all_heads_in_the_actor_loss() {
+        use sqt_common::Algo;
+        let config = RunConfig {
+            algo: Algo::SqtTd3,
+            ensemble: 3,
+            ..small_config(4)
+        };
+        let mut agent = Td3::new(&config, Td3Mode::SqtTd3, 3, 1, Device::Cpu).unwrap();
+        assert_eq!(agent.critic().heads(), 3);
+        assert_eq!(agent.rule().penalty, Penalty::Sqt);
+        let mut rb = synthetic_replay(3, 1, 300, 4);
+        let m = agent.train(&mut rb);
+        assert!(m.penalty.unwrap() > 0.0, "{m:?}");
+        assert!(m.target_std.unwrap() > 0.0);
+        // Penalty = α·mean std with α = 1.
+        assert!((m.penalty.unwrap() - m.target_std.unwrap()).abs() < 1e-6);
+        assert_eq!(
+            (m.clip_bounds, m.max_priority, m.encoder_loss),
+            (None, None, None)
+        );
+        check_actor_loss(&mut agent, true);
+
+        // TD3 proper: 2 heads, no penalty, head-1 actor loss; `ensemble` is ignored.
+        let mut td3 = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        assert_eq!(td3.critic().heads(), 2);
+        let m = td3.train(&mut rb);
+        assert_eq!(m.penalty, None);
+        assert!(m.target_std.is_some());
+        check_actor_loss(&mut td3, false);
+
+        // A penalty on td3 takes `ensemble` heads and keeps the head-1 actor loss.
+        let with_penalty = RunConfig {
+            algo: Algo::Td3,
+            penalty: Some(Penalty::Sqta),
+            ..config.clone()
+        };
+        let mut td3p = Td3::new(&with_penalty, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        assert_eq!(td3p.critic().heads(), 3);
+        assert!(td3p.train(&mut rb).penalty.unwrap() > 0.0);
+        check_actor_loss(&mut td3p, false);
+
+        // DDPG: one head, no std.
+        let mut ddpg = Td3::new(&small_config(0), Td3Mode::OurDdpg, 3, 1, Device::Cpu).unwrap();
+        let m = ddpg.train(&mut rb);
+        assert_eq!((m.penalty, m.target_std), (None, None));
+    }
+
+    #[test]
+    fn sqt_td3_penalty_waits_for_its_start() {
+        use sqt_common::Algo;
+        let config = RunConfig {
+            algo: Algo::SqtTd3,
+            penalty_start: 2,
+            ..small_config(6)
+        };
+        let mut agent = Td3::new(&config, Td3Mode::SqtTd3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 300, 6);
+        let p: Vec<f64> = (0..4)
+            .map(|_| agent.train(&mut rb).penalty.unwrap())
+            .collect();
+        assert_eq!(&p[..2], &[0.0, 0.0]);
+        assert!(p[2] > 0.0 && p[3] > 0.0, "{p:?}");
     }
 
     #[test]

@@ -1,0 +1,238 @@
+//! TD7's networks other than the critic (`reference/algorithms.md` §4.1–4.2, `sfujim/TD7/TD7.py`):
+//! [`avg_l1_norm`], the SALE encoder ([`SaleEncoder`]: f(s) → z_s and g(z_s, a) → z_sa) and the
+//! TD7 actor ([`Td7Actor`]). The batched TD7 critic ensemble is [`crate::Td7Critic`].
+//!
+//! Every layer is a [`Linear`] with PyTorch's `[out, in]` weight and `nn.Linear`'s default
+//! init, drawn from the agent's RNG ([`pytorch_linear_init`]), so the weights depend only on the
+//! seed and export to [`sqt_common::PolicyLayout::Td7`] by plain concatenation.
+
+use rand_chacha::ChaCha8Rng;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::nets::{detached_copies, pytorch_linear_init};
+
+/// AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8) over the last dimension (TD7's `AvgL1Norm`).
+pub fn avg_l1_norm(x: &Tensor) -> Tensor {
+    x / x.abs().mean_dim(-1, true, Kind::Float).clamp_min(1e-8)
+}
+
+/// One `nn.Linear`: weight `[out, in]`, bias `[out]`.
+#[derive(Debug)]
+pub struct Linear {
+    /// `[out, in]`.
+    pub weight: Tensor,
+    /// `[out]`.
+    pub bias: Tensor,
+}
+
+impl Linear {
+    /// `in_dim → out_dim`, registered in `path` as `weight` and `bias`, drawn like PyTorch's
+    /// default from `rng`.
+    pub fn new(path: &nn::Path, in_dim: usize, out_dim: usize, rng: &mut ChaCha8Rng) -> Self {
+        let (w, b) = pytorch_linear_init(rng, in_dim, out_dim);
+        Linear {
+            weight: path.var_copy("weight", &w),
+            bias: path.var_copy("bias", &b),
+        }
+    }
+
+    /// x Wᵀ + b.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.linear(&self.weight, Some(&self.bias))
+    }
+
+    fn params(&self) -> [Tensor; 2] {
+        [self.weight.shallow_clone(), self.bias.shallow_clone()]
+    }
+
+    fn from_params(p: &[Tensor]) -> Self {
+        Linear {
+            weight: p[0].shallow_clone(),
+            bias: p[1].shallow_clone(),
+        }
+    }
+}
+
+/// Layers → `[w0, b0, w1, b1, …]`.
+fn params_of(layers: &[&Linear]) -> Vec<Tensor> {
+    layers.iter().flat_map(|l| l.params()).collect()
+}
+
+/// Flat f32 values of `params`, in order, each flattened row-major.
+pub fn flatten_params(params: &[Tensor]) -> Vec<f32> {
+    let flat = tch::no_grad(|| {
+        let parts: Vec<Tensor> = params.iter().map(|p| p.reshape([-1])).collect();
+        Tensor::cat(&parts, 0).to_device(Device::Cpu)
+    });
+    Vec::<f32>::try_from(&flat).expect("f32 parameters")
+}
+
+/// SALE: the state encoder f and the state-action encoder g (`Encoder` in `TD7.py`).
+/// - f(s) = AvgL1Norm(Linear(h, zs)(ELU(Linear(h, h)(ELU(Linear(S, h)(s)))))) = z_s
+/// - g(z_s, a) = Linear(h, zs)(ELU(Linear(h, h)(ELU(Linear(zs + A, h)([z_s, a]))))) = z_sa,
+///   no normalisation and no activation at the end.
+#[derive(Debug)]
+pub struct SaleEncoder {
+    zs: [Linear; 3],
+    zsa: [Linear; 3],
+}
+
+impl SaleEncoder {
+    /// A fresh encoder registered in `path` (`zs.l{i}`, `zsa.l{i}`), f's layers drawn first.
+    pub fn new(
+        path: &nn::Path,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        zs_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
+        let f = path / "zs";
+        let g = path / "zsa";
+        let zs = [
+            Linear::new(&(&f / "l0"), obs_dim, hidden, rng),
+            Linear::new(&(&f / "l1"), hidden, hidden, rng),
+            Linear::new(&(&f / "l2"), hidden, zs_dim, rng),
+        ];
+        let zsa = [
+            Linear::new(&(&g / "l0"), zs_dim + act_dim, hidden, rng),
+            Linear::new(&(&g / "l1"), hidden, hidden, rng),
+            Linear::new(&(&g / "l2"), hidden, zs_dim, rng),
+        ];
+        SaleEncoder { zs, zsa }
+    }
+
+    /// z_s = f(s), `[B, zs]` for states `[B, S]`.
+    pub fn zs(&self, state: &Tensor) -> Tensor {
+        let x = self.zs[0].forward(state).elu();
+        let x = self.zs[1].forward(&x).elu();
+        avg_l1_norm(&self.zs[2].forward(&x))
+    }
+
+    /// z_sa = g(z_s, a), `[B, zs]`.
+    pub fn zsa(&self, zs: &Tensor, action: &Tensor) -> Tensor {
+        let x = self.zsa[0].forward(&Tensor::cat(&[zs, action], 1)).elu();
+        let x = self.zsa[1].forward(&x).elu();
+        self.zsa[2].forward(&x)
+    }
+
+    /// f's parameters `[w0, b0, w1, b1, w2, b2]`: the first part of the TD7 policy layout.
+    pub fn zs_params(&self) -> Vec<Tensor> {
+        params_of(&[&self.zs[0], &self.zs[1], &self.zs[2]])
+    }
+
+    /// Every parameter, f's then g's.
+    pub fn params(&self) -> Vec<Tensor> {
+        let mut p = self.zs_params();
+        p.extend(params_of(&[&self.zsa[0], &self.zsa[1], &self.zsa[2]]));
+        p
+    }
+
+    /// A copy with its own storage and no gradient tracking (`fixed_encoder`,
+    /// `fixed_encoder_target`, a checkpoint encoder).
+    pub fn detached_copy(&self) -> Self {
+        let p = detached_copies(&self.params());
+        SaleEncoder {
+            zs: [0, 2, 4].map(|i| Linear::from_params(&p[i..i + 2])),
+            zsa: [6, 8, 10].map(|i| Linear::from_params(&p[i..i + 2])),
+        }
+    }
+}
+
+/// The TD7 actor (`Actor` in `TD7.py`): a = tanh(L(ReLU(L(ReLU(L([AvgL1Norm(L(s)), z_s])))))).
+/// Widths S → h, (h + zs) → h → h → A.
+#[derive(Debug)]
+pub struct Td7Actor {
+    layers: [Linear; 4],
+}
+
+impl Td7Actor {
+    /// A fresh actor registered in `path` as `l{i}`.
+    pub fn new(
+        path: &nn::Path,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        zs_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
+        let layers = [
+            Linear::new(&(path / "l0"), obs_dim, hidden, rng),
+            Linear::new(&(path / "l1"), hidden + zs_dim, hidden, rng),
+            Linear::new(&(path / "l2"), hidden, hidden, rng),
+            Linear::new(&(path / "l3"), hidden, act_dim, rng),
+        ];
+        Td7Actor { layers }
+    }
+
+    /// Actions `[B, A]` in [-1, 1] for states `[B, S]` and their z_s `[B, zs]`.
+    pub fn forward(&self, state: &Tensor, zs: &Tensor) -> Tensor {
+        let a = avg_l1_norm(&self.layers[0].forward(state));
+        let a = self.layers[1].forward(&Tensor::cat(&[&a, zs], 1)).relu();
+        let a = self.layers[2].forward(&a).relu();
+        self.layers[3].forward(&a).tanh()
+    }
+
+    /// The parameters `[w0, b0, …, w3, b3]`.
+    pub fn params(&self) -> Vec<Tensor> {
+        params_of(&self.layers.each_ref())
+    }
+
+    /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint).
+    pub fn detached_copy(&self) -> Self {
+        let p = detached_copies(&self.params());
+        Td7Actor {
+            layers: [0, 2, 4, 6].map(|i| Linear::from_params(&p[i..i + 2])),
+        }
+    }
+}
+
+/// Number of scalars in `params`.
+pub fn num_params(params: &[Tensor]) -> usize {
+    params.iter().map(Tensor::numel).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn avg_l1_norm_of_a_known_vector() {
+        // [1, −3, 2, −6]: mean |x| = 3 → [1/3, −1, 2/3, −2]; a zero row stays 0 (÷ 1e-8).
+        let x = Tensor::from_slice(&[1.0f32, -3.0, 2.0, -6.0, 0.0, 0.0, 0.0, 0.0]).view([2, 4]);
+        let y = Vec::<f32>::try_from(avg_l1_norm(&x).reshape([-1])).unwrap();
+        let want = [1.0 / 3.0, -1.0, 2.0 / 3.0, -2.0, 0.0, 0.0, 0.0, 0.0];
+        for (g, w) in y.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{y:?}");
+        }
+        // The mean of |AvgL1Norm(x)| is 1 for any non-zero row.
+        tch::manual_seed(0);
+        let r = Tensor::randn([5, 256], (Kind::Float, Device::Cpu)) * 7.0;
+        let m = avg_l1_norm(&r).abs().mean_dim(-1, false, Kind::Float);
+        assert!((m - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+
+    #[test]
+    fn encoder_and_actor_have_td7s_widths() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let enc = SaleEncoder::new(&(vs.root() / "enc"), 17, 6, 256, 256, &mut rng);
+        let actor = Td7Actor::new(&(vs.root() / "actor"), 17, 6, 256, 256, &mut rng);
+        // algorithms.md §4.2: HalfCheetah (17, 6).
+        assert_eq!(num_params(&enc.params()), 335_104);
+        assert_eq!(num_params(&actor.params()), 203_270);
+        let s = Tensor::zeros([3, 17], (Kind::Float, Device::Cpu));
+        let a = Tensor::zeros([3, 6], (Kind::Float, Device::Cpu));
+        let zs = enc.zs(&s);
+        assert_eq!(zs.size(), vec![3, 256]);
+        assert_eq!(enc.zsa(&zs, &a).size(), vec![3, 256]);
+        assert_eq!(actor.forward(&s, &zs).size(), vec![3, 6]);
+        let copy = enc.detached_copy();
+        assert!(copy.params().iter().all(|p| !p.requires_grad()));
+        assert_eq!(
+            flatten_params(&copy.params()),
+            flatten_params(&enc.params())
+        );
+    }
+}

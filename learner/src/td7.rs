@@ -1,0 +1,803 @@
+//! TD7 (Fujimoto et al. 2023, "For SALE: State-Action Representation Learning for Deep
+//! Reinforcement Learning", `sfujim/TD7/TD7.py`), and SQT on TD7 (`reference/algorithms.md`
+//! §1) as the same agent with the SQT target rule ([`crate::sqt_target`]).
+//!
+//! TD7 = TD3 + SALE embeddings + LAP replay + value clipping + hard target copies every
+//! `target_interval` (250) updates (+ policy checkpoints, see below). Networks (§4.2, widths
+//! `hidden_dim` = `zs_dim` = 256 by default): the SALE encoder f, g ([`SaleEncoder`]), the TD7
+//! actor ([`Td7Actor`]) and N critic heads as one batched [`Td7Critic`]. Adam with PyTorch's
+//! defaults, `encoder_lr`, `critic_lr`, `actor_lr` (3e-4), as one fused pass per parameter
+//! ([`Adam`]); gradients are asked of autograd for each optimiser's own parameters only.
+//!
+//! Network copies (§4.3): `encoder` (trained by the SALE loss), `fixed_encoder` (gives z_s,
+//! z_sa to the current actor and critic, in training and acting), `fixed_encoder_target` (for
+//! the target), `actor_target`, `critic_target`. The copies are never trained: their
+//! parameters do not track gradients.
+//!
+//! One [`Agent::train`] call, in order, on one LAP-sampled batch ([`LapSampler`]):
+//! 1. **Encoder**: loss = MSE(g(f(s), a), f(s')), f(s') from the current encoder under no-grad;
+//!    one Adam step on the encoder.
+//! 2. **Critic**: target under no-grad: z_s' = fixed_encoder_target.f(s'); ã' = clip(π'(s',
+//!    z_s') + clip(ε, ±noise_clip), −1, 1), ε ~ N(0, policy_noise²); z_s'a' =
+//!    fixed_encoder_target.g(z_s', ã'); Q' = critic_target(s', ã', z_s'a', z_s') `[B, N]`;
+//!    y = [`sqt_target`] (TD7: r + γ·not_done·clamp(min_i Q', lo, hi); SQT: minus the
+//!    penalty). With z_s = fixed_encoder.f(s), z_sa = fixed_encoder.g(z_s, a) (no-grad):
+//!    δ = |Q_i(s, a) − y|, loss = LAP-Huber(δ) summed over heads, mean over the batch; one Adam
+//!    step.
+//! 3. **Priorities**: priority = max(max_i δ_i, min_priority)^lap_alpha for each sampled slot.
+//! 4. **Actor**, every `policy_freq` (2) updates: a_π = actor(s, z_s) (the z_s of step 2,
+//!    reused); loss = −mean over the batch and all N heads of Q(s, a_π,
+//!    fixed_encoder.g(z_s, a_π), z_s); one Adam step. Gradients reach a_π through g and the
+//!    critic, but neither gets weight gradients (the fixed encoder never tracks them; the
+//!    critic's are switched off for the step).
+//! 5. **Targets**, every `target_interval` updates, in this order (§4.3): actor_target ←
+//!    actor; critic_target ← critic; fixed_encoder_target ← fixed_encoder; fixed_encoder ←
+//!    encoder; LAP max priority ← max stored priority; value-clip bounds ← running min / max
+//!    of all targets y so far (§4.5, [`ValueClip`]).
+//!
+//! The host sees each update once: the losses, the metrics, the priorities and the min / max
+//! of y travel together in one copy after step 4 (steps 3 and 5 use them on the host; nothing
+//! in step 4 reads the replay or the clip, so the order of effects is TD7's).
+//!
+//! Deviations from `TD7.py`:
+//! - The LAP-Huber threshold is `lap_min_priority` (TD7.py hard-codes the default 1 in the
+//!   loss while the priority uses `min_priority`; both are 1 by default).
+//! - The actor loss averages all N heads for TD7 as well as for SQT-TD7 (TD7's −Q.mean() over
+//!   its 2 heads is the same thing for N = 2).
+//! - Policy checkpoints (§4.8) are not here yet: they need the learner loop's episode
+//!   boundaries. The pieces they need are: [`Td7Actor::detached_copy`] /
+//!   [`SaleEncoder::detached_copy`] for checkpoint_actor ← actor, checkpoint_encoder ←
+//!   fixed_encoder, [`hard_update`] to refresh them, and [`td7_policy_weights`] to export
+//!   the checkpoint policy for evaluation.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::agent::{
+    ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
+};
+use crate::ensemble::Td7Critic;
+use crate::lap::{lap_huber, LapSampler};
+use crate::nets::set_requires_grad;
+use crate::replay::{Batch, ReplayBuffer};
+use crate::sale::{flatten_params, SaleEncoder, Td7Actor};
+use crate::sqt::{sqt_target, SqtRule};
+use crate::td3::smoothed_target_action;
+
+/// Copies `online` into `target` in place, pair by pair (a hard target update).
+///
+/// # Panics
+/// If the lists differ in length or a pair in shape.
+pub fn hard_update(target: &[Tensor], online: &[Tensor]) {
+    assert_eq!(target.len(), online.len(), "parameter lists differ");
+    tch::no_grad(|| {
+        for (t, o) in target.iter().zip(online) {
+            t.shallow_clone().copy_(o);
+        }
+    });
+}
+
+/// The acting policy of `encoder` (its f) and `actor` in [`PolicyLayout::Td7`]'s flat order:
+/// f's layers, then the actor's, each weight `[out, in]` row-major then bias.
+pub fn td7_policy_weights(encoder: &SaleEncoder, actor: &Td7Actor) -> Vec<f32> {
+    let mut params = encoder.zs_params();
+    params.extend(actor.params());
+    flatten_params(&params)
+}
+
+/// TD7's value clipping (`reference/algorithms.md` §4.5): the bootstrap term is clamped to
+/// [`min_target`, `max_target`], which start at 0 and are set every target interval to the
+/// running min / max of every target y seen so far (cumulative over the run).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ValueClip {
+    /// Lower clip bound in use.
+    pub min_target: f64,
+    /// Upper clip bound in use.
+    pub max_target: f64,
+    /// Smallest y so far (starts at +1e8, as TD7's `self.min`).
+    pub running_min: f64,
+    /// Largest y so far (starts at −1e8, as TD7's `self.max`).
+    pub running_max: f64,
+}
+
+impl Default for ValueClip {
+    fn default() -> Self {
+        ValueClip {
+            min_target: 0.0,
+            max_target: 0.0,
+            running_min: 1e8,
+            running_max: -1e8,
+        }
+    }
+}
+
+impl ValueClip {
+    /// The bounds (lo, hi) in use.
+    pub fn bounds(&self) -> (f64, f64) {
+        (self.min_target, self.max_target)
+    }
+
+    /// Folds one batch's min and max of y into the running range.
+    pub fn observe(&mut self, y_min: f64, y_max: f64) {
+        self.running_min = self.running_min.min(y_min);
+        self.running_max = self.running_max.max(y_max);
+    }
+
+    /// Bounds ← running range (every target interval).
+    pub fn refresh(&mut self) {
+        self.min_target = self.running_min;
+        self.max_target = self.running_max;
+    }
+}
+
+/// The TD7 / SQT-TD7 agent.
+pub struct Td7 {
+    device: Device,
+    obs_dim: usize,
+    act_dim: usize,
+    hidden: usize,
+    zs_dim: usize,
+    rule: SqtRule,
+    policy_noise: f64,
+    noise_clip: f64,
+    policy_freq: u64,
+    target_interval: u64,
+    min_priority: f64,
+    intra_threads: i32,
+    encoder: SaleEncoder,
+    encoder_opt: Adam,
+    fixed_encoder: SaleEncoder,
+    fixed_encoder_target: SaleEncoder,
+    actor: Td7Actor,
+    actor_target: Td7Actor,
+    actor_opt: Adam,
+    critic: Td7Critic,
+    critic_params: Vec<Tensor>,
+    critic_target: Td7Critic,
+    critic_opt: Adam,
+    // The var stores that registered the trainable parameters.
+    _encoder_vs: nn::VarStore,
+    _actor_vs: nn::VarStore,
+    _critic_vs: nn::VarStore,
+    lap: LapSampler,
+    value_clip: ValueClip,
+    batch: Batch,
+    noise_rng: ChaCha8Rng,
+    noise_buf: Vec<f32>,
+    training_steps: u64,
+}
+
+impl std::fmt::Debug for Td7 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Td7")
+            .field("obs_dim", &self.obs_dim)
+            .field("act_dim", &self.act_dim)
+            .field("hidden", &self.hidden)
+            .field("zs_dim", &self.zs_dim)
+            .field("heads", &self.critic.heads())
+            .field("rule", &self.rule)
+            .field("training_steps", &self.training_steps)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Td7 {
+    /// A fresh agent on `device` with the hyperparameters of `config`: `ensemble` critic
+    /// heads, [`SqtRule::from_config`] (so `td7` has no penalty and `sqt-td7` the SQT one),
+    /// batch size, γ, target noise and clip, `policy_freq`, `target_interval`, LAP
+    /// `lap_alpha` / `lap_min_priority`, `hidden_dim`, `zs_dim`, the three learning rates and
+    /// torch threads. Networks are drawn from `derive_seed(config.seed, [AGENT_SEED_STREAM,
+    /// 0])` (encoder, actor, critic in that order), target noise from `[AGENT_SEED_STREAM, 1]`,
+    /// LAP sampling from `[AGENT_SEED_STREAM, 2]`. Does not validate `config`
+    /// ([`crate::build_agent`] does).
+    ///
+    /// # Errors
+    /// [`AgentBuildError::Torch`] if libtorch fails while building the networks (it panics
+    /// rather than failing today; the `Result` matches [`crate::Td3::new`]).
+    pub fn new(
+        config: &RunConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        device: Device,
+    ) -> Result<Self, AgentBuildError> {
+        let (h, zs) = (config.hidden_dim, config.zs_dim);
+        let stream =
+            |i| ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, i]));
+        let mut init_rng = stream(0);
+        let encoder_vs = nn::VarStore::new(device);
+        let encoder = SaleEncoder::new(&encoder_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng);
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Td7Actor::new(&actor_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng);
+        let critic_vs = nn::VarStore::new(device);
+        let critic = Td7Critic::new(
+            &critic_vs.root(),
+            config.ensemble,
+            obs_dim,
+            act_dim,
+            zs,
+            h,
+            &mut init_rng,
+        );
+        let encoder_opt = Adam::new(encoder.params(), config.encoder_lr);
+        let actor_opt = Adam::new(actor.params(), config.actor_lr);
+        let critic_opt = Adam::new(critic.params(), config.critic_lr);
+        let lap_seed = derive_seed(config.seed, &[AGENT_SEED_STREAM, 2]);
+        Ok(Td7 {
+            device,
+            obs_dim,
+            act_dim,
+            hidden: h,
+            zs_dim: zs,
+            rule: SqtRule::from_config(config),
+            policy_noise: config.policy_noise,
+            noise_clip: config.noise_clip,
+            policy_freq: config.policy_freq.max(1),
+            target_interval: config.target_interval.max(1),
+            min_priority: config.lap_min_priority,
+            intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
+            fixed_encoder: encoder.detached_copy(),
+            fixed_encoder_target: encoder.detached_copy(),
+            encoder,
+            encoder_opt,
+            actor_target: actor.detached_copy(),
+            actor,
+            actor_opt,
+            critic_params: critic.params(),
+            critic_target: critic.detached_copy(),
+            critic,
+            critic_opt,
+            _encoder_vs: encoder_vs,
+            _actor_vs: actor_vs,
+            _critic_vs: critic_vs,
+            lap: LapSampler::new(config.lap_alpha, config.lap_min_priority, lap_seed),
+            value_clip: ValueClip::default(),
+            batch: Batch::new(obs_dim, act_dim, config.batch_size, device),
+            noise_rng: stream(1),
+            noise_buf: vec![0.0; config.batch_size * act_dim],
+            training_steps: 0,
+        })
+    }
+
+    /// The SQT target rule in use ([`Penalty::None`] for plain TD7).
+    pub fn rule(&self) -> &SqtRule {
+        &self.rule
+    }
+
+    /// The SALE encoder being trained.
+    pub fn encoder(&self) -> &SaleEncoder {
+        &self.encoder
+    }
+
+    /// The encoder of the current actor and critic (and of acting).
+    pub fn fixed_encoder(&self) -> &SaleEncoder {
+        &self.fixed_encoder
+    }
+
+    /// The encoder of the target computation.
+    pub fn fixed_encoder_target(&self) -> &SaleEncoder {
+        &self.fixed_encoder_target
+    }
+
+    /// The online actor.
+    pub fn actor(&self) -> &Td7Actor {
+        &self.actor
+    }
+
+    /// The target actor.
+    pub fn actor_target(&self) -> &Td7Actor {
+        &self.actor_target
+    }
+
+    /// The online critic ensemble.
+    pub fn critic(&self) -> &Td7Critic {
+        &self.critic
+    }
+
+    /// The target critic ensemble.
+    pub fn critic_target(&self) -> &Td7Critic {
+        &self.critic_target
+    }
+
+    /// The LAP priorities and sampler.
+    pub fn lap(&self) -> &LapSampler {
+        &self.lap
+    }
+
+    /// The value-clip state.
+    pub fn value_clip(&self) -> ValueClip {
+        self.value_clip
+    }
+
+    /// The batch of the last iteration.
+    pub fn last_batch(&self) -> &Batch {
+        &self.batch
+    }
+
+    /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG.
+    fn target_noise(&mut self) -> Tensor {
+        let sigma = self.policy_noise as f32;
+        for v in self.noise_buf.iter_mut() {
+            *v = self.noise_rng.sample::<f32, _>(StandardNormal) * sigma;
+        }
+        let (b, a) = (self.batch.batch_size() as i64, self.act_dim as i64);
+        Tensor::from_slice(&self.noise_buf)
+            .view([b, a])
+            .to_device(self.device)
+    }
+
+    /// Stage 1, the SALE loss MSE(g(f(s), a), f(s')); one encoder step. Returns the detached
+    /// loss.
+    fn encoder_step(&mut self) -> Tensor {
+        let b = &self.batch;
+        let next_zs = tch::no_grad(|| self.encoder.zs(&b.next_state));
+        let zs = self.encoder.zs(&b.state);
+        let pred_zs = self.encoder.zsa(&zs, &b.action);
+        let loss = pred_zs.mse_loss(&next_zs, tch::Reduction::Mean);
+        self.encoder_opt.backward_step(&loss);
+        loss.detach()
+    }
+
+    /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update; returns the
+    /// detached loss.
+    fn actor_step(&mut self, fixed_zs: &Tensor) -> Tensor {
+        set_requires_grad(&self.critic_params, false);
+        let b = &self.batch;
+        let action = self.actor.forward(&b.state, fixed_zs);
+        let zsa = self.fixed_encoder.zsa(fixed_zs, &action);
+        let q = self.critic.forward(&b.state, &action, &zsa, fixed_zs);
+        let loss = -q.mean(Kind::Float);
+        self.actor_opt.backward_step(&loss);
+        set_requires_grad(&self.critic_params, true);
+        loss.detach()
+    }
+
+    /// Stage 5, the hard copies of §4.3, in TD7's order (the priority reset and the clip
+    /// refresh follow in [`Agent::train`]).
+    fn copy_targets(&mut self) {
+        hard_update(&self.actor_target.params(), &self.actor.params());
+        hard_update(&self.critic_target.params(), &self.critic_params);
+        hard_update(
+            &self.fixed_encoder_target.params(),
+            &self.fixed_encoder.params(),
+        );
+        hard_update(&self.fixed_encoder.params(), &self.encoder.params());
+    }
+}
+
+impl Agent for Td7 {
+    fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
+        ensure_intra_threads(self.intra_threads);
+        self.lap.sample(replay, &mut self.batch);
+        let updates_done = self.training_steps;
+        self.training_steps += 1;
+        let mut host = HostSync::default();
+
+        // ---- Encoder ----
+        let encoder_loss = self.encoder_step();
+
+        // ---- Critic ----
+        let noise = self.target_noise();
+        let clip = self.value_clip.bounds();
+        let b = &self.batch;
+        let (target, fixed_zs, fixed_zsa) = tch::no_grad(|| {
+            let next_zs = self.fixed_encoder_target.zs(&b.next_state);
+            let next_action = self.actor_target.forward(&b.next_state, &next_zs);
+            let next_action = smoothed_target_action(&next_action, Some(&noise), self.noise_clip);
+            let next_zsa = self.fixed_encoder_target.zsa(&next_zs, &next_action);
+            let target_q =
+                self.critic_target
+                    .forward(&b.next_state, &next_action, &next_zsa, &next_zs);
+            let target = sqt_target(
+                &target_q,
+                &b.reward,
+                &b.not_done,
+                &self.rule,
+                Some(clip),
+                updates_done,
+            );
+            let fixed_zs = self.fixed_encoder.zs(&b.state);
+            let fixed_zsa = self.fixed_encoder.zsa(&fixed_zs, &b.action);
+            (target, fixed_zs, fixed_zsa)
+        });
+        let q = self
+            .critic
+            .forward(&b.state, &b.action, &fixed_zsa, &fixed_zs);
+        let td = (&q - &target.y).abs();
+        let critic_loss = lap_huber(&td, self.min_priority);
+        self.critic_opt.backward_step(&critic_loss);
+
+        // ---- Priorities (written after the host copy below) ----
+        let td_max = td.detach().amax(1, false);
+
+        // ---- Actor ----
+        let actor_loss =
+            (self.training_steps % self.policy_freq == 0).then(|| self.actor_step(&fixed_zs));
+
+        // ---- One host copy of everything the host needs ----
+        let at_loss = host.add(&critic_loss).start;
+        let at_q = host.add(&q.detach().mean(Kind::Float)).start;
+        let at_encoder = host.add(&encoder_loss).start;
+        let at_actor = host.add_opt(actor_loss.as_ref());
+        let at_std = host.add_opt(target.mean_std.as_ref());
+        let at_penalty = host.add_opt(target.mean_penalty.as_ref());
+        let at_y = host
+            .add(&Tensor::stack(&[target.y.min(), target.y.max()], 0))
+            .start;
+        let at_td = host.add(&td_max);
+        let values = host.fetch();
+        let value = |i: usize| f64::from(values[i]);
+        self.lap
+            .update_priorities(self.batch.indices(), &values[at_td]);
+        self.value_clip.observe(value(at_y), value(at_y + 1));
+
+        // ---- Targets ----
+        if self.training_steps % self.target_interval == 0 {
+            self.copy_targets();
+            self.lap.reset_max_priority();
+            self.value_clip.refresh();
+        }
+
+        let penalty = (self.rule.penalty != Penalty::None).then(|| at_penalty.map_or(0.0, value));
+        UpdateMetrics {
+            critic_loss: value(at_loss),
+            actor_loss: at_actor.map(value),
+            mean_q: value(at_q),
+            encoder_loss: Some(value(at_encoder)),
+            penalty,
+            target_std: at_std.map(value),
+            clip_bounds: Some(clip),
+            max_priority: Some(self.lap.max_priority()),
+        }
+    }
+
+    fn policy_layout(&self) -> PolicyLayout {
+        PolicyLayout::Td7 {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            hidden: self.hidden,
+            zs_dim: self.zs_dim,
+        }
+    }
+
+    /// The acting policy: `fixed_encoder`'s f and the current actor.
+    fn policy_weights(&self) -> Vec<f32> {
+        td7_policy_weights(&self.fixed_encoder, &self.actor)
+    }
+
+    fn updates(&self) -> u64 {
+        self.training_steps
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sale::num_params;
+    use crate::test_util::{snapshot, synthetic_replay, values};
+    use sqt_common::{Algo, PolicyNet};
+
+    fn small_config(seed: u64, algo: Algo) -> RunConfig {
+        RunConfig {
+            seed,
+            algo,
+            hidden_dim: 16,
+            zs_dim: 8,
+            batch_size: 16,
+            torch_threads: 1,
+            ..RunConfig::default()
+        }
+    }
+
+    fn agent(config: &RunConfig, obs: usize, act: usize) -> Td7 {
+        Td7::new(config, obs, act, Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn parameter_counts_match_td7_for_17_obs_6_act() {
+        let a = agent(&RunConfig::default(), 17, 6);
+        // algorithms.md §4.2, HalfCheetah (17, 6).
+        assert_eq!(num_params(&a.encoder().params()), 335_104);
+        assert_eq!(a.critic().heads(), 2);
+        assert_eq!(num_params(&a.critic().params()), 2 * 269_057);
+        assert_eq!(num_params(&a.actor().params()), 203_270);
+        assert_eq!(a.policy_weights().len(), a.policy_layout().num_params());
+        let five = agent(
+            &RunConfig {
+                algo: Algo::SqtTd7,
+                ensemble: 5,
+                ..RunConfig::default()
+            },
+            17,
+            6,
+        );
+        assert_eq!(num_params(&five.critic().params()), 5 * 269_057);
+    }
+
+    /// `PolicyNet` on the exported weights against actor(s, fixed_encoder.f(s)) in tch, at
+    /// TD7's widths, and after training with a short target interval (so the fixed encoder has
+    /// been refreshed from the trained encoder).
+    #[test]
+    fn exported_weights_drive_policy_net_like_the_tch_actor_and_fixed_encoder() {
+        let trained = {
+            let config = RunConfig {
+                target_interval: 2,
+                hidden_dim: 64,
+                zs_dim: 32,
+                batch_size: 32,
+                ..small_config(3, Algo::SqtTd7)
+            };
+            let mut a = agent(&config, 17, 6);
+            let mut rb = synthetic_replay(17, 6, 200, 1);
+            let before = snapshot(&a.fixed_encoder().params());
+            for _ in 0..4 {
+                a.train(&mut rb);
+            }
+            assert_ne!(snapshot(&a.fixed_encoder().params()), before);
+            a
+        };
+        for a in [agent(&RunConfig::default(), 17, 6), trained] {
+            let (obs, act) = (17, 6);
+            let mut net = PolicyNet::new(a.policy_layout(), a.policy_weights()).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let n = 64;
+            let inputs: Vec<f32> = (0..n * obs).map(|_| rng.random_range(-3.0..3.0)).collect();
+            let want = tch::no_grad(|| {
+                let s = Tensor::from_slice(&inputs).view([n as i64, obs as i64]);
+                a.actor().forward(&s, &a.fixed_encoder().zs(&s))
+            });
+            let want = values(&want);
+            let mut action = vec![0.0; act];
+            let mut max_diff = 0.0f32;
+            for k in 0..n {
+                net.act(&inputs[k * obs..(k + 1) * obs], &mut action);
+                for j in 0..act {
+                    max_diff = max_diff.max((action[j] - want[k * act + j]).abs());
+                }
+            }
+            assert!(max_diff <= 1e-5, "max abs diff {max_diff}");
+            assert!(want.iter().any(|v| v.abs() > 0.01));
+        }
+    }
+
+    /// Target copies, the max-priority reset and the clip refresh happen exactly at update
+    /// 250 (the default `target_interval`), in §4.3's order.
+    #[test]
+    fn targets_are_copied_exactly_every_interval() {
+        let config = small_config(1, Algo::Td7);
+        assert_eq!(config.target_interval, 250);
+        let mut a = agent(&config, 3, 2);
+        let mut rb = synthetic_replay(3, 2, 400, 2);
+        let encoder0 = snapshot(&a.encoder().params());
+        for _ in 0..249 {
+            let m = a.train(&mut rb);
+            assert_eq!(m.clip_bounds, Some((0.0, 0.0)));
+        }
+        assert_eq!(a.updates(), 249);
+        // At 249 nothing was copied: targets and fixed encoders are still the initial weights.
+        assert_ne!(
+            snapshot(&a.actor_target().params()),
+            snapshot(&a.actor().params())
+        );
+        assert_ne!(
+            snapshot(&a.critic_target().params()),
+            snapshot(&a.critic().params())
+        );
+        assert_eq!(snapshot(&a.fixed_encoder().params()), encoder0);
+        assert_eq!(snapshot(&a.fixed_encoder_target().params()), encoder0);
+        assert_ne!(snapshot(&a.encoder().params()), encoder0);
+        assert!(a.lap().max_priority() >= a.lap().max_stored_priority());
+        let running = a.value_clip();
+        assert_eq!(running.bounds(), (0.0, 0.0));
+
+        let m = a.train(&mut rb); // update 250
+        assert_eq!(m.clip_bounds, Some((0.0, 0.0)), "250 still used [0, 0]");
+        assert_eq!(
+            snapshot(&a.actor_target().params()),
+            snapshot(&a.actor().params())
+        );
+        assert_eq!(
+            snapshot(&a.critic_target().params()),
+            snapshot(&a.critic().params())
+        );
+        // fixed_encoder_target took the *old* fixed encoder, then fixed_encoder the encoder.
+        assert_eq!(snapshot(&a.fixed_encoder_target().params()), encoder0);
+        assert_eq!(
+            snapshot(&a.fixed_encoder().params()),
+            snapshot(&a.encoder().params())
+        );
+        assert_eq!(a.lap().max_priority(), a.lap().max_stored_priority());
+        assert_eq!(m.max_priority, Some(a.lap().max_priority()));
+        let clip = a.value_clip();
+        assert_eq!(clip.bounds(), (clip.running_min, clip.running_max));
+        assert!(clip.running_min <= running.running_min && clip.running_max >= running.running_max);
+        assert!(clip.running_min < clip.running_max);
+
+        let m = a.train(&mut rb); // update 251: the new bounds apply, only the critic moves
+        assert_eq!(m.clip_bounds, Some(clip.bounds()));
+        assert!(m.actor_loss.is_none());
+        assert_eq!(
+            snapshot(&a.actor_target().params()),
+            snapshot(&a.actor().params())
+        );
+        assert_ne!(
+            snapshot(&a.critic_target().params()),
+            snapshot(&a.critic().params())
+        );
+    }
+
+    /// With bounds [0, 0] the bootstrap term is 0, so TD7's first target is y = r and the
+    /// running range after one update is the batch's reward range; SQT-TD7 (outside
+    /// placement, the default) subtracts its penalty from every y: y = r − pen.
+    #[test]
+    fn clip_statistics_follow_the_full_target_including_the_penalty() {
+        for algo in [Algo::Td7, Algo::SqtTd7] {
+            let mut a = agent(&small_config(4, algo), 3, 2);
+            let mut rb = synthetic_replay(3, 2, 300, 5);
+            let m = a.train(&mut rb);
+            let r = values(&a.last_batch().reward);
+            let (r_min, r_max) = r.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &v| {
+                (lo.min(f64::from(v)), hi.max(f64::from(v)))
+            });
+            let clip = a.value_clip();
+            let pen = m.penalty.unwrap_or(0.0);
+            match algo {
+                Algo::Td7 => assert_eq!(m.penalty, None),
+                _ => assert!(pen > 0.0, "SQT-TD7 applied no penalty: {m:?}"),
+            }
+            assert!(
+                (clip.running_min - (r_min - pen)).abs() < 1e-5,
+                "{algo}: {clip:?}"
+            );
+            assert!(
+                (clip.running_max - (r_max - pen)).abs() < 1e-5,
+                "{algo}: {clip:?}"
+            );
+            assert!(m.target_std.unwrap() > 0.0);
+            assert_eq!(m.clip_bounds, Some((0.0, 0.0)));
+        }
+    }
+
+    #[test]
+    fn priorities_of_the_sampled_slots_are_written_and_raise_the_max() {
+        // Min priority 100 exceeds every |δ| here (rewards lie in [−4, 0], Q near 0), so each
+        // sampled slot gets exactly 100^0.4 and the max priority rises from 1 to it.
+        let mut a = agent(
+            &RunConfig {
+                lap_min_priority: 100.0,
+                ..small_config(2, Algo::Td7)
+            },
+            3,
+            2,
+        );
+        let mut rb = synthetic_replay(3, 2, 100, 3);
+        let m = a.train(&mut rb);
+        let p = 100f64.powf(0.4);
+        for &i in a.last_batch().indices() {
+            assert_eq!(a.lap().slot_priority(i), p, "slot {i}");
+        }
+        assert_eq!(m.max_priority, Some(p));
+        let unsampled = (0..100)
+            .find(|i| !a.last_batch().indices().contains(i))
+            .unwrap();
+        assert_eq!(a.lap().slot_priority(unsampled), 1.0);
+        // New rows come in at the raised max priority.
+        let mut row = Vec::new();
+        let (s, act) = (vec![0.0; 3], vec![0.0; 2]);
+        rb.layout().push(&mut row, &s, &act, 0.0, &s, false, false);
+        rb.push_row(&row);
+        a.train(&mut rb);
+        assert_eq!(a.lap().slot_priority(0), p, "the row pushed onto slot 0");
+    }
+
+    #[test]
+    fn actor_loss_averages_all_heads_and_leaves_critic_and_encoders_alone() {
+        let config = RunConfig {
+            ensemble: 3,
+            ..small_config(5, Algo::SqtTd7)
+        };
+        let mut a = agent(&config, 3, 2);
+        let mut rb = synthetic_replay(3, 2, 200, 6);
+        let m1 = a.train(&mut rb);
+        assert!(m1.actor_loss.is_none());
+        assert!(a.train(&mut rb).actor_loss.is_some());
+        assert!(a.train(&mut rb).actor_loss.is_none());
+        let critic = snapshot(&a.critic().params());
+        let actor = snapshot(&a.actor().params());
+        let fixed = snapshot(&a.fixed_encoder().params());
+        let zs = tch::no_grad(|| a.fixed_encoder().zs(&a.last_batch().state));
+        let want = tch::no_grad(|| {
+            let b = a.last_batch();
+            let pi = a.actor().forward(&b.state, &zs);
+            let q = a
+                .critic()
+                .forward(&b.state, &pi, &a.fixed_encoder().zsa(&zs, &pi), &zs);
+            assert_eq!(q.size(), vec![16, 3]);
+            -q.mean(Kind::Float).double_value(&[])
+        });
+        let got = a.actor_step(&zs).double_value(&[]);
+        assert!(
+            (got - want).abs() < 1e-6,
+            "actor loss {got} vs −mean over all heads {want}"
+        );
+        assert_eq!(snapshot(&a.critic().params()), critic);
+        assert_ne!(snapshot(&a.actor().params()), actor);
+        // Gradients are asked of autograd for the stepped parameters only: nothing
+        // accumulates in any `.grad`, and the critic tracks gradients again.
+        assert!(a
+            .critic()
+            .params()
+            .iter()
+            .all(|p| p.requires_grad() && !p.grad().defined()));
+        assert!(a.actor().params().iter().all(|p| !p.grad().defined()));
+        assert_eq!(snapshot(&a.fixed_encoder().params()), fixed);
+        for e in [a.fixed_encoder(), a.fixed_encoder_target()] {
+            assert!(e
+                .params()
+                .iter()
+                .all(|p| !p.requires_grad() && !p.grad().defined()));
+        }
+    }
+
+    #[test]
+    fn same_seed_same_weights_other_seed_other_weights() {
+        let run = |seed: u64| {
+            let mut a = agent(
+                &RunConfig {
+                    target_interval: 3,
+                    ..small_config(seed, Algo::SqtTd7)
+                },
+                4,
+                2,
+            );
+            let mut rb = synthetic_replay(4, 2, 300, 8);
+            let metrics: Vec<UpdateMetrics> = (0..8).map(|_| a.train(&mut rb)).collect();
+            (
+                a.policy_weights(),
+                snapshot(&a.critic().params()),
+                snapshot(&a.critic_target().params()),
+                snapshot(&a.encoder().params()),
+                metrics,
+            )
+        };
+        let a = run(7);
+        let b = run(7);
+        assert!(a == b, "same seed, same data gave different weights");
+        let c = run(8);
+        assert_ne!(a.0, c.0);
+        assert_ne!(a.1, c.1);
+        assert_ne!(a.3, c.3);
+    }
+
+    #[test]
+    fn updates_reduce_the_critic_and_encoder_losses_on_a_synthetic_problem() {
+        let config = RunConfig {
+            critic_lr: 1e-3,
+            encoder_lr: 1e-3,
+            hidden_dim: 32,
+            zs_dim: 16,
+            batch_size: 64,
+            ..small_config(0, Algo::Td7)
+        };
+        let mut a = agent(&config, 3, 1);
+        let mut rb = synthetic_replay(3, 1, 2000, 1);
+        let m: Vec<UpdateMetrics> = (0..200).map(|_| a.train(&mut rb)).collect();
+        let mean = |r: std::ops::Range<usize>, f: fn(&UpdateMetrics) -> f64| {
+            m[r.clone()].iter().map(f).sum::<f64>() / r.len() as f64
+        };
+        let (c0, c1) = (
+            mean(0..20, |m| m.critic_loss),
+            mean(180..200, |m| m.critic_loss),
+        );
+        let enc = |m: &UpdateMetrics| m.encoder_loss.unwrap();
+        let (e0, e1) = (mean(0..20, enc), mean(180..200, enc));
+        assert!(c1 < 0.5 * c0, "critic loss {c0:.4} → {c1:.4} did not halve");
+        assert!(e1 < e0, "encoder loss {e0:.4} → {e1:.4} did not fall");
+        assert!(m
+            .iter()
+            .all(|m| m.critic_loss.is_finite() && m.mean_q.is_finite()));
+    }
+}
