@@ -19,7 +19,7 @@ pub struct Cli {
 pub enum Command {
     /// Train a policy; writes config.toml, summary.json and final_policy.bin into the run
     /// directory.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Measure a component.
     #[command(subcommand)]
     Bench(BenchCommand),
