@@ -41,6 +41,10 @@ fn tiny_sync_run_writes_a_consistent_summary() {
     // Pendulum episodes are 200 steps: one finished by step 300.
     assert_eq!(s["episodes"], 1);
     assert_eq!(s["stopped_early"], false);
+    // TD3 has no SQT penalty; the summary says so, with the placement it would have used.
+    assert_eq!(s["penalty"], "none");
+    assert_eq!(s["critic_heads"], 2);
+    assert_eq!(s["penalty_placement"], "outside");
     let evals = s["evaluations"].as_array().unwrap();
     let at: Vec<u64> = evals
         .iter()
@@ -240,4 +244,54 @@ fn sqt_with_one_head_is_refused() {
         "train", "--algo", "sqt-td3", "--alpha", "1.5", "--steps", "10",
     ]);
     assert!(err.contains("alpha"), "{err}");
+}
+
+#[test]
+fn tiny_sqt_td7_run_exports_a_td7_policy_and_records_the_penalty() {
+    let dir = fresh_dir("tiny-sqt-td7");
+    let run = dir.join("run");
+    sqt_ok(&[
+        "train",
+        "--run",
+        run.to_str().unwrap(),
+        "--algo",
+        "sqt-td7",
+        "--steps",
+        "300",
+        "--start-steps",
+        "250",
+        "--eval-every",
+        "150",
+        "--eval-episodes",
+        "1",
+        "--sync",
+        "--hidden-dim",
+        "16",
+        "--zs-dim",
+        "16",
+        "--batch-size",
+        "16",
+        "--ensemble",
+        "3",
+        "--penalty-placement",
+        "inside",
+    ]);
+    let s = summary(&run);
+    assert_eq!(s["algo"], "sqt-td7");
+    assert_eq!(s["updates"], 51);
+    assert_eq!(s["penalty"], "sqt");
+    assert_eq!(s["critic_heads"], 3);
+    assert_eq!(s["penalty_placement"], "inside");
+    // TD7 policy = fixed encoder f (3→16→16→16) + actor (3→16, [16+16]→16→16→1).
+    let f = (3 * 16 + 16) + (16 * 16 + 16) + (16 * 16 + 16);
+    let actor = (3 * 16 + 16) + (32 * 16 + 16) + (16 * 16 + 16) + (16 + 1);
+    let bytes = std::fs::metadata(run.join("final_policy.bin"))
+        .unwrap()
+        .len();
+    assert_eq!(bytes, 4 * (f + actor) as u64);
+    assert!(
+        s["policy_layout"].as_str().unwrap().starts_with("td7:"),
+        "{}",
+        s["policy_layout"]
+    );
 }
