@@ -81,6 +81,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             agent.as_mut(),
             &config,
             start_steps,
+            u64::from(spec.max_episode_steps),
             &mut on_event,
         );
         (outcome, actor.join())
@@ -115,6 +116,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         "penalty_placement": config.penalty_placement,
         "clip_order": config.clip_order,
         "penalty_start": config.penalty_start,
+        "use_checkpoints": config.algo.is_td7() && config.use_checkpoints,
         "env_steps": outcome.env_steps,
         "updates": outcome.updates,
         "episodes": outcome.episodes,

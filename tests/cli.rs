@@ -247,45 +247,57 @@ fn sqt_with_one_head_is_refused() {
 }
 
 #[test]
-fn tiny_sqt_td7_run_exports_a_td7_policy_and_records_the_penalty() {
+fn tiny_sqt_td7_runs_train_in_checkpoint_bursts_or_per_step() {
     let dir = fresh_dir("tiny-sqt-td7");
-    let run = dir.join("run");
-    sqt_ok(&[
-        "train",
-        "--run",
-        run.to_str().unwrap(),
-        "--algo",
-        "sqt-td7",
-        "--steps",
-        "300",
-        "--start-steps",
-        "250",
-        "--eval-every",
-        "150",
-        "--eval-episodes",
-        "1",
-        "--sync",
-        "--hidden-dim",
-        "16",
-        "--zs-dim",
-        "16",
-        "--batch-size",
-        "16",
-        "--ensemble",
-        "3",
-        "--penalty-placement",
-        "inside",
-    ]);
-    let s = summary(&run);
+    let run = |name: &str, checkpoints: &str| {
+        let run = dir.join(name);
+        sqt_ok(&[
+            "train",
+            "--run",
+            run.to_str().unwrap(),
+            "--algo",
+            "sqt-td7",
+            "--steps",
+            "700",
+            "--start-steps",
+            "250",
+            "--eval-every",
+            "350",
+            "--eval-episodes",
+            "1",
+            "--sync",
+            "--hidden-dim",
+            "16",
+            "--zs-dim",
+            "16",
+            "--batch-size",
+            "16",
+            "--ensemble",
+            "3",
+            "--penalty-placement",
+            "inside",
+            "--use-checkpoints",
+            checkpoints,
+        ]);
+        summary(&run)
+    };
+    // Pendulum episodes are 200 steps. With checkpoints (TD7.py's loop): episodes end at 200,
+    // 400, 600; training is allowed from the episode after the one that crosses 250 (ends at
+    // 400), so the only burst is the 200 updates after the episode ending at 600.
+    let s = run("bursts", "true");
     assert_eq!(s["algo"], "sqt-td7");
-    assert_eq!(s["updates"], 51);
+    assert_eq!(s["use_checkpoints"], true);
+    assert_eq!(s["updates"], 200);
     assert_eq!(s["penalty"], "sqt");
     assert_eq!(s["critic_heads"], 3);
     assert_eq!(s["penalty_placement"], "inside");
+    // Without checkpoints: one update per env step from the 250th on.
+    let per_step = run("per-step", "false");
+    assert_eq!(per_step["updates"], 451);
     // TD7 policy = fixed encoder f (3→16→16→16) + actor (3→16, [16+16]→16→16→1).
     let f = (3 * 16 + 16) + (16 * 16 + 16) + (16 * 16 + 16);
     let actor = (3 * 16 + 16) + (32 * 16 + 16) + (16 * 16 + 16) + (16 + 1);
-    let bytes = std::fs::metadata(run.join("final_policy.bin"))
+    let bytes = std::fs::metadata(dir.join("bursts").join("final_policy.bin"))
         .unwrap()
         .len();
     assert_eq!(bytes, 4 * (f + actor) as u64);

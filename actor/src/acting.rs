@@ -152,6 +152,8 @@ struct Actor<'t, T> {
     spec: EnvSpec,
     rows: RowLayout,
     policy: PolicyNet,
+    /// The policy evaluations use when the learner sends one apart (TD7's checkpoint).
+    eval_policy: Option<PolicyNet>,
     policy_version: u64,
     noise_rng: ChaCha8Rng,
     noise: Normal<f64>,
@@ -186,7 +188,8 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             actor_id: id,
             source,
         })?;
-        load_weights(&mut policy, &spec, id, &first)?;
+        let mut eval_policy = None;
+        load_weights(&mut policy, &mut eval_policy, &spec, id, &first)?;
         let rows = RowLayout {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
@@ -210,6 +213,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             spec,
             rows,
             policy,
+            eval_policy,
         })
     }
 
@@ -229,6 +233,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         ));
         let (mut episode_return, mut episode_len) = (0.0f64, 0u32);
         let mut credits = 0u64;
+        let mut credits_end_with_episode = false;
         let mut required_version = 0u64;
         let mut normalized = vec![0.0f32; self.spec.act_dim];
         let mut env_action = vec![0.0f32; self.spec.act_dim];
@@ -250,8 +255,10 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                 Some(Control::Credits {
                     steps,
                     min_policy_version,
+                    episode_bound,
                 }) => {
                     credits += steps;
+                    credits_end_with_episode = episode_bound;
                     required_version = required_version.max(min_policy_version);
                     continue;
                 }
@@ -268,6 +275,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                         .map_err(|e| self.transport_err(e))?;
                     continue;
                 }
+                Some(Control::Heartbeat) => continue,
                 Some(Control::Stop) => {
                     self.flush()?;
                     return Ok(self.stats.clone());
@@ -324,6 +332,9 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     .map_err(|e| self.transport_err(e))?;
                 self.stats.episodes += 1;
                 episode += 1;
+                if credits_end_with_episode {
+                    credits = 0;
+                }
                 (episode_return, episode_len) = (0.0, 0);
                 obs = self.env.reset(derive_seed(
                     self.settings.seed,
@@ -353,7 +364,13 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                 .map_err(|e| self.transport_err(e))?
         };
         if let Some(m) = message {
-            load_weights(&mut self.policy, &self.spec, self.settings.actor_id, &m)?;
+            load_weights(
+                &mut self.policy,
+                &mut self.eval_policy,
+                &self.spec,
+                self.settings.actor_id,
+                &m,
+            )?;
             self.policy_version = m.version;
         }
         Ok(())
@@ -381,8 +398,13 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         Ok(())
     }
 
-    /// `eval_episodes` deterministic episodes (no exploration noise) from the fixed eval seeds.
+    /// `eval_episodes` deterministic episodes (no exploration noise) from the fixed eval seeds,
+    /// with the evaluation policy if the learner sent one apart (TD7: the checkpoint).
     fn evaluate(&mut self, request: u64, env_steps: u64) -> Result<EvaluationReport, ActorError> {
+        let policy = match self.eval_policy.as_mut() {
+            Some(p) => p,
+            None => &mut self.policy,
+        };
         let mut normalized = vec![0.0f32; self.spec.act_dim];
         let mut env_action = vec![0.0f32; self.spec.act_dim];
         let mut returns = Vec::with_capacity(self.settings.eval_episodes as usize);
@@ -392,7 +414,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                 .reset(derive_seed(self.settings.seed, &[EVAL_SEED_STREAM, k]));
             let mut total = 0.0f64;
             loop {
-                self.policy.act(&obs, &mut normalized);
+                policy.act(&obs, &mut normalized);
                 self.spec
                     .action_from_normalized(&normalized, &mut env_action);
                 let step = self
@@ -420,9 +442,11 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
     }
 }
 
-/// Loads broadcast weights into `policy`, refusing a message of another layout.
+/// Loads broadcast weights into `policy` (and the evaluation weights, if sent apart, into
+/// `eval_policy`), refusing a message of another layout.
 fn load_weights(
     policy: &mut PolicyNet,
+    eval_policy: &mut Option<PolicyNet>,
     spec: &EnvSpec,
     actor_id: u32,
     message: &PolicyMessage,
@@ -435,9 +459,16 @@ fn load_weights(
         );
         return Err(mismatch(spec, actor_id, &got));
     }
-    policy
-        .set_weights(&message.weights)
-        .map_err(|source| ActorError::BadPolicy { actor_id, source })
+    let bad = |source| ActorError::BadPolicy { actor_id, source };
+    policy.set_weights(&message.weights).map_err(bad)?;
+    match &message.eval_weights {
+        Some(weights) => eval_policy
+            .get_or_insert_with(|| policy.clone())
+            .set_weights(weights)
+            .map_err(bad)?,
+        None => *eval_policy = None,
+    }
+    Ok(())
 }
 
 fn mismatch(spec: &EnvSpec, actor_id: u32, layout: &str) -> ActorError {

@@ -266,6 +266,21 @@ run_config! {
     zs_dim: usize = 256;
     /// Adam learning rate of the SALE encoder (default 3e-4, TD7 `encoder_lr`).
     encoder_lr: f64 = 3e-4;
+    /// TD7 policy checkpoints (§4.8): train in bursts at episode ends, keep the policy whose
+    /// assessment episodes scored best, and evaluate that one (default true, TD7
+    /// `use_checkpoints`). Off: one update per env step and the current policy is evaluated.
+    #[arg(num_args = 0..=1, default_missing_value = "true")]
+    use_checkpoints: bool = true;
+    /// Assessment episodes of a checkpoint candidate after the switch (default 20, TD7
+    /// `max_eps_when_checkpointing`; 1 before it).
+    #[arg(value_parser = parse_positive_u64)]
+    checkpoint_max_episodes: u64 = 20;
+    /// Training updates after which candidates are assessed on `checkpoint_max_episodes`
+    /// episodes and the best minimum is scaled by `checkpoint_reset_weight` (default 750,000,
+    /// TD7 `steps_before_checkpointing`).
+    checkpoint_switch_updates: u64 = 750_000;
+    /// Factor on the best minimum return at the switch (default 0.9, TD7 `reset_weight`).
+    checkpoint_reset_weight: f64 = 0.9;
 
     // ---- replay and rate limiting ----
     /// Replay capacity in transitions, oldest overwritten first (default 1,000,000).
@@ -536,6 +551,12 @@ impl RunConfig {
             pos,
         )?;
         check(self.zs_dim > 0, "zs_dim", self.zs_dim, "must be at least 1")?;
+        check(
+            self.checkpoint_reset_weight > 0.0 && self.checkpoint_reset_weight <= 1.0,
+            "checkpoint_reset_weight",
+            self.checkpoint_reset_weight,
+            "must lie in (0, 1]",
+        )?;
         check(
             self.encoder_lr > 0.0 && self.encoder_lr.is_finite(),
             "encoder_lr",

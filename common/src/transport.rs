@@ -313,6 +313,7 @@ mod tests {
             learner_step: version,
             layout_hash: 7,
             weights: Arc::new(vec![version as f32]),
+            eval_weights: None,
         }
     }
 

@@ -188,6 +188,8 @@ pub struct PolicyMessage {
     pub layout_hash: u64,
     /// The flat weights.
     pub weights: Arc<Vec<f32>>,
+    /// The weights evaluations use, if not `weights` (TD7: the checkpoint policy), same layout.
+    pub eval_weights: Option<Arc<Vec<f32>>>,
 }
 
 /// Learner-to-actor commands.
@@ -200,6 +202,9 @@ pub enum Control {
         steps: u64,
         /// Policy version the actor must hold before using these credits.
         min_policy_version: u64,
+        /// Credits left when an episode ends are dropped: the learner trains at episode ends
+        /// (TD7 checkpoints) and the next episode must wait for the new policy.
+        episode_bound: bool,
     },
     /// Run one evaluation with a policy of at least `min_policy_version` and report it.
     Evaluate {
@@ -210,6 +215,8 @@ pub enum Control {
         /// Total env steps of the run at the request.
         env_steps: u64,
     },
+    /// The learner is alive but busy (a training burst); keep waiting.
+    Heartbeat,
     /// Finish: send what is pending and exit.
     Stop,
 }

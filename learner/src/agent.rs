@@ -99,6 +99,26 @@ pub trait Agent: Send {
 
     /// Training iterations done so far.
     fn updates(&self) -> u64;
+
+    /// Whether the agent trains in bursts at episode ends ([`Agent::end_episode`]) instead of
+    /// once per env step (TD7 with policy checkpoints).
+    fn trains_at_episode_ends(&self) -> bool {
+        false
+    }
+
+    /// A training episode of `length` steps and exploration return `episode_return` ended;
+    /// returns how many training iterations to run now (TD7's `maybe_train_and_checkpoint`).
+    /// Agents that train per step return 0.
+    fn end_episode(&mut self, length: u64, episode_return: f64) -> u64 {
+        let _ = (length, episode_return);
+        0
+    }
+
+    /// The weights evaluations should use when they are not [`Agent::policy_weights`] (TD7:
+    /// the checkpoint policy), same layout.
+    fn eval_policy_weights(&self) -> Option<Vec<f32>> {
+        None
+    }
 }
 
 /// Why no agent could be built.

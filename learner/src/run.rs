@@ -140,6 +140,7 @@ pub fn run_learner<T: LearnerTransport>(
     agent: &mut dyn Agent,
     config: &RunConfig,
     start_steps: u64,
+    episode_limit: u64,
     on_event: &mut dyn FnMut(&LearnerEvent<'_>),
 ) -> Result<LearnerOutcome, LearnerError> {
     let layout = agent.policy_layout();
@@ -160,6 +161,9 @@ pub fn run_learner<T: LearnerTransport>(
         outcome: LearnerOutcome::default(),
         next_request: 0,
         pending_eval: None,
+        episodic: agent.trains_at_episode_ends(),
+        allow_train: false,
+        episode_limit,
         config,
         agent,
     };
@@ -189,6 +193,13 @@ struct Learner<'a> {
     next_request: u64,
     /// The evaluation asked for and not yet reported.
     pending_eval: Option<u64>,
+    /// The agent trains in bursts at episode ends (TD7 checkpoints), not per step.
+    episodic: bool,
+    /// Episode-end training has begun: set after the first episode that ends past
+    /// `start_steps` (TD7.py's `allow_train`).
+    allow_train: bool,
+    /// Longest episode of the task: the credits of one episode in episodic mode.
+    episode_limit: u64,
 }
 
 impl Learner<'_> {
@@ -203,7 +214,48 @@ impl Learner<'_> {
             learner_step: self.agent.updates(),
             layout_hash: self.layout_hash,
             weights: weights.into(),
+            eval_weights: self.agent.eval_policy_weights().map(Into::into),
         });
+    }
+
+    /// `n` training iterations in a row (an episode-end burst), then one broadcast. A burst
+    /// can outlast the actors' patience (20 episodes of 1,000 steps at 40 updates/s is 500 s),
+    /// so they hear a heartbeat every second.
+    fn train_burst<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        n: u64,
+    ) -> Result<(), LearnerError> {
+        if n == 0 {
+            return Ok(());
+        }
+        let mut beat = Instant::now();
+        for _ in 0..n {
+            self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
+            if beat.elapsed() >= Duration::from_secs(1) {
+                for id in 0..transport.num_actors() as u32 {
+                    transport.send_control(id, Control::Heartbeat)?;
+                }
+                beat = Instant::now();
+            }
+        }
+        self.outcome.policy_version += 1;
+        self.publish(transport);
+        Ok(())
+    }
+
+    /// Credits for one actor. Episodic agents get one episode's worth at a time, dropped at the
+    /// episode's end, and the version of the policy trained after the previous one.
+    fn credits(&self, steps: u64) -> Control {
+        Control::Credits {
+            steps,
+            min_policy_version: if self.config.sync || self.episodic {
+                self.outcome.policy_version
+            } else {
+                0
+            },
+            episode_bound: self.episodic,
+        }
     }
 
     /// One training iteration, and a broadcast every `policy_every` of them.
@@ -233,12 +285,13 @@ impl Learner<'_> {
         Ok(())
     }
 
-    /// Stores the batch's rows if every row passes validation; otherwise drops it whole.
+    /// Stores the batch's rows if every row passes validation, otherwise drops it whole;
+    /// returns the rows stored and whether the last one ended an episode.
     fn insert(
         &mut self,
         batch: &TransitionBatch,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
-    ) -> u64 {
+    ) -> (u64, bool) {
         let h = &batch.header;
         let row_len = self.rows.row_len();
         let reason =
@@ -264,26 +317,42 @@ impl Learner<'_> {
                 actor_id: h.actor_id,
                 reason: &reason,
             });
-            return 0;
+            return (0, false);
         }
         for row in batch.rows.chunks_exact(row_len) {
             self.replay.push_row(row);
         }
         let n = (batch.rows.len() / row_len) as u64;
         self.outcome.env_steps += n;
-        n
+        let ended = batch.rows.chunks_exact(row_len).last().is_some_and(|row| {
+            row[self.rows.terminated()] == 1.0 || row[self.rows.truncated()] == 1.0
+        });
+        (n, ended)
     }
 
-    /// Handles an actor report; returns true when it is the evaluation being waited for.
-    fn report(
+    /// Handles an actor report; returns true when it is the evaluation being waited for. An
+    /// episode end runs an episodic agent's training burst.
+    fn report<T: LearnerTransport>(
         &mut self,
         report: ActorReport,
+        transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<bool, LearnerError> {
         match report {
             ActorReport::Episode(e) => {
                 self.outcome.episodes += 1;
                 on_event(&LearnerEvent::Episode(&e));
+                if self.episodic {
+                    if self.allow_train {
+                        let owed = self
+                            .agent
+                            .end_episode(u64::from(e.length), e.episode_return);
+                        self.train_burst(transport, owed)?;
+                    }
+                    // TD7.py: training is allowed from the episode after the one that crosses
+                    // the start-up steps.
+                    self.allow_train |= self.outcome.env_steps >= self.limiter.start_steps;
+                }
                 Ok(false)
             }
             ActorReport::Evaluation(e) => {
@@ -313,7 +382,7 @@ impl Learner<'_> {
         while self.pending_eval.is_some() {
             match transport.recv(self.timeout())? {
                 Some(Incoming::Report(r)) => {
-                    self.report(r, on_event)?;
+                    self.report(r, transport, on_event)?;
                 }
                 Some(Incoming::Transitions(b)) => {
                     self.insert(&b, on_event);
@@ -345,32 +414,27 @@ impl Learner<'_> {
         self.request_evaluation(transport)?;
         self.await_evaluation(transport, on_event)?;
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
-            transport.send_control(
-                0,
-                Control::Credits {
-                    steps: 1,
-                    min_policy_version: self.outcome.policy_version,
-                },
-            )?;
+            transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
+            let episodes_before = self.outcome.episodes;
+            let mut episode_ended = false;
             // The actor flushes its row before asking for more, and reports an episode end
-            // right after its last row: take messages until this step's row is in.
-            while self.outcome.env_steps == before {
+            // right after its last row: take messages until this step's row (and, if it ended
+            // an episode, its report) is in, so nothing races the next credit.
+            while self.outcome.env_steps == before
+                || (episode_ended && self.outcome.episodes == episodes_before)
+            {
                 match transport.recv(self.timeout())? {
                     Some(Incoming::Transitions(b)) => {
-                        if self.insert(&b, on_event) == 0 {
+                        let (stored, ended) = self.insert(&b, on_event);
+                        episode_ended |= ended;
+                        if stored == 0 {
                             // A refused row still used the credit.
-                            transport.send_control(
-                                0,
-                                Control::Credits {
-                                    steps: 1,
-                                    min_policy_version: self.outcome.policy_version,
-                                },
-                            )?;
+                            transport.send_control(0, self.credits(1))?;
                         }
                     }
                     Some(Incoming::Report(r)) => {
-                        self.report(r, on_event)?;
+                        self.report(r, transport, on_event)?;
                     }
                     None => {
                         return Err(TransportError::Timeout {
@@ -382,7 +446,7 @@ impl Learner<'_> {
                     }
                 }
             }
-            if self.outcome.env_steps >= self.limiter.start_steps {
+            if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
                 self.train(transport);
             }
             if self.eval_due(before) {
@@ -400,29 +464,38 @@ impl Learner<'_> {
     ) -> Result<(), LearnerError> {
         let actors = transport.num_actors() as u64;
         let mut granted = 0u64;
+        let mut episodes_granted = 0u64;
         self.request_evaluation(transport)?;
         let mut last_progress = Instant::now();
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
-            // Credits up to what the limiter allows for the updates done, shared out evenly.
-            let allowed = self
-                .limiter
-                .allowed_inserts(self.agent.updates())
-                .min(self.config.steps);
-            if allowed > granted {
-                let extra = allowed - granted;
-                for id in 0..actors {
-                    let share = extra / actors + u64::from(id < extra % actors);
-                    if share > 0 {
-                        transport.send_control(
-                            id as u32,
-                            Control::Credits {
-                                steps: share,
-                                min_policy_version: 0,
-                            },
-                        )?;
+            if self.episodic {
+                // One episode at a time per actor: each ended episode (after its burst) earns
+                // the next one.
+                let ended = self.outcome.episodes + actors;
+                if ended > episodes_granted {
+                    let left = self.config.steps - self.outcome.env_steps;
+                    for id in 0..actors {
+                        transport
+                            .send_control(id as u32, self.credits(self.episode_limit.min(left)))?;
                     }
+                    episodes_granted = ended;
                 }
-                granted = allowed;
+            } else {
+                // Credits up to what the limiter allows for the updates done, shared out evenly.
+                let allowed = self
+                    .limiter
+                    .allowed_inserts(self.agent.updates())
+                    .min(self.config.steps);
+                if allowed > granted {
+                    let extra = allowed - granted;
+                    for id in 0..actors {
+                        let share = extra / actors + u64::from(id < extra % actors);
+                        if share > 0 {
+                            transport.send_control(id as u32, self.credits(share))?;
+                        }
+                    }
+                    granted = allowed;
+                }
             }
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
@@ -430,9 +503,10 @@ impl Learner<'_> {
                 progressed = true;
                 self.take(m, transport, on_event)?;
             }
-            if self
-                .limiter
-                .may_update(self.agent.updates(), self.outcome.env_steps)
+            if !self.episodic
+                && self
+                    .limiter
+                    .may_update(self.agent.updates(), self.outcome.env_steps)
             {
                 self.train(transport);
             } else if !progressed {
@@ -479,7 +553,7 @@ impl Learner<'_> {
                 }
             }
             Incoming::Report(r) => {
-                self.report(r, on_event)?;
+                self.report(r, transport, on_event)?;
             }
         }
         Ok(())

@@ -134,6 +134,39 @@ impl ValueClip {
     }
 }
 
+/// TD7's policy checkpoints (reference/algorithms.md §4.8). The current policy collects data
+/// and is frozen while it is assessed; a candidate that survives its assessment episodes with
+/// a minimum return at least the best one so far becomes the checkpoint, which is the policy
+/// evaluated. Training runs in bursts of one update per collected step when an assessment ends.
+#[derive(Debug)]
+struct Checkpoints {
+    /// Assessment episodes after the switch (TD7 `max_eps_when_checkpointing`).
+    max_episodes_after_switch: u64,
+    /// Training steps at which the switch happens (TD7 `steps_before_checkpointing`).
+    switch_at: u64,
+    /// Factor on the best minimum at the switch (TD7 `reset_weight`).
+    reset_weight: f64,
+    eps_since_update: u64,
+    timesteps_since_update: u64,
+    max_eps_before_update: u64,
+    min_return: f64,
+    best_min_return: f64,
+    /// The checkpoint policy (`checkpoint_encoder.f` + `checkpoint_actor`) in the flat layout:
+    /// it is only ever run by the actors, so no tch copy is kept.
+    weights: Vec<f32>,
+}
+
+impl Checkpoints {
+    /// TD7 `train_and_reset` without the training: the updates owed, and a fresh assessment.
+    fn reset_assessment(&mut self) -> u64 {
+        let owed = self.timesteps_since_update;
+        self.eps_since_update = 0;
+        self.timesteps_since_update = 0;
+        self.min_return = 1e8;
+        owed
+    }
+}
+
 /// The TD7 / SQT-TD7 agent.
 pub struct Td7 {
     device: Device,
@@ -169,6 +202,7 @@ pub struct Td7 {
     noise_rng: ChaCha8Rng,
     noise_buf: Vec<f32>,
     training_steps: u64,
+    checkpoints: Option<Checkpoints>,
 }
 
 impl std::fmt::Debug for Td7 {
@@ -226,6 +260,18 @@ impl Td7 {
         let actor_opt = Adam::new(actor.params(), config.actor_lr);
         let critic_opt = Adam::new(critic.params(), config.critic_lr);
         let lap_seed = derive_seed(config.seed, &[AGENT_SEED_STREAM, 2]);
+        // TD7.py starts with checkpoint copies of the initial actor and encoder.
+        let checkpoints = config.use_checkpoints.then(|| Checkpoints {
+            max_episodes_after_switch: config.checkpoint_max_episodes,
+            switch_at: config.checkpoint_switch_updates,
+            reset_weight: config.checkpoint_reset_weight,
+            eps_since_update: 0,
+            timesteps_since_update: 0,
+            max_eps_before_update: 1,
+            min_return: 1e8,
+            best_min_return: -1e8,
+            weights: td7_policy_weights(&encoder, &actor),
+        });
         Ok(Td7 {
             device,
             obs_dim,
@@ -259,6 +305,7 @@ impl Td7 {
             noise_rng: stream(1),
             noise_buf: vec![0.0; config.batch_size * act_dim],
             training_steps: 0,
+            checkpoints,
         })
     }
 
@@ -371,6 +418,15 @@ impl Td7 {
 impl Agent for Td7 {
     fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
         ensure_intra_threads(self.intra_threads);
+        if let Some(c) = self
+            .checkpoints
+            .as_mut()
+            .filter(|c| self.training_steps == c.switch_at)
+        {
+            // The one-time switch to long assessments (inside TD7's `train_and_reset` loop).
+            c.best_min_return *= c.reset_weight;
+            c.max_eps_before_update = c.max_episodes_after_switch;
+        }
         self.lap.sample(replay, &mut self.batch);
         let updates_done = self.training_steps;
         self.training_steps += 1;
@@ -470,6 +526,36 @@ impl Agent for Td7 {
 
     fn updates(&self) -> u64 {
         self.training_steps
+    }
+
+    fn trains_at_episode_ends(&self) -> bool {
+        self.checkpoints.is_some()
+    }
+
+    /// TD7's `maybe_train_and_checkpoint`.
+    fn end_episode(&mut self, length: u64, episode_return: f64) -> u64 {
+        let Some(c) = self.checkpoints.as_mut() else {
+            return 0;
+        };
+        c.eps_since_update += 1;
+        c.timesteps_since_update += length;
+        c.min_return = c.min_return.min(episode_return);
+        if c.min_return < c.best_min_return {
+            // Worse than the checkpoint: stop assessing, train.
+            c.reset_assessment()
+        } else if c.eps_since_update == c.max_eps_before_update {
+            // Survived its assessment: it becomes the checkpoint.
+            c.best_min_return = c.min_return;
+            c.weights = td7_policy_weights(&self.fixed_encoder, &self.actor);
+            c.reset_assessment()
+        } else {
+            0
+        }
+    }
+
+    /// The checkpoint policy while checkpoints are on.
+    fn eval_policy_weights(&self) -> Option<Vec<f32>> {
+        self.checkpoints.as_ref().map(|c| c.weights.clone())
     }
 }
 
@@ -799,5 +885,63 @@ mod tests {
         assert!(m
             .iter()
             .all(|m| m.critic_loss.is_finite() && m.mean_q.is_finite()));
+    }
+
+    #[test]
+    fn checkpoints_follow_td7s_assessment_rule() {
+        let config = small_config(3, Algo::Td7);
+        let mut a = agent(&config, 3, 1);
+        assert!(a.trains_at_episode_ends());
+        let initial = a.policy_weights();
+        // TD7.py starts from a checkpoint of the initial networks.
+        assert_eq!(a.eval_policy_weights().unwrap(), initial);
+        // First assessment (1 episode before the switch) always becomes the checkpoint
+        // (best_min_return starts at −1e8); the burst owes one update per collected step.
+        assert_eq!(a.end_episode(10, -5.0), 10);
+        let mut rb = synthetic_replay(3, 1, 300, 1);
+        for _ in 0..10 {
+            a.train(&mut rb);
+        }
+        let trained = a.policy_weights();
+        assert_ne!(trained, initial);
+        // Worse than the best minimum (−6 < −5): no new checkpoint, still a burst of 7.
+        assert_eq!(a.end_episode(7, -6.0), 7);
+        assert_eq!(a.eval_policy_weights().unwrap(), initial);
+        // At least as good (−4 ≥ −5): the current policy becomes the checkpoint.
+        assert_eq!(a.end_episode(3, -4.0), 3);
+        assert_eq!(a.eval_policy_weights().unwrap(), trained);
+        // Without checkpoints: per-step training, the current policy is evaluated.
+        let off = RunConfig {
+            use_checkpoints: false,
+            ..config
+        };
+        let mut b = agent(&off, 3, 1);
+        assert!(!b.trains_at_episode_ends());
+        assert_eq!(b.end_episode(10, 0.0), 0);
+        assert_eq!(b.eval_policy_weights(), None);
+    }
+
+    #[test]
+    fn checkpoint_switch_lengthens_assessments_and_scales_the_best() {
+        let config = RunConfig {
+            checkpoint_switch_updates: 2,
+            checkpoint_max_episodes: 3,
+            ..small_config(4, Algo::Td7)
+        };
+        let mut a = agent(&config, 3, 1);
+        let mut rb = synthetic_replay(3, 1, 300, 2);
+        assert_eq!(a.end_episode(5, -10.0), 5); // checkpoint, best −10
+        for _ in 0..3 {
+            a.train(&mut rb); // the switch happens entering update 3: best −10 · 0.9 = −9
+        }
+        // −9.5 < −9: judged worse at once.
+        assert_eq!(a.end_episode(4, -9.5), 4);
+        // Now candidates need 3 episodes at ≥ −9 each.
+        assert_eq!(a.end_episode(4, -8.0), 0);
+        assert_eq!(a.end_episode(4, -8.5), 0);
+        let before = a.eval_policy_weights().unwrap();
+        assert_eq!(a.end_episode(4, -7.0), 12);
+        assert_eq!(a.eval_policy_weights().unwrap(), a.policy_weights());
+        assert_ne!(before, a.policy_weights());
     }
 }
