@@ -319,9 +319,7 @@ impl Learner<'_> {
             });
             return (0, false);
         }
-        for row in batch.rows.chunks_exact(row_len) {
-            self.replay.push_row(row);
-        }
+        self.replay.push_rows(&batch.rows);
         let n = (batch.rows.len() / row_len) as u64;
         self.outcome.env_steps += n;
         let ended = batch.rows.chunks_exact(row_len).last().is_some_and(|row| {
