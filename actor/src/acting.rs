@@ -10,7 +10,7 @@ use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
     PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig, TransitionBatch,
 };
-use sqt_envs::{make_env, Env, StepError, UnknownEnv};
+use sqt_envs::{make_env, Env, MakeEnvError, StepError};
 
 /// Seed-path tag of the evaluation episodes: every evaluation of a run replays the same
 /// `eval_episodes` start states (as `sfujim/TD3` re-seeds its eval env with `seed + 100`), and
@@ -69,9 +69,9 @@ impl ActorSettings {
 /// Why an actor stopped early.
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
-    /// The task name is not registered.
+    /// The task name is not registered, or its task file cannot be used.
     #[error(transparent)]
-    UnknownEnv(#[from] UnknownEnv),
+    MakeEnv(#[from] MakeEnvError),
     /// The learner stopped answering or went away.
     #[error("actor {actor_id}: {source}")]
     Transport {

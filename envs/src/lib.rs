@@ -2,8 +2,10 @@
 //! [`Env`] trait, and a registry that builds them by name.
 #![warn(missing_docs)]
 
+pub mod check;
 mod env;
 pub mod inverted_pendulum;
+pub mod locomotion;
 pub mod pendulum;
 mod physics;
 mod registry;
@@ -12,5 +14,6 @@ mod tests;
 
 pub use env::{check_action, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
+pub use locomotion::{Locomotion, TaskFile, TaskFileError};
 pub use pendulum::Pendulum;
-pub use registry::{make_env, UnknownEnv, ENV_NAMES};
+pub use registry::{make_env, MakeEnvError, UnknownEnv, ENV_NAMES, MJCF_PREFIX};

@@ -1,28 +1,53 @@
 //! Tasks by name.
 
+use std::path::Path;
+
+use crate::locomotion::{Locomotion, TaskFileError};
 use crate::{Env, InvertedPendulum, Pendulum};
 
-/// Every registered task name.
-pub const ENV_NAMES: &[&str] = &["pendulum", "inverted-pendulum"];
+/// Every registered task name. `mjcf:PATH` (a task file, see [`Locomotion`]) is accepted too.
+pub const ENV_NAMES: &[&str] = &["pendulum", "inverted-pendulum", "hopper"];
+
+/// Prefix of an env name that names a task file instead of a registered task.
+pub const MJCF_PREFIX: &str = "mjcf:";
 
 /// A task name the registry does not know.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("unknown env `{name}`; known envs: {}", ENV_NAMES.join(", "))]
+#[error("unknown env `{name}`; known envs: {}, or mjcf:PATH for a task file", ENV_NAMES.join(", "))]
 pub struct UnknownEnv {
     /// The name asked for.
     pub name: String,
 }
 
-/// Builds the task called `name`.
+/// Why [`make_env`] could not build a task.
+#[derive(Debug, thiserror::Error)]
+pub enum MakeEnvError {
+    /// No registered task has that name.
+    #[error(transparent)]
+    Unknown(#[from] UnknownEnv),
+    /// `mjcf:PATH`: the task file or its model cannot be used.
+    #[error(transparent)]
+    TaskFile(#[from] TaskFileError),
+}
+
+/// Builds the task called `name`, or the task of the task file `PATH` for `mjcf:PATH`.
 ///
 /// # Errors
-/// [`UnknownEnv`] if no task has that name.
-pub fn make_env(name: &str) -> Result<Box<dyn Env>, UnknownEnv> {
+/// [`MakeEnvError::Unknown`] if no task has that name, [`MakeEnvError::TaskFile`] if a task
+/// file cannot be used.
+pub fn make_env(name: &str) -> Result<Box<dyn Env>, MakeEnvError> {
+    if let Some(path) = name.strip_prefix(MJCF_PREFIX) {
+        return Ok(Box::new(Locomotion::from_task_file(Path::new(path))?));
+    }
     match name {
         crate::pendulum::NAME => Ok(Box::new(Pendulum::new())),
         crate::inverted_pendulum::NAME => Ok(Box::new(InvertedPendulum::new())),
-        _ => Err(UnknownEnv {
-            name: name.to_owned(),
-        }),
+        _ => match Locomotion::builtin(name) {
+            Some(env) => Ok(Box::new(env)),
+            None => Err(UnknownEnv {
+                name: name.to_owned(),
+            }
+            .into()),
+        },
     }
 }

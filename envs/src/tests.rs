@@ -83,14 +83,18 @@ fn specs_have_the_gymnasium_dims_and_bounds() {
 
 #[test]
 fn unknown_env_lists_the_known_ones() {
-    let err = make_env("hopper").err().expect("hopper is not registered");
-    assert_eq!(err.name, "hopper");
+    let err = make_env("hoppr").err().expect("hoppr is not registered");
+    let crate::MakeEnvError::Unknown(unknown) = &err else {
+        panic!("{err:?}");
+    };
+    assert_eq!(unknown.name, "hoppr");
     let msg = err.to_string();
-    assert!(msg.contains("unknown env `hopper`"), "{msg}");
+    assert!(msg.contains("unknown env `hoppr`"), "{msg}");
     assert!(
-        msg.contains("pendulum") && msg.contains("inverted-pendulum"),
+        msg.contains("pendulum") && msg.contains("inverted-pendulum") && msg.contains("hopper"),
         "{msg}"
     );
+    assert!(msg.contains("mjcf:PATH"), "{msg}");
 }
 
 #[test]

@@ -1,0 +1,39 @@
+<!-- sqt's one-legged hopper: the Gymnasium Hopper-v5 robot, written for sqt from the
+     numbers in reference/environments.md §2.2 (a capsule chain of density 1000, planar root,
+     three hinges about -y with damping 1 and armature 1, motors of gear 200). -->
+<mujoco model="sqt-hopper">
+  <compiler angle="degree" inertiafromgeom="true"/>
+  <option timestep="0.002"/>
+  <default>
+    <joint limited="true" damping="1" armature="1"/>
+    <geom type="capsule" contype="1" conaffinity="1" density="1000" friction="0.9"/>
+  </default>
+  <worldbody>
+    <body name="torso" pos="0 0 1.25">
+      <joint name="rootx" type="slide" axis="1 0 0" pos="0 0 -1.25" limited="false" damping="0" armature="0"/>
+      <joint name="rootz" type="slide" axis="0 0 1" pos="0 0 -1.25" ref="1.25" limited="false" damping="0" armature="0"/>
+      <joint name="rooty" type="hinge" axis="0 1 0" limited="false" damping="0" armature="0"/>
+      <geom name="torso_geom" fromto="0 0 0.2 0 0 -0.2" size="0.05"/>
+      <!-- hip at z 1.05 -->
+      <body name="thigh" pos="0 0 -0.2">
+        <joint name="thigh_joint" type="hinge" axis="0 -1 0" range="-150 0"/>
+        <geom name="thigh_geom" fromto="0 0 0 0 0 -0.45" size="0.05"/>
+        <!-- knee at z 0.6 -->
+        <body name="leg" pos="0 0 -0.45">
+          <joint name="leg_joint" type="hinge" axis="0 -1 0" range="-150 0"/>
+          <geom name="leg_geom" fromto="0 0 0 0 0 -0.5" size="0.04"/>
+          <!-- ankle at z 0.1; the foot reaches from x -0.13 to 0.26 -->
+          <body name="foot" pos="0 0 -0.5">
+            <joint name="foot_joint" type="hinge" axis="0 -1 0" range="-45 45"/>
+            <geom name="foot_geom" fromto="-0.13 0 0 0.26 0 0" size="0.06" friction="2.0"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="thigh_joint" gear="200" ctrllimited="true" ctrlrange="-1 1"/>
+    <motor joint="leg_joint" gear="200" ctrllimited="true" ctrlrange="-1 1"/>
+    <motor joint="foot_joint" gear="200" ctrllimited="true" ctrlrange="-1 1"/>
+  </actuator>
+</mujoco>

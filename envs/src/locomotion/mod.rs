@@ -1,0 +1,708 @@
+//! Gymnasium-v5 locomotion tasks (Hopper, Walker2d, HalfCheetah, Swimmer, Ant) on rapier3d:
+//! an MJCF robot loaded with `rapier3d-mjcf` as one multibody, driven by a [`TaskFile`].
+//!
+//! Why MJCF files and not robots built in Rust: the loader turns an MJCF body tree into a
+//! rapier multibody with the geoms' masses and inertias, the joints' damping, armature,
+//! springs and limits, and the actuators' gears and control ranges, and it reports
+//! MuJoCo's generalized-coordinate order (`qpos_dofs`). So one code path serves every
+//! built-in task and any robot a user brings (`mjcf:PATH`), and the cross-check against
+//! Gymnasium's own files is a comparison of two loads (see the tests). The project's model
+//! files are `envs/models/*.xml`, written from the numbers in `reference/environments.md`.
+//!
+//! Semantics, per env step (Gymnasium's `MujocoEnv.step` with `frame_skip`):
+//!
+//! - the action is clipped to the actuators' control ranges; each hinge actuator applies
+//!   `gear·ctrl` as an equal and opposite torque pair on the joint's two bodies, which rapier
+//!   maps through Jᵀ to exactly that generalized force (environments.md §4.4 A);
+//!   re-applied every physics step, because the joint axis moves with the parent;
+//! - `frame_skip` physics steps of the model's timestep, each with the task's rapier
+//!   substeps; Swimmer's inertia-box fluid forces are recomputed every physics step;
+//! - `vx` is the finite difference of `qpos[0]` (or of the centre of mass) over the env dt;
+//!   reward `forward·vx + healthy·[healthy] − ctrl·‖a‖² − contact cost`;
+//! - terminated when the health rule fails; truncated after `max_episode_steps`;
+//! - obs `qpos[skip..]` then `qvel` (optionally clipped), then the contact forces if asked.
+//!
+//! Generalized coordinates follow MuJoCo: a hinge's qpos is its angle plus its `ref`, a
+//! slide's its displacement plus `ref`; a free root has position, quaternion (w, x, y, z),
+//! the world-frame velocity of the body origin and the body-frame angular velocity.
+
+mod fluid;
+mod task;
+
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use rapier3d::prelude::*;
+use rapier3d_mjcf::{MjcfDofKind, MjcfLoaderOptions, MjcfMultibodyOptions, MjcfRobot};
+use sqt_common::EnvSpec;
+
+use crate::physics::{Sets, World};
+use crate::{check_action, Env, Step, StepError};
+pub use task::{
+    Fluid, Forward, Healthy, Noise, Physics, RewardWeights, TaskFile, TaskFileError,
+};
+
+/// One MuJoCo joint's slot in qpos/qvel.
+#[derive(Clone, Copy, Debug)]
+enum Slot {
+    /// A free root: 7 qpos, 6 qvel.
+    Free { body: RigidBodyHandle },
+    /// A hinge (coordinate 3) or slide (coordinate 0) with its MuJoCo `ref`.
+    Scalar {
+        joint: MultibodyJointHandle,
+        coord: usize,
+        reference: f32,
+    },
+}
+
+/// A hinge motor: `gear·ctrl` about the joint axis.
+#[derive(Clone, Copy, Debug)]
+struct Motor {
+    parent: RigidBodyHandle,
+    child: RigidBodyHandle,
+    /// The hinge axis in the parent body's frame.
+    local_axis: Vector,
+    gear: f32,
+}
+
+/// A built-in task's embedded files.
+struct Builtin {
+    name: &'static str,
+    task: &'static str,
+    model: &'static str,
+}
+
+const BUILTINS: &[Builtin] = &[
+    Builtin {
+        name: "hopper",
+        task: include_str!("../../models/hopper.toml"),
+        model: include_str!("../../models/hopper.xml"),
+    },
+];
+
+/// Names of the built-in locomotion tasks.
+pub fn builtin_names() -> impl Iterator<Item = &'static str> {
+    BUILTINS.iter().map(|b| b.name)
+}
+
+/// A locomotion task on a rapier multibody loaded from MJCF.
+pub struct Locomotion {
+    spec: EnvSpec,
+    task: TaskFile,
+    world: World,
+    slots: Vec<Slot>,
+    nq: usize,
+    nv: usize,
+    motors: Vec<Motor>,
+    /// Every body of the robot with mass, and its mass (centre of mass, fluid).
+    massive: Vec<(RigidBodyHandle, f32)>,
+    /// Bodies whose forces and torques are written each physics step.
+    driven: Vec<RigidBodyHandle>,
+    fluid: Vec<fluid::FluidBody>,
+    torso: RigidBodyHandle,
+    qpos: Vec<f32>,
+    qvel: Vec<f32>,
+    steps: u32,
+    live: bool,
+}
+
+impl Locomotion {
+    /// Builds the built-in task `name`, or `None` if there is none of that name.
+    ///
+    /// # Panics
+    /// If an embedded model or task file is broken (a test loads every one).
+    pub fn builtin(name: &str) -> Option<Self> {
+        let b = BUILTINS.iter().find(|b| b.name == name)?;
+        let path = PathBuf::from(format!("envs/models/{}.toml", b.name));
+        let task = TaskFile::parse(b.task, &path).expect("embedded task file parses");
+        Some(Self::from_mjcf_str(task, b.model, Path::new(".")).expect("embedded model loads"))
+    }
+
+    /// Builds the task of the task file at `path` (`--env mjcf:PATH`); its `model` is read
+    /// relative to the task file's folder.
+    ///
+    /// # Errors
+    /// [`TaskFileError`] if either file cannot be read or parsed, or they do not fit.
+    pub fn from_task_file(path: &Path) -> Result<Self, TaskFileError> {
+        let task = TaskFile::read(path)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let model_path = dir.join(&task.model);
+        let xml = std::fs::read_to_string(&model_path).map_err(|source| TaskFileError::Read {
+            path: model_path.clone(),
+            source,
+        })?;
+        Self::from_mjcf_str(task, &xml, dir).map_err(|e| match e {
+            TaskFileError::Model { message, .. } => TaskFileError::Model {
+                path: model_path,
+                message,
+            },
+            e => e,
+        })
+    }
+
+    /// Builds a task from a parsed task file and the MJCF text of its model.
+    ///
+    /// # Errors
+    /// [`TaskFileError::Model`] if the MJCF does not load, [`TaskFileError::Mismatch`] if the
+    /// task names a torso or qpos index the model lacks, or the model has an actuator other
+    /// than a motor on a hinge.
+    pub fn from_mjcf_str(task: TaskFile, xml: &str, base_dir: &Path) -> Result<Self, TaskFileError> {
+        let mismatch = |message: String| TaskFileError::Mismatch {
+            task: task.name.clone(),
+            message,
+        };
+        let (robot, model) = MjcfRobot::from_str(xml, MjcfLoaderOptions::default(), base_dir)
+            .map_err(|e| TaskFileError::Model {
+                path: task.model.clone(),
+                message: format!("{e:#}"),
+            })?;
+        let timestep = task.physics.timestep.unwrap_or(model.option.timestep as f32);
+        let torso_idx = *robot.body_name_to_idx.get(&task.torso).ok_or_else(|| {
+            mismatch(format!(
+                "the model has no body `{}` (the task file's `torso`)",
+                task.torso
+            ))
+        })?;
+        let gravity = robot.gravity;
+        let qpos_dofs = robot.qpos_dofs.clone();
+        let joints_meta: Vec<_> = robot.joints.iter().map(|j| (j.link1, j.link2)).collect();
+        let joint_damping: Vec<f32> = robot.joints.iter().map(|j| j.damping_per_dof).collect();
+        let actuators = robot.actuators.clone();
+        let body_meta: Vec<_> = robot
+            .bodies
+            .iter()
+            .map(|b| (b.is_intermediate, b.mass))
+            .collect();
+
+        let mut sets = Sets::new();
+        let options = if task.physics.self_collisions {
+            MjcfMultibodyOptions::empty()
+        } else {
+            MjcfMultibodyOptions::DISABLE_SELF_CONTACTS
+        };
+        let handles = robot.insert_using_multibody_joints(
+            &mut sets.bodies,
+            &mut sets.colliders,
+            &mut sets.multibody_joints,
+            &mut sets.impulse_joints,
+            options,
+        );
+        // MuJoCo combines frictions by max; rapier's default is the average.
+        for bh in handles.bodies.iter().flatten() {
+            for c in &bh.colliders {
+                sets.colliders[c.handle].set_friction_combine_rule(CoefficientCombineRule::Max);
+            }
+            sets.bodies[bh.body].enable_ccd(false);
+        }
+        if let Some(friction) = task.physics.floor_friction {
+            // A separate fixed body: a floor collider on the world body, which anchors the
+            // root joints, would lose its contacts with the torso (environments.md §1.7).
+            let floor = sets.bodies.insert(RigidBodyBuilder::fixed());
+            sets.colliders.insert_with_parent(
+                ColliderBuilder::cuboid(500.0, 500.0, 0.5)
+                    .translation(Vector::new(0.0, 0.0, -0.5))
+                    .friction(friction)
+                    .friction_combine_rule(CoefficientCombineRule::Max),
+                floor,
+                &mut sets.bodies,
+            );
+        }
+
+        let body_handle = |i: usize| handles.bodies.get(i).and_then(|b| b.as_ref()).map(|b| b.body);
+        let mut slots = Vec::new();
+        let (mut nq, mut nv) = (0, 0);
+        for dof in &qpos_dofs {
+            nq += dof.kind.qpos_width();
+            nv += dof.kind.qvel_width();
+            let slot = match dof.kind {
+                MjcfDofKind::Free => Slot::Free {
+                    body: body_handle(dof.body)
+                        .ok_or_else(|| mismatch("the free root has no body".into()))?,
+                },
+                MjcfDofKind::Hinge | MjcfDofKind::Slide => {
+                    let joint = dof
+                        .joint
+                        .and_then(|j| handles.joints.get(j))
+                        .and_then(|j| j.joint)
+                        .ok_or_else(|| mismatch("a joint of the model was dropped".into()))?;
+                    Slot::Scalar {
+                        joint,
+                        coord: if dof.kind == MjcfDofKind::Hinge { 3 } else { 0 },
+                        reference: dof.reference,
+                    }
+                }
+                MjcfDofKind::Ball => {
+                    return Err(mismatch(
+                        "ball joints are not supported; use three hinges".into(),
+                    ))
+                }
+            };
+            slots.push(slot);
+        }
+
+        let mut motors = Vec::new();
+        let mut action_low = Vec::new();
+        let mut action_high = Vec::new();
+        for (i, a) in actuators.iter().enumerate() {
+            let what = a.actuator.name.clone().unwrap_or_else(|| format!("#{i}"));
+            let j = a.joint_index.ok_or_else(|| {
+                mismatch(format!("actuator {what} does not drive a joint of the model"))
+            })?;
+            let jh = handles.joints[j]
+                .joint
+                .ok_or_else(|| mismatch(format!("actuator {what}: its joint was dropped")))?;
+            let (mb, link) = sets.multibody_joints.get(jh).expect("inserted joint");
+            let data = &mb.link(link).expect("link of a live joint").joint().data;
+            let hinge = data.locked_axes == JointAxesMask::LOCKED_REVOLUTE_AXES;
+            let gainprm = a.actuator.gainprm.first().copied().unwrap_or(1.0);
+            let is_motor = a.actuator.biasprm.iter().all(|b| *b == 0.0) && gainprm == 1.0;
+            if !hinge || !is_motor {
+                return Err(mismatch(format!(
+                    "actuator {what}: only <motor> actuators on hinge joints are supported"
+                )));
+            }
+            let (link1, link2) = joints_meta[j];
+            motors.push(Motor {
+                parent: body_handle(link1).expect("joint parent inserted"),
+                child: body_handle(link2).expect("joint child inserted"),
+                local_axis: data.local_frame1.rotation * Vector::X,
+                gear: a.actuator.gear[0] as f32,
+            });
+            let range = a.actuator.ctrl_range.unwrap_or([-1.0, 1.0]);
+            action_low.push(range[0] as f32);
+            action_high.push(range[1] as f32);
+        }
+
+        let mut massive = Vec::new();
+        for (i, &(intermediate, mass)) in body_meta.iter().enumerate() {
+            if let (false, Some(h)) = (intermediate, body_handle(i)) {
+                if mass > 0.0 {
+                    massive.push((h, mass));
+                }
+            }
+        }
+        let torso = body_handle(torso_idx).ok_or_else(|| mismatch("torso not inserted".into()))?;
+        let mut driven: Vec<RigidBodyHandle> =
+            motors.iter().flat_map(|m| [m.parent, m.child]).collect();
+
+        // Mass properties now, forward kinematics so roots count their DoFs right.
+        for (_, rb) in sets.bodies.iter_mut() {
+            rb.recompute_mass_properties_from_colliders(&sets.colliders);
+        }
+        let mut mb_ids = Vec::new();
+        for (h, _) in sets.bodies.iter() {
+            if let Some(l) = sets.multibody_joints.rigid_body_link(h) {
+                if !mb_ids.contains(&l.multibody) {
+                    mb_ids.push(l.multibody);
+                }
+            }
+        }
+        for id in mb_ids {
+            let mb = sets.multibody_joints.get_multibody_mut(id).expect("live");
+            mb.forward_kinematics(&sets.bodies, true);
+            mb.update_rigid_bodies(&mut sets.bodies, true);
+        }
+        // The loader leaves rapier's default angular damping of 0.1 on hinges declared with
+        // damping 0 (environments.md §4.10); put MuJoCo's values back on every scalar DoF.
+        for (slot, dof) in slots.iter().zip(&qpos_dofs) {
+            if let (Slot::Scalar { joint, .. }, Some(j)) = (*slot, dof.joint) {
+                let (mb, link) = sets.multibody_joints.get_mut(joint).expect("live");
+                let a = mb.link(link).expect("live").assembly_id();
+                mb.damping_mut()[a] = joint_damping[j];
+            }
+        }
+        for slot in &slots {
+            if let Slot::Free { body } = *slot {
+                let (mb, _) = multibody_of(&mut sets, body);
+                for k in 0..6 {
+                    mb.damping_mut()[k] = 0.0;
+                }
+            }
+        }
+
+        let fluid = match &task.fluid {
+            Some(_) => massive
+                .iter()
+                .map(|&(h, _)| fluid::FluidBody::new(h, &sets.bodies[h]))
+                .collect(),
+            None => Vec::new(),
+        };
+        if !fluid.is_empty() {
+            driven.extend(fluid.iter().map(|f| f.body));
+        }
+        driven.sort_by_key(|h| h.0.into_raw_parts());
+        driven.dedup();
+
+        let mut params = IntegrationParameters {
+            dt: timestep,
+            num_solver_iterations: task.physics.substeps,
+            ..IntegrationParameters::default()
+        };
+        if let Some(f) = task.physics.contact_natural_frequency {
+            params.contact_softness.natural_frequency = f;
+        }
+        if let Some(z) = task.physics.contact_damping_ratio {
+            params.contact_softness.damping_ratio = z;
+        }
+        for &(index, ..) in task.healthy.iter().flat_map(|h| &h.qpos_ranges) {
+            if index >= nq {
+                return Err(mismatch(format!(
+                    "healthy.qpos_ranges names qpos[{index}] but the model has {nq} qpos"
+                )));
+            }
+        }
+        if task.obs_skip_qpos > nq {
+            return Err(mismatch(format!(
+                "obs_skip_qpos is {} but the model has {nq} qpos",
+                task.obs_skip_qpos
+            )));
+        }
+        let obs_dim = nq - task.obs_skip_qpos + nv;
+        let spec = EnvSpec {
+            name: task.name.clone(),
+            obs_dim,
+            act_dim: motors.len(),
+            action_low,
+            action_high,
+            max_episode_steps: task.max_episode_steps,
+            dt: timestep * task.frame_skip as f32,
+            default_start_steps: task.start_steps,
+        };
+        let world = World::new(sets, params, gravity);
+        Ok(Self {
+            spec,
+            task,
+            world,
+            slots,
+            nq,
+            nv,
+            motors,
+            massive,
+            driven,
+            fluid,
+            torso,
+            qpos: vec![0.0; nq],
+            qvel: vec![0.0; nv],
+            steps: 0,
+            live: false,
+        })
+    }
+
+    /// The task file this env runs.
+    pub fn task(&self) -> &TaskFile {
+        &self.task
+    }
+
+    /// Generalized coordinates in MuJoCo's order.
+    pub fn qpos(&self) -> &[f32] {
+        &self.qpos
+    }
+
+    /// Generalized velocities in MuJoCo's order.
+    pub fn qvel(&self) -> &[f32] {
+        &self.qvel
+    }
+
+    /// Number of generalized velocities (MuJoCo's `nv`).
+    pub fn nv(&self) -> usize {
+        self.nv
+    }
+
+    /// Total mass of the robot (kg).
+    pub fn total_mass(&self) -> f32 {
+        self.massive.iter().map(|&(_, m)| m).sum()
+    }
+
+    /// The world z component of the torso's z axis: 1 upright, below 0 flipped (HalfCheetah's
+    /// "lying on its back", |pitch| > 90°).
+    pub fn torso_up_z(&self) -> f32 {
+        (*self.world.sets.bodies[self.torso].rotation() * Vector::Z).z
+    }
+
+    /// Reads qpos and qvel from the multibody.
+    fn read_state(&mut self) {
+        let s = &self.world.sets;
+        let (mut iq, mut iv) = (0, 0);
+        for slot in &self.slots {
+            match *slot {
+                Slot::Free { body } => {
+                    let rb = &s.bodies[body];
+                    let (mb, link) = multibody_of_ref(s, body);
+                    let a = mb.link(link).expect("live").assembly_id();
+                    let v = mb.generalized_velocity();
+                    let com_vel = Vector::new(v[a], v[a + 1], v[a + 2]);
+                    let angvel = Vector::new(v[a + 3], v[a + 4], v[a + 5]);
+                    let origin = rb.translation();
+                    let rot = *rb.rotation();
+                    let origin_vel = com_vel + angvel.cross(origin - rb.center_of_mass());
+                    let local_angvel = rot.inverse() * angvel;
+                    self.qpos[iq..iq + 7].copy_from_slice(&[
+                        origin.x, origin.y, origin.z, rot.w, rot.x, rot.y, rot.z,
+                    ]);
+                    self.qvel[iv..iv + 3].copy_from_slice(&origin_vel.to_array());
+                    self.qvel[iv + 3..iv + 6].copy_from_slice(&local_angvel.to_array());
+                    iq += 7;
+                    iv += 6;
+                }
+                Slot::Scalar {
+                    joint,
+                    coord,
+                    reference,
+                } => {
+                    let (mb, link) = s.multibody_joints.get(joint).expect("live");
+                    let l = mb.link(link).expect("live");
+                    self.qpos[iq] = l.joint().coords()[coord] + reference;
+                    self.qvel[iv] = mb.generalized_velocity()[l.assembly_id()];
+                    iq += 1;
+                    iv += 1;
+                }
+            }
+        }
+    }
+
+    /// Starts an episode from the post-construction state (MuJoCo's `qpos0`, zero velocity)
+    /// moved by `dqpos` (added to qpos; a free root's quaternion is renormalized) with
+    /// velocities `qvel`.
+    ///
+    /// # Panics
+    /// If the lengths are not `nq` and `nv`.
+    pub fn reset_to(&mut self, dqpos: &[f32], qvel: &[f32]) -> Vec<f32> {
+        assert_eq!((dqpos.len(), qvel.len()), (self.nq, self.nv));
+        self.world.restore();
+        let sets = &mut self.world.sets;
+        let (mut iq, mut iv) = (0, 0);
+        let mut roots = Vec::new();
+        for slot in &self.slots {
+            match *slot {
+                Slot::Free { body } => {
+                    let rot = *sets.bodies[body].rotation();
+                    let d = &dqpos[iq..iq + 7];
+                    let q = Rotation::from_xyzw(
+                        rot.x + d[4],
+                        rot.y + d[5],
+                        rot.z + d[6],
+                        rot.w + d[3],
+                    )
+                    .normalize();
+                    let turn = (q * rot.inverse()).to_scaled_axis();
+                    let (mb, link) = multibody_of(sets, body);
+                    mb.link_mut(link)
+                        .expect("live")
+                        .joint
+                        .apply_displacement(&[d[0], d[1], d[2], turn.x, turn.y, turn.z]);
+                    roots.push((body, iv));
+                    iq += 7;
+                    iv += 6;
+                }
+                Slot::Scalar { joint, .. } => {
+                    let (mb, link) = sets.multibody_joints.get_mut(joint).expect("live");
+                    let l = mb.link_mut(link).expect("live");
+                    let a = l.assembly_id();
+                    l.joint.apply_displacement(&[dqpos[iq]]);
+                    mb.generalized_velocity_mut()[a] = qvel[iv];
+                    iq += 1;
+                    iv += 1;
+                }
+            }
+        }
+        let mut synced = Vec::new();
+        for (h, _) in sets.bodies.iter() {
+            if let Some(l) = sets.multibody_joints.rigid_body_link(h) {
+                if !synced.contains(&l.multibody) {
+                    synced.push(l.multibody);
+                }
+            }
+        }
+        for id in synced {
+            let mb = sets.multibody_joints.get_multibody_mut(id).expect("live");
+            mb.forward_kinematics(&sets.bodies, true);
+            mb.update_rigid_bodies(&mut sets.bodies, true);
+        }
+        // A free root's qvel is the body origin's world velocity and the body-frame angular
+        // velocity; rapier's root DoFs are the centre of mass's velocity and the world-frame
+        // angular velocity.
+        for (body, iv) in roots {
+            let rb = &sets.bodies[body];
+            let rot = *rb.rotation();
+            let offset = rb.center_of_mass() - rb.translation();
+            let angvel = rot * Vector::from_slice(&qvel[iv + 3..iv + 6]);
+            let com_vel = Vector::from_slice(&qvel[iv..iv + 3]) + angvel.cross(offset);
+            let (mb, link) = multibody_of(sets, body);
+            let a = mb.link(link).expect("live").assembly_id();
+            let mut v = mb.generalized_velocity_mut();
+            for k in 0..3 {
+                v[a + k] = com_vel[k];
+                v[a + 3 + k] = angvel[k];
+            }
+        }
+        self.steps = 0;
+        self.live = true;
+        self.read_state();
+        self.observation()
+    }
+
+    fn observation(&self) -> Vec<f32> {
+        let mut obs = Vec::with_capacity(self.spec.obs_dim);
+        obs.extend_from_slice(&self.qpos[self.task.obs_skip_qpos..]);
+        match self.task.obs_clip_qvel {
+            Some(c) => obs.extend(self.qvel.iter().map(|v| v.clamp(-c, c))),
+            None => obs.extend_from_slice(&self.qvel),
+        }
+        obs
+    }
+
+    /// The x that forward progress is measured on.
+    fn forward_x(&self) -> f32 {
+        match self.task.forward {
+            Forward::Qpos0 => self.qpos[0],
+            Forward::Com => {
+                let (mut mx, mut m) = (0.0, 0.0);
+                for &(h, mass) in &self.massive {
+                    mx += mass * self.world.sets.bodies[h].center_of_mass().x;
+                    m += mass;
+                }
+                mx / m
+            }
+        }
+    }
+
+    fn is_healthy(&self) -> bool {
+        let Some(rule) = &self.task.healthy else {
+            return true;
+        };
+        let finite = self.qpos.iter().chain(&self.qvel).all(|v| v.is_finite());
+        let in_ranges = rule
+            .qpos_ranges
+            .iter()
+            .all(|&(i, lo, hi)| lo < self.qpos[i] && self.qpos[i] < hi);
+        let in_state = rule.state_abs_max.is_none_or(|m| {
+            self.qpos[rule.state_from..]
+                .iter()
+                .chain(&self.qvel)
+                .all(|v| v.abs() < m)
+        });
+        finite && in_ranges && in_state
+    }
+
+    /// Writes this physics step's actuator torques and fluid forces.
+    fn apply_forces(&mut self, ctrl: &[f32]) {
+        let bodies = &mut self.world.sets.bodies;
+        for &h in &self.driven {
+            let rb = &mut bodies[h];
+            rb.reset_torques(false);
+            rb.reset_forces(false);
+        }
+        for (m, &c) in self.motors.iter().zip(ctrl) {
+            let axis = *bodies[m.parent].rotation() * m.local_axis;
+            let torque = axis * (m.gear * c);
+            bodies[m.child].add_torque(torque, true);
+            bodies[m.parent].add_torque(-torque, true);
+        }
+        if let Some(f) = &self.task.fluid {
+            for fb in &self.fluid {
+                fb.apply(&mut bodies[fb.body], f);
+            }
+        }
+    }
+}
+
+fn multibody_of(sets: &mut Sets, body: RigidBodyHandle) -> (&mut Multibody, usize) {
+    let l = *sets
+        .multibody_joints
+        .rigid_body_link(body)
+        .expect("robot body is a multibody link");
+    (
+        sets.multibody_joints
+            .get_multibody_mut(l.multibody)
+            .expect("live"),
+        l.id,
+    )
+}
+
+fn multibody_of_ref(sets: &Sets, body: RigidBodyHandle) -> (&Multibody, usize) {
+    let l = sets
+        .multibody_joints
+        .rigid_body_link(body)
+        .expect("robot body is a multibody link");
+    (
+        sets.multibody_joints.get_multibody(l.multibody).expect("live"),
+        l.id,
+    )
+}
+
+impl Env for Locomotion {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let s = self.task.reset_qpos_noise;
+        let dq: Vec<f32> = (0..self.nq)
+            .map(|_| if s > 0.0 { rng.random_range(-s..s) } else { 0.0 })
+            .collect();
+        let s = self.task.reset_qvel_noise;
+        let v: Vec<f32> = (0..self.nv)
+            .map(|_| match self.task.reset_qvel_noise_kind {
+                _ if s == 0.0 => 0.0,
+                Noise::Uniform => rng.random_range(-s..s),
+                Noise::Normal => s * rng.sample::<f32, _>(StandardNormal),
+            })
+            .collect();
+        self.reset_to(&dq, &v)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step, StepError> {
+        check_action(&self.spec, action)?;
+        if !self.live {
+            return Err(StepError::NeedsReset {
+                env: self.spec.name.clone(),
+            });
+        }
+        let ctrl: Vec<f32> = action
+            .iter()
+            .enumerate()
+            .map(|(i, a)| a.clamp(self.spec.action_low[i], self.spec.action_high[i]))
+            .collect();
+        let x_before = self.forward_x();
+        for _ in 0..self.task.frame_skip {
+            self.apply_forces(&ctrl);
+            self.world.step();
+        }
+        self.read_state();
+        let vx = (self.forward_x() - x_before) / self.spec.dt;
+        let healthy = self.is_healthy();
+        let w = &self.task.reward;
+        let ctrl_cost = w.ctrl * ctrl.iter().map(|a| a * a).sum::<f32>();
+        let mut reward = w.forward * vx - ctrl_cost;
+        if healthy {
+            reward += w.healthy;
+        }
+        // A non-finite state ends the episode even for tasks without a health rule, and its
+        // observation is zeroed, so a blown-up simulation never feeds NaN to a learner.
+        let finite = self.qpos.iter().chain(&self.qvel).all(|v| v.is_finite());
+        let terminated = !healthy || !finite;
+        self.steps += 1;
+        let truncated = self.steps >= self.spec.max_episode_steps;
+        self.live = !(terminated || truncated);
+        let mut obs = self.observation();
+        if !obs.iter().all(|v| v.is_finite()) {
+            obs.iter_mut().for_each(|v| {
+                if !v.is_finite() {
+                    *v = 0.0;
+                }
+            });
+        }
+        Ok(Step {
+            obs,
+            reward: if reward.is_finite() { reward } else { 0.0 },
+            terminated,
+            truncated,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,225 @@
+//! The task file: what turns an MJCF robot into a Gymnasium-style locomotion task (which
+//! coordinates are observed, how forward progress is measured, when the robot is healthy,
+//! the reward weights and the reset noise). The built-in tasks are task files too
+//! (`envs/models/*.toml`), so a user's own robot runs through the same code.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// How forward progress (the `vx` of the reward) is measured.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum Forward {
+    /// Finite difference of generalized coordinate `qpos[0]` (a root x slide, or the x of a
+    /// free root, which is the torso frame's x).
+    Qpos0,
+    /// Finite difference of the x of the mass-weighted centre of mass of all bodies
+    /// (Humanoid).
+    Com,
+}
+
+/// Noise distribution for the initial generalized velocities.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum Noise {
+    /// U(−s, s).
+    Uniform,
+    /// s·N(0, 1).
+    Normal,
+}
+
+/// Reward weights: `forward·vx + healthy·[healthy] − ctrl·‖a‖² − min(contact·Σclip(f)², cap)`.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RewardWeights {
+    /// Weight of the forward velocity.
+    pub forward: f32,
+    /// Paid each step while healthy (Gymnasium v5: only while healthy).
+    #[serde(default)]
+    pub healthy: f32,
+    /// Weight of the squared action norm.
+    pub ctrl: f32,
+    /// Weight of the squared external contact forces ([`TaskFile::contact_forces`]).
+    #[serde(default)]
+    pub contact: f32,
+    /// Upper bound of the contact cost (Humanoid: 10); none if absent.
+    #[serde(default)]
+    pub contact_cost_max: Option<f32>,
+}
+
+/// When the robot is healthy; an unhealthy state terminates the episode.
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Healthy {
+    /// `(qpos index, low, high)`: healthy while low < qpos[index] < high (Hopper: the root z
+    /// at index 1 above 0.7, the pitch at index 2 within ±0.2).
+    #[serde(default)]
+    pub qpos_ranges: Vec<(usize, f32, f32)>,
+    /// Healthy only while every element of `qpos[state_from..]` and all of `qvel` lies
+    /// strictly inside ±`state_abs_max` (Hopper: from index 2, 100).
+    #[serde(default)]
+    pub state_abs_max: Option<f32>,
+    /// First qpos index checked against `state_abs_max`.
+    #[serde(default)]
+    pub state_from: usize,
+}
+
+/// Inertia-box fluid model of MuJoCo (Swimmer), applied as body forces.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Fluid {
+    /// Medium density ρ (kg/m³).
+    pub density: f32,
+    /// Medium viscosity μ (Pa·s).
+    pub viscosity: f32,
+}
+
+/// Rapier settings that stand in for MuJoCo's solver.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Physics {
+    /// Rapier substeps per physics step (`num_solver_iterations`); default 4.
+    #[serde(default = "default_substeps")]
+    pub substeps: usize,
+    /// Physics timestep (s); default: the model's `<option timestep>`.
+    #[serde(default)]
+    pub timestep: Option<f32>,
+    /// Friction of the floor added at z = 0 (MuJoCo combines frictions by max); no floor if
+    /// absent.
+    #[serde(default)]
+    pub floor_friction: Option<f32>,
+    /// Rapier contact softness: natural frequency (Hz) of the contact spring; rapier's default
+    /// if absent.
+    #[serde(default)]
+    pub contact_natural_frequency: Option<f32>,
+    /// Rapier contact softness: damping ratio; rapier's default if absent.
+    #[serde(default)]
+    pub contact_damping_ratio: Option<f32>,
+    /// Whether links of the robot collide with each other (MuJoCo: yes for Hopper and
+    /// Humanoid, whose geoms have conaffinity 1; no for Walker2d, HalfCheetah and Ant).
+    #[serde(default)]
+    pub self_collisions: bool,
+}
+
+fn default_substeps() -> usize {
+    4
+}
+
+fn default_max_steps() -> u32 {
+    1000
+}
+
+fn default_start_steps() -> u64 {
+    25_000
+}
+
+/// A locomotion task, as read from a TOML task file.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TaskFile {
+    /// Task name (the env's `spec().name`).
+    pub name: String,
+    /// The MJCF model, relative to the task file's folder.
+    pub model: PathBuf,
+    /// Name of the torso body.
+    pub torso: String,
+    /// Physics steps per env step.
+    pub frame_skip: usize,
+    /// Episode length (truncation); default 1000.
+    #[serde(default = "default_max_steps")]
+    pub max_episode_steps: u32,
+    /// Random steps before learning; default 25,000.
+    #[serde(default = "default_start_steps")]
+    pub start_steps: u64,
+    /// Leading qpos entries left out of the observation (Gymnasium's
+    /// `exclude_current_positions_from_observation`: 1 for planar, 2 for 3D robots).
+    pub obs_skip_qpos: usize,
+    /// Clip the observed qvel to ±this (Hopper, Walker2d: 10).
+    #[serde(default)]
+    pub obs_clip_qvel: Option<f32>,
+    /// Append the external contact force of every body except the world (6 per body:
+    /// torque then force, clipped to ±1), as Ant-v5 does.
+    #[serde(default)]
+    pub contact_forces: bool,
+    /// How forward progress is measured.
+    pub forward: Forward,
+    /// Reward weights.
+    pub reward: RewardWeights,
+    /// Health rule; absent: never terminates.
+    #[serde(default)]
+    pub healthy: Option<Healthy>,
+    /// Half-width (uniform) of the noise added to every qpos at reset.
+    pub reset_qpos_noise: f32,
+    /// Scale of the noise added to every qvel at reset.
+    pub reset_qvel_noise: f32,
+    /// Distribution of the qvel noise.
+    pub reset_qvel_noise_kind: Noise,
+    /// Inertia-box fluid; absent: none.
+    #[serde(default)]
+    pub fluid: Option<Fluid>,
+    /// Rapier settings.
+    pub physics: Physics,
+}
+
+/// A task file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TaskFileError {
+    /// The task or model file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The task file is not valid TOML for a [`TaskFile`].
+    #[error("{path} is not a valid task file: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The TOML error (names the field).
+        message: String,
+    },
+    /// The MJCF model could not be loaded.
+    #[error("cannot load the MJCF model {path}: {message}")]
+    Model {
+        /// The model file.
+        path: PathBuf,
+        /// The loader's error.
+        message: String,
+    },
+    /// The model and the task file do not fit together.
+    #[error("{task}: {message}")]
+    Mismatch {
+        /// The task name.
+        task: String,
+        /// What does not fit and how to fix it.
+        message: String,
+    },
+}
+
+impl TaskFile {
+    /// Parses a task file's text; `path` only names it in errors.
+    ///
+    /// # Errors
+    /// [`TaskFileError::Parse`] naming the offending field.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, TaskFileError> {
+        toml::from_str(text).map_err(|e| TaskFileError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Reads and parses the task file at `path`.
+    ///
+    /// # Errors
+    /// [`TaskFileError::Read`] or [`TaskFileError::Parse`].
+    pub fn read(path: &Path) -> Result<Self, TaskFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| TaskFileError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+}
