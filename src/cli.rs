@@ -23,6 +23,27 @@ pub enum Command {
     /// Measure a component.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Roll out a fixed policy on a task and print one JSON line: mean and spread of episode
+    /// length and return, the flipped share (locomotion), env steps/s. For calibrating a
+    /// task against MuJoCo's figures, or a model of your own (`--env mjcf:PATH`).
+    EnvCheck(EnvCheckArgs),
+}
+
+/// `sqt env-check`.
+#[derive(Debug, clap::Args)]
+pub struct EnvCheckArgs {
+    /// A registered task, or `mjcf:PATH` for a task file.
+    #[arg(long)]
+    pub env: String,
+    /// `random` (uniform over the action box) or `zero`.
+    #[arg(long, default_value = "random")]
+    pub policy: String,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Episode i resets with seed S + i; random actions are drawn from S.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// `sqt bench`.

@@ -3,6 +3,7 @@
 
 mod bench;
 mod cli;
+mod env_check;
 mod train;
 
 use clap::Parser;
@@ -12,6 +13,7 @@ fn main() {
     let result = match cli.command {
         cli::Command::Train(args) => train::train(&args),
         cli::Command::Bench(cli::BenchCommand::Learner(args)) => bench::bench_learner(&args),
+        cli::Command::EnvCheck(args) => env_check::env_check(&args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

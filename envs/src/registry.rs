@@ -6,7 +6,14 @@ use crate::locomotion::{Locomotion, TaskFileError};
 use crate::{Env, InvertedPendulum, Pendulum};
 
 /// Every registered task name. `mjcf:PATH` (a task file, see [`Locomotion`]) is accepted too.
-pub const ENV_NAMES: &[&str] = &["pendulum", "inverted-pendulum", "hopper"];
+pub const ENV_NAMES: &[&str] = &[
+    "pendulum",
+    "inverted-pendulum",
+    "hopper",
+    "walker2d",
+    "half-cheetah",
+    "swimmer",
+];
 
 /// Prefix of an env name that names a task file instead of a registered task.
 pub const MJCF_PREFIX: &str = "mjcf:";

@@ -178,30 +178,28 @@ fn bad_actions_are_refused_and_leave_state_alone() {
     for name in ENV_NAMES {
         let mut a = make_env(name).unwrap();
         let mut b = make_env(name).unwrap();
+        let n = a.spec().act_dim;
         assert_eq!(a.reset(3), b.reset(3));
 
-        let err = a.step(&[0.1, 0.2]).unwrap_err();
+        let err = a.step(&vec![0.1; n + 1]).unwrap_err();
         assert!(
-            matches!(
-                err,
-                StepError::WrongActionDim {
-                    expected: 1,
-                    got: 2,
-                    ..
-                }
-            ),
+            matches!(err, StepError::WrongActionDim { expected, got, .. } if expected == n && got == n + 1),
             "{err:?}"
         );
         let msg = err.to_string();
         assert!(
-            msg.contains(name) && msg.contains("2 values") && msg.contains("1 dim"),
+            msg.contains(name)
+                && msg.contains(&format!("{} values", n + 1))
+                && msg.contains(&format!("{n} dim")),
             "{msg}"
         );
         assert!(a.step(&[]).is_err());
 
-        let err = a.step(&[f32::NAN]).unwrap_err();
+        let mut nan = vec![0.0; n];
+        nan[n - 1] = f32::NAN;
+        let err = a.step(&nan).unwrap_err();
         assert!(
-            matches!(err, StepError::NonFiniteAction { index: 0, .. }),
+            matches!(err, StepError::NonFiniteAction { index, .. } if index == n - 1),
             "{err:?}"
         );
         let msg = err.to_string();
@@ -209,20 +207,18 @@ fn bad_actions_are_refused_and_leave_state_alone() {
             msg.contains(name) && msg.contains("NaN") && msg.contains("not a finite"),
             "{msg}"
         );
-        let err = a.step(&[f32::INFINITY]).unwrap_err();
+        let err = a.step(&vec![f32::INFINITY; n]).unwrap_err();
         assert!(err.to_string().contains("inf"), "{err}");
 
         // The refused actions did not advance `a`: it still matches `b` bit for bit.
+        let act: Vec<f32> = a.spec().action_high.iter().map(|h| 0.3 * h).collect();
         for _ in 0..3 {
-            assert_eq!(a.step(&[0.3]).unwrap(), b.step(&[0.3]).unwrap(), "{name}");
+            assert_eq!(a.step(&act).unwrap(), b.step(&act).unwrap(), "{name}");
         }
         // Out-of-range actions are clipped to the bound.
-        let hi = a.spec().action_high[0];
-        assert_eq!(
-            a.step(&[hi * 10.0]).unwrap(),
-            b.step(&[hi]).unwrap(),
-            "{name}"
-        );
+        let hi = a.spec().action_high.clone();
+        let far: Vec<f32> = hi.iter().map(|h| h * 10.0).collect();
+        assert_eq!(a.step(&far).unwrap(), b.step(&hi).unwrap(), "{name}");
     }
 }
 
@@ -230,11 +226,12 @@ fn bad_actions_are_refused_and_leave_state_alone() {
 fn stepping_needs_a_live_episode() {
     for name in ENV_NAMES {
         let mut env = make_env(name).unwrap();
-        let err = env.step(&[0.0]).unwrap_err();
+        let zero = vec![0.0; env.spec().act_dim];
+        let err = env.step(&zero).unwrap_err();
         assert!(matches!(err, StepError::NeedsReset { .. }), "{err:?}");
         assert!(err.to_string().contains("call reset"), "{err}");
         env.reset(0);
-        assert!(env.step(&[0.0]).is_ok());
+        assert!(env.step(&zero).is_ok());
     }
 }
 

@@ -80,6 +80,21 @@ const BUILTINS: &[Builtin] = &[
         task: include_str!("../../models/hopper.toml"),
         model: include_str!("../../models/hopper.xml"),
     },
+    Builtin {
+        name: "walker2d",
+        task: include_str!("../../models/walker2d.toml"),
+        model: include_str!("../../models/walker2d.xml"),
+    },
+    Builtin {
+        name: "half-cheetah",
+        task: include_str!("../../models/half_cheetah.toml"),
+        model: include_str!("../../models/half_cheetah.xml"),
+    },
+    Builtin {
+        name: "swimmer",
+        task: include_str!("../../models/swimmer.toml"),
+        model: include_str!("../../models/swimmer.xml"),
+    },
 ];
 
 /// Names of the built-in locomotion tasks.
@@ -115,7 +130,7 @@ impl Locomotion {
     /// If an embedded model or task file is broken (a test loads every one).
     pub fn builtin(name: &str) -> Option<Self> {
         let b = BUILTINS.iter().find(|b| b.name == name)?;
-        let path = PathBuf::from(format!("envs/models/{}.toml", b.name));
+        let path = PathBuf::from(format!("envs/models/{}.toml", b.name.replace('-', "_")));
         let task = TaskFile::parse(b.task, &path).expect("embedded task file parses");
         Some(Self::from_mjcf_str(task, b.model, Path::new(".")).expect("embedded model loads"))
     }
@@ -340,11 +355,14 @@ impl Locomotion {
             num_solver_iterations: task.physics.substeps,
             ..IntegrationParameters::default()
         };
+        // Robot-floor contacts use the static softness (the floor is a fixed body).
         if let Some(f) = task.physics.contact_natural_frequency {
             params.contact_softness.natural_frequency = f;
+            params.static_contact_softness.natural_frequency = f;
         }
         if let Some(z) = task.physics.contact_damping_ratio {
             params.contact_softness.damping_ratio = z;
+            params.static_contact_softness.damping_ratio = z;
         }
         for &(index, ..) in task.healthy.iter().flat_map(|h| &h.qpos_ranges) {
             if index >= nq {
@@ -568,7 +586,7 @@ impl Locomotion {
         }
     }
 
-    fn is_healthy(&self) -> bool {
+    pub(crate) fn is_healthy(&self) -> bool {
         let Some(rule) = &self.task.healthy else {
             return true;
         };

@@ -89,11 +89,11 @@ pub struct Physics {
     /// absent.
     #[serde(default)]
     pub floor_friction: Option<f32>,
-    /// Rapier contact softness: natural frequency (Hz) of the contact spring; rapier's default
-    /// if absent.
+    /// Rapier contact softness (robot-robot and robot-floor): natural frequency (Hz) of the
+    /// contact spring; rapier's defaults (30, and 60 against fixed bodies) if absent.
     #[serde(default)]
     pub contact_natural_frequency: Option<f32>,
-    /// Rapier contact softness: damping ratio; rapier's default if absent.
+    /// Rapier contact softness: damping ratio; rapier's default (10) if absent.
     #[serde(default)]
     pub contact_damping_ratio: Option<f32>,
     /// Whether links of the robot collide with each other (MuJoCo: yes for Hopper and

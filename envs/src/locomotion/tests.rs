@@ -1,5 +1,8 @@
 //! Per-task checks of the locomotion suite.
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 use super::*;
 use crate::check::{run, CheckPolicy};
 
@@ -10,10 +13,299 @@ fn stats(name: &str, episodes: usize) -> crate::check::CheckReport {
     })
 }
 
+/// Gymnasium's own model file of a task, from the shared reference folder.
+fn reference_asset(file: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/reference/gymnasium-mujoco-assets")
+        .join(file);
+    assert!(
+        p.exists(),
+        "{} is missing: the cross-check needs Gymnasium's assets in ../shared/reference",
+        p.display()
+    );
+    p
+}
+
+/// (total mass of the non-intermediate bodies, nq, nv, actuator gears and control ranges,
+/// per-joint (name, damping, armature, stiffness, limits)) of a loaded MJCF robot.
+type Summary = (f64, usize, usize, Vec<(f64, [f64; 2])>, Vec<(String, f32, f32, f32, Vec<f32>)>);
+
+fn summary(robot: &MjcfRobot) -> Summary {
+    let mass = robot
+        .bodies
+        .iter()
+        .filter(|b| !b.is_intermediate)
+        .map(|b| f64::from(b.mass))
+        .sum();
+    let nq = robot.qpos_dofs.iter().map(|d| d.kind.qpos_width()).sum();
+    let nv = robot.qpos_dofs.iter().map(|d| d.kind.qvel_width()).sum();
+    let acts = robot
+        .actuators
+        .iter()
+        .map(|a| (a.actuator.gear[0], a.actuator.ctrl_range.unwrap_or([0.0; 2])))
+        .collect();
+    let mut joints: Vec<_> = robot
+        .joints
+        .iter()
+        .filter_map(|j| {
+            let name = j.name.clone()?;
+            let limits: Vec<f32> = [JointAxis::LinX, JointAxis::AngX]
+                .iter()
+                .filter_map(|&ax| j.joint.limits(ax).map(|l| [l.min, l.max]))
+                .flatten()
+                .collect();
+            Some((
+                name,
+                j.damping_per_dof,
+                j.armature_per_dof,
+                j.spring_stiffness_per_dof,
+                limits,
+            ))
+        })
+        .collect();
+    joints.sort_by(|a, b| a.0.cmp(&b.0));
+    (mass, nq, nv, acts, joints)
+}
+
+/// The project's models carry Gymnasium's masses, DoFs, gears, control ranges, damping,
+/// armature, springs and joint limits: both files are loaded with rapier3d-mjcf and compared.
 #[test]
-fn explore_calibration() {
-    for name in builtin_names() {
-        let r = stats(name, 300);
-        eprintln!("{name}: {}", serde_json::to_string(&r).unwrap());
+fn builtin_models_match_the_gymnasium_assets() {
+    let pairs = [
+        ("hopper", "hopper.xml", 15.82, 6),
+        ("walker2d", "walker2d_v5.xml", 23.68, 9),
+        ("half-cheetah", "half_cheetah.xml", 14.0, 9),
+        ("swimmer", "swimmer.xml", 3.0 * 35.6, 5),
+    ];
+    for (name, file, mass, nv) in pairs {
+        let b = BUILTINS.iter().find(|b| b.name == name).unwrap();
+        let (ours, _) = MjcfRobot::from_str(b.model, MjcfLoaderOptions::default(), ".").unwrap();
+        let (reference, _) =
+            MjcfRobot::from_file(reference_asset(file), MjcfLoaderOptions::default()).unwrap();
+        let (o, r) = (summary(&ours), summary(&reference));
+        assert!(
+            (o.0 - r.0).abs() < 1e-3 * r.0,
+            "{name}: total mass {} vs Gymnasium's {}",
+            o.0,
+            r.0
+        );
+        assert!((o.0 - mass).abs() < 0.01 * mass, "{name}: {} kg", o.0);
+        assert_eq!((o.1, o.2), (r.1, r.2), "{name}: nq, nv");
+        assert_eq!(o.2, nv, "{name}: nv");
+        assert_eq!(o.3, r.3, "{name}: actuator gears and control ranges");
+        assert_eq!(o.4.len(), r.4.len(), "{name}: joints");
+        for (a, b) in o.4.iter().zip(&r.4) {
+            let close = |x: f32, y: f32| (x - y).abs() <= 1e-4 * (1.0 + y.abs());
+            assert!(
+                a.0 == b.0 && close(a.1, b.1) && close(a.2, b.2) && close(a.3, b.3),
+                "{name}: joint {a:?} vs Gymnasium's {b:?}"
+            );
+            assert_eq!(a.4.len(), b.4.len(), "{name}: limits of {}", a.0);
+            for (x, y) in a.4.iter().zip(&b.4) {
+                assert!(close(*x, *y), "{name}: limits {a:?} vs {b:?}");
+            }
+        }
+        // The env's own view: total mass and nv.
+        let env = Locomotion::builtin(name).unwrap();
+        assert!((f64::from(env.total_mass()) - r.0).abs() < 1e-3 * r.0, "{name}");
+        assert_eq!(env.nv(), r.2, "{name}");
     }
+}
+
+#[test]
+fn specs_have_the_gymnasium_v5_dims_bounds_and_dt() {
+    for (name, obs, act, dt) in [
+        ("hopper", 11, 3, 0.008),
+        ("walker2d", 17, 6, 0.008),
+        ("half-cheetah", 17, 6, 0.05),
+        ("swimmer", 8, 2, 0.04),
+    ] {
+        let mut env = Locomotion::builtin(name).unwrap();
+        let s = env.spec().clone();
+        assert_eq!((s.obs_dim, s.act_dim, s.max_episode_steps), (obs, act, 1000), "{name}");
+        assert!((s.dt - dt).abs() < 1e-6, "{name}: dt {}", s.dt);
+        assert_eq!(s.action_low, vec![-1.0; act], "{name}");
+        assert_eq!(s.action_high, vec![1.0; act], "{name}");
+        assert_eq!(s.default_start_steps, 25_000, "{name}");
+        assert_eq!(env.reset(0).len(), obs, "{name}");
+    }
+}
+
+#[test]
+fn reset_noise_has_the_gymnasium_scale() {
+    // Hopper: qpos0 = [0, 1.25, 0, 0, 0, 0] plus U(±5e-3); qvel U(±5e-3).
+    let mut env = Locomotion::builtin("hopper").unwrap();
+    let obs = env.reset(3);
+    let q0 = [0.0, 1.25, 0.0, 0.0, 0.0, 0.0];
+    for (q, q0) in env.qpos().iter().zip(q0) {
+        assert!((q - q0).abs() <= 5e-3 + 1e-6, "{:?}", env.qpos());
+    }
+    assert!(env.qvel().iter().all(|v| v.abs() <= 5e-3));
+    assert!(env.qvel().iter().any(|&v| v != 0.0));
+    assert_eq!(&obs[..5], &env.qpos()[1..]);
+    // HalfCheetah: qvel 0.1·N(0, 1): some beyond 0.1 over a few resets.
+    let mut env = Locomotion::builtin("half-cheetah").unwrap();
+    let mut beyond = 0;
+    for seed in 0..10 {
+        env.reset(seed);
+        assert!(env.qpos().iter().all(|q| q.abs() <= 0.1 + 1e-6));
+        beyond += env.qvel().iter().filter(|v| v.abs() > 0.1).count();
+    }
+    assert!(beyond > 5, "{beyond} of 90 normal draws beyond one sigma");
+}
+
+/// Many random steps (episodes reset as they end): the state stays finite and bounded, and
+/// the hinges respect their limits within a small overshoot.
+#[test]
+fn no_nan_or_explosion_under_random_actions() {
+    for (name, steps) in [
+        ("hopper", 100_000),
+        ("swimmer", 100_000),
+        ("walker2d", 40_000),
+        ("half-cheetah", 30_000),
+    ] {
+        let mut env = Locomotion::builtin(name).unwrap();
+        let spec = env.spec().clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut seed = 0;
+        env.reset(seed);
+        let (mut max_q, mut max_v) = (0.0f32, 0.0f32);
+        for _ in 0..steps {
+            let a: Vec<f32> = (0..spec.act_dim).map(|_| rng.random_range(-1.0..=1.0)).collect();
+            let s = env.step(&a).unwrap();
+            assert!(s.obs.iter().all(|v| v.is_finite()) && s.reward.is_finite(), "{name}");
+            assert!(
+                env.qpos().iter().chain(env.qvel()).all(|v| v.is_finite()),
+                "{name}: non-finite state"
+            );
+            max_q = env.qpos()[1..].iter().fold(max_q, |m, v| m.max(v.abs()));
+            max_v = env.qvel().iter().fold(max_v, |m, v| m.max(v.abs()));
+            if s.terminated || s.truncated {
+                seed += 1;
+                env.reset(seed);
+            }
+        }
+        eprintln!("{name}: {steps} random steps, max |qpos[1:]| {max_q:.2}, max |qvel| {max_v:.1}");
+        assert!(max_v < 200.0, "{name}: |qvel| reached {max_v}");
+    }
+}
+
+/// A hopper or walker that is not driven falls, and the health rule ends the episode with
+/// the state outside the rule; HalfCheetah and Swimmer never terminate.
+#[test]
+fn the_health_rule_terminates_a_falling_robot() {
+    for name in ["hopper", "walker2d"] {
+        let mut env = Locomotion::builtin(name).unwrap();
+        let act = env.spec().act_dim;
+        env.reset(1);
+        let mut n = 0;
+        loop {
+            let s = env.step(&vec![0.0; act]).unwrap();
+            n += 1;
+            if s.terminated {
+                assert!(!env.is_healthy());
+                let rule = env.task().healthy.clone().unwrap();
+                let q = env.qpos();
+                assert!(
+                    rule.qpos_ranges.iter().any(|&(i, lo, hi)| q[i] <= lo || q[i] >= hi),
+                    "{name}: terminated inside the ranges at {q:?}"
+                );
+                // v5: no healthy reward on the terminal step.
+                assert!(s.reward < 0.5, "{name}: terminal reward {}", s.reward);
+                break;
+            }
+            assert!(n < 1000, "{name}: a passive robot stayed healthy");
+        }
+        // Dropped from 0.6 m below its start height: unhealthy at once.
+        let mut dq = vec![0.0; env.qpos().len()];
+        dq[1] = -0.6;
+        env.reset_to(&dq, &vec![0.0; env.nv()]);
+        assert!(env.step(&vec![0.0; act]).unwrap().terminated, "{name}");
+    }
+    for name in ["half-cheetah", "swimmer"] {
+        let mut env = Locomotion::builtin(name).unwrap();
+        let act = env.spec().act_dim;
+        env.reset(1);
+        for t in 1..=1000 {
+            let s = env.step(&vec![1.0; act]).unwrap();
+            assert!(!s.terminated, "{name}");
+            assert_eq!(s.truncated, t == 1000, "{name}");
+        }
+    }
+}
+
+/// Starting with a forward velocity gives a larger reward than starting backwards, and the
+/// forward term has the sign of the motion.
+#[test]
+fn moving_forward_is_rewarded() {
+    for name in ["hopper", "walker2d", "half-cheetah", "swimmer"] {
+        let mut env = Locomotion::builtin(name).unwrap();
+        let (nq, nv, act) = (env.qpos().len(), env.nv(), env.spec().act_dim);
+        let mut first_reward = |vx: f32| {
+            let mut v = vec![0.0; nv];
+            v[0] = vx;
+            env.reset_to(&vec![0.0; nq], &v);
+            env.step(&vec![0.0; act]).unwrap().reward
+        };
+        let (fwd, still, back) = (first_reward(1.0), first_reward(0.0), first_reward(-1.0));
+        assert!(fwd > still + 0.5 && still > back + 0.5, "{name}: {fwd} {still} {back}");
+    }
+}
+
+/// Random-policy figures against MuJoCo 4.0.1 + Gymnasium 1.4 (environments.md §2.2); the
+/// README's calibration table lists both. Our figures are pinned here so a change to the
+/// physics settings that moves them shows up.
+#[test]
+fn random_policy_calibration_matches_mujoco() {
+    let hopper = stats("hopper", 300);
+    let walker = stats("walker2d", 300);
+    let cheetah = stats("half-cheetah", 20);
+    let swimmer = stats("swimmer", 8);
+    for r in [&hopper, &walker, &cheetah, &swimmer] {
+        eprintln!("{}", serde_json::to_string(r).unwrap());
+    }
+    let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference.abs();
+    // Hopper: length 22.0, return 16.7.
+    assert!(within(hopper.length.mean, 22.0, 0.2), "{hopper:?}");
+    assert!(within(hopper.r#return.mean, 16.7, 0.2), "{hopper:?}");
+    // Walker2d: length 22.0; the return (1.77) is the small difference of the healthy reward
+    // and a backwards drift, so it is compared as that drift: Σvx·dt = (return − length)·dt.
+    assert!(within(walker.length.mean, 22.0, 0.2), "{walker:?}");
+    let drift = |r: &crate::check::CheckReport| (r.r#return.mean - r.length.mean) * 0.008;
+    assert!((drift(&walker) - (1.77 - 22.0) * 0.008).abs() < 0.05, "{walker:?}");
+    // HalfCheetah: −282 ± 72, flipped 5.6 % of the steps. Flips come in whole episodes (a
+    // cheetah on its back stays there), so 20 episodes only bound the share from above
+    // (2× MuJoCo's); `sqt env-check --env half-cheetah --episodes 200` measures it.
+    let flipped = cheetah.flipped_share.unwrap();
+    assert!(flipped <= 0.112, "{cheetah:?}");
+    assert!((-340.0..=-140.0).contains(&cheetah.r#return.mean), "{cheetah:?}");
+    // Swimmer: 0.8 ± 9 per episode.
+    assert!(swimmer.r#return.mean.abs() < 9.0, "{swimmer:?}");
+    assert_eq!(swimmer.length.mean, 1000.0);
+}
+
+/// `mjcf:PATH` runs a user's task file; its errors name the file and the problem.
+#[test]
+fn task_files_load_from_disk_and_report_errors() {
+    let dir = std::env::temp_dir().join(format!("sqt-task-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let b = BUILTINS.iter().find(|b| b.name == "hopper").unwrap();
+    std::fs::write(dir.join("hopper.xml"), b.model).unwrap();
+    std::fs::write(dir.join("task.toml"), b.task.replace("name = \"hopper\"", "name = \"my-hopper\"")).unwrap();
+    let name = format!("mjcf:{}", dir.join("task.toml").display());
+    let mut env = crate::make_env(&name).unwrap();
+    assert_eq!(env.spec().name, "my-hopper");
+    let mut builtin = Locomotion::builtin("hopper").unwrap();
+    assert_eq!(env.reset(4), builtin.reset(4));
+    assert_eq!(env.step(&[0.5, -0.2, 0.1]).unwrap(), builtin.step(&[0.5, -0.2, 0.1]).unwrap());
+
+    std::fs::write(dir.join("bad.toml"), b.task.replace("torso = \"torso\"", "torso = \"chest\"")).unwrap();
+    let err = Locomotion::from_task_file(&dir.join("bad.toml")).err().unwrap();
+    assert!(err.to_string().contains("no body `chest`"), "{err}");
+    std::fs::write(dir.join("typo.toml"), b.task.replace("frame_skip", "frameskip")).unwrap();
+    let err = Locomotion::from_task_file(&dir.join("typo.toml")).err().unwrap();
+    assert!(err.to_string().contains("frameskip") && err.to_string().contains("typo.toml"), "{err}");
+    let err = Locomotion::from_task_file(&dir.join("missing.toml")).err().unwrap();
+    assert!(err.to_string().contains("missing.toml"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
