@@ -9,6 +9,7 @@ pub mod locomotion;
 pub mod pendulum;
 mod physics;
 mod registry;
+mod vec_env;
 #[cfg(test)]
 mod tests;
 
@@ -16,4 +17,5 @@ pub use env::{check_action, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
 pub use locomotion::{Locomotion, TaskFile, TaskFileError};
 pub use pendulum::Pendulum;
+pub use vec_env::{VecEnv, VecEnvError};
 pub use registry::{make_env, MakeEnvError, UnknownEnv, ENV_NAMES, MJCF_PREFIX};

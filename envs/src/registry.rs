@@ -13,6 +13,7 @@ pub const ENV_NAMES: &[&str] = &[
     "walker2d",
     "half-cheetah",
     "swimmer",
+    "ant",
 ];
 
 /// Prefix of an env name that names a task file instead of a registered task.

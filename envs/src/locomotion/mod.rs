@@ -22,6 +22,13 @@
 //! - terminated when the health rule fails; truncated after `max_episode_steps`;
 //! - obs `qpos[skip..]` then `qvel` (optionally clipped), then the contact forces if asked.
 //!
+//! Ant's contact forces (`contact_forces = true`): MuJoCo's `cfrc_ext` of every body but the
+//! world, 6 per body (torque, then force; world axes; torque about the robot's centre of
+//! mass, MuJoCo's c-frame), clipped to ±1, from the contact impulses of the last physics
+//! step divided by its dt. **Deviation:** rapier exposes each contact point's normal impulse
+//! but not its friction impulse in world axes, so the friction part of the contact force is
+//! left out; the normal part (what carries the robot's weight) is there.
+//!
 //! Generalized coordinates follow MuJoCo: a hinge's qpos is its angle plus its `ref`, a
 //! slide's its displacement plus `ref`; a free root has position, quaternion (w, x, y, z),
 //! the world-frame velocity of the body origin and the body-frame angular velocity.
@@ -91,6 +98,11 @@ const BUILTINS: &[Builtin] = &[
         model: include_str!("../../models/half_cheetah.xml"),
     },
     Builtin {
+        name: "ant",
+        task: include_str!("../../models/ant.toml"),
+        model: include_str!("../../models/ant.xml"),
+    },
+    Builtin {
         name: "swimmer",
         task: include_str!("../../models/swimmer.toml"),
         model: include_str!("../../models/swimmer.xml"),
@@ -117,6 +129,11 @@ pub struct Locomotion {
     driven: Vec<RigidBodyHandle>,
     fluid: Vec<fluid::FluidBody>,
     torso: RigidBodyHandle,
+    /// The colliders of every MJCF body but the world, in MuJoCo's body order (the rows of
+    /// `cfrc_ext[1:]`).
+    contact_bodies: Vec<Vec<ColliderHandle>>,
+    /// `cfrc_ext[1:]` of the last physics step, clipped to ±1: per body torque then force.
+    contact_forces: Vec<f32>,
     qpos: Vec<f32>,
     qvel: Vec<f32>,
     steps: u32,
@@ -185,6 +202,8 @@ impl Locomotion {
         let joints_meta: Vec<_> = robot.joints.iter().map(|j| (j.link1, j.link2)).collect();
         let joint_damping: Vec<f32> = robot.joints.iter().map(|j| j.damping_per_dof).collect();
         let actuators = robot.actuators.clone();
+        let mjcf_body_ids: Vec<usize> = robot.bodies.iter().map(|b| b.mjcf_body_id).collect();
+        let n_mjcf_bodies = mjcf_body_ids.iter().copied().max().unwrap_or(0) + 1;
         let body_meta: Vec<_> = robot
             .bodies
             .iter()
@@ -290,6 +309,17 @@ impl Locomotion {
             action_high.push(range[1] as f32);
         }
 
+        let mut contact_bodies = vec![Vec::new(); n_mjcf_bodies.saturating_sub(1)];
+        for (i, bh) in handles.bodies.iter().enumerate() {
+            if let (Some(bh), id) = (bh, mjcf_body_ids[i]) {
+                if id > 0 {
+                    contact_bodies[id - 1].extend(bh.colliders.iter().map(|c| c.handle));
+                }
+            }
+        }
+        if !task.contact_forces && task.reward.contact == 0.0 {
+            contact_bodies.clear();
+        }
         let mut massive = Vec::new();
         for (i, &(intermediate, mass)) in body_meta.iter().enumerate() {
             if let (false, Some(h)) = (intermediate, body_handle(i)) {
@@ -326,6 +356,18 @@ impl Locomotion {
                 let (mb, link) = sets.multibody_joints.get_mut(joint).expect("live");
                 let a = mb.link(link).expect("live").assembly_id();
                 mb.damping_mut()[a] = joint_damping[j];
+            }
+        }
+        for slot in &slots {
+            if let Slot::Scalar { joint, .. } = *slot {
+                let (mb, link) = sets.multibody_joints.get_mut(joint).expect("live");
+                let softness = &mut mb.link_mut(link).expect("live").joint.data.softness;
+                if let Some(f) = task.physics.limit_natural_frequency {
+                    softness.natural_frequency = f;
+                }
+                if let Some(z) = task.physics.limit_damping_ratio {
+                    softness.damping_ratio = z;
+                }
             }
         }
         for slot in &slots {
@@ -377,7 +419,13 @@ impl Locomotion {
                 task.obs_skip_qpos
             )));
         }
-        let obs_dim = nq - task.obs_skip_qpos + nv;
+        let obs_dim = nq - task.obs_skip_qpos
+            + nv
+            + if task.contact_forces {
+                6 * contact_bodies.len()
+            } else {
+                0
+            };
         let spec = EnvSpec {
             name: task.name.clone(),
             obs_dim,
@@ -401,6 +449,8 @@ impl Locomotion {
             driven,
             fluid,
             torso,
+            contact_forces: vec![0.0; 6 * contact_bodies.len()],
+            contact_bodies,
             qpos: vec![0.0; nq],
             qvel: vec![0.0; nv],
             steps: 0,
@@ -557,6 +607,7 @@ impl Locomotion {
         }
         self.steps = 0;
         self.live = true;
+        self.contact_forces.iter_mut().for_each(|f| *f = 0.0);
         self.read_state();
         self.observation()
     }
@@ -568,21 +619,68 @@ impl Locomotion {
             Some(c) => obs.extend(self.qvel.iter().map(|v| v.clamp(-c, c))),
             None => obs.extend_from_slice(&self.qvel),
         }
+        if self.task.contact_forces {
+            obs.extend_from_slice(&self.contact_forces);
+        }
         obs
+    }
+
+    /// The robot's centre of mass.
+    fn com(&self) -> Vector {
+        let (mut mx, mut m) = (Vector::ZERO, 0.0);
+        for &(h, mass) in &self.massive {
+            mx += mass * self.world.sets.bodies[h].center_of_mass();
+            m += mass;
+        }
+        mx / m
+    }
+
+    /// MuJoCo's `cfrc_ext` of every body but the world, from the contact impulses of the last
+    /// physics step, clipped to ±1: the contact force on the body, and its torque about the
+    /// robot's centre of mass (MuJoCo's c-frame: world axes at the root's subtree centre of
+    /// mass), torque first. Deviation: rapier reports per-point normal impulses only, so the
+    /// friction part of the force is left out (see the module docs).
+    fn update_contact_forces(&mut self) {
+        if self.contact_bodies.is_empty() {
+            return;
+        }
+        let c = self.com();
+        let s = &self.world.sets;
+        let dt = self.world.params.dt;
+        for (i, colliders) in self.contact_bodies.iter().enumerate() {
+            let (mut force, mut torque) = (Vector::ZERO, Vector::ZERO);
+            for &ch in colliders {
+                for pair in s.narrow_phase.contact_pairs_with(ch) {
+                    // The normal points from collider 1 to collider 2: collider 2 is pushed
+                    // along it, collider 1 against it.
+                    let sign = if pair.collider1 == ch { -1.0 } else { 1.0 };
+                    let pose1 = *s.colliders[pair.collider1].position();
+                    for m in pair.solver_manifolds() {
+                        for pt in &m.points {
+                            if pt.data.impulse == 0.0 {
+                                continue;
+                            }
+                            let f = m.data.normal * (sign * pt.data.impulse / dt);
+                            let p = pose1 * pt.local_p1;
+                            force += f;
+                            torque += (p - c).cross(f);
+                        }
+                    }
+                }
+            }
+            let row = &mut self.contact_forces[6 * i..6 * i + 6];
+            for k in 0..3 {
+                row[k] = torque[k].clamp(-1.0, 1.0);
+                row[3 + k] = force[k].clamp(-1.0, 1.0);
+            }
+        }
     }
 
     /// The x that forward progress is measured on.
     fn forward_x(&self) -> f32 {
         match self.task.forward {
             Forward::Qpos0 => self.qpos[0],
-            Forward::Com => {
-                let (mut mx, mut m) = (0.0, 0.0);
-                for &(h, mass) in &self.massive {
-                    mx += mass * self.world.sets.bodies[h].center_of_mass().x;
-                    m += mass;
-                }
-                mx / m
-            }
+            Forward::Com => self.com().x,
         }
     }
 
@@ -690,11 +788,17 @@ impl Env for Locomotion {
             self.world.step();
         }
         self.read_state();
+        self.update_contact_forces();
         let vx = (self.forward_x() - x_before) / self.spec.dt;
         let healthy = self.is_healthy();
         let w = &self.task.reward;
         let ctrl_cost = w.ctrl * ctrl.iter().map(|a| a * a).sum::<f32>();
-        let mut reward = w.forward * vx - ctrl_cost;
+        let mut contact_cost =
+            w.contact * self.contact_forces.iter().map(|f| f * f).sum::<f32>();
+        if let Some(max) = w.contact_cost_max {
+            contact_cost = contact_cost.min(max);
+        }
+        let mut reward = w.forward * vx - ctrl_cost - contact_cost;
         if healthy {
             reward += w.healthy;
         }

@@ -96,6 +96,13 @@ pub struct Physics {
     /// Rapier contact softness: damping ratio; rapier's default (10) if absent.
     #[serde(default)]
     pub contact_damping_ratio: Option<f32>,
+    /// Joint-limit softness: natural frequency (Hz); rapier's default (1e6, a hard limit)
+    /// if absent. MuJoCo's limits are soft (`solreflimit` 0.02 s, damping ratio 1).
+    #[serde(default)]
+    pub limit_natural_frequency: Option<f32>,
+    /// Joint-limit softness: damping ratio; rapier's default (1) if absent.
+    #[serde(default)]
+    pub limit_damping_ratio: Option<f32>,
     /// Whether links of the robot collide with each other (MuJoCo: yes for Hopper and
     /// Humanoid, whose geoms have conaffinity 1; no for Walker2d, HalfCheetah and Ant).
     #[serde(default)]

@@ -76,6 +76,7 @@ fn builtin_models_match_the_gymnasium_assets() {
         ("walker2d", "walker2d_v5.xml", 23.68, 9),
         ("half-cheetah", "half_cheetah.xml", 14.0, 9),
         ("swimmer", "swimmer.xml", 3.0 * 35.6, 5),
+        ("ant", "ant.xml", 0.911, 14),
     ];
     for (name, file, mass, nv) in pairs {
         let b = BUILTINS.iter().find(|b| b.name == name).unwrap();
@@ -119,6 +120,7 @@ fn specs_have_the_gymnasium_v5_dims_bounds_and_dt() {
         ("walker2d", 17, 6, 0.008),
         ("half-cheetah", 17, 6, 0.05),
         ("swimmer", 8, 2, 0.04),
+        ("ant", 105, 8, 0.05),
     ] {
         let mut env = Locomotion::builtin(name).unwrap();
         let s = env.spec().clone();
@@ -163,6 +165,7 @@ fn no_nan_or_explosion_under_random_actions() {
         ("swimmer", 100_000),
         ("walker2d", 40_000),
         ("half-cheetah", 30_000),
+        ("ant", 10_000),
     ] {
         let mut env = Locomotion::builtin(name).unwrap();
         let spec = env.spec().clone();
@@ -238,7 +241,7 @@ fn the_health_rule_terminates_a_falling_robot() {
 /// forward term has the sign of the motion.
 #[test]
 fn moving_forward_is_rewarded() {
-    for name in ["hopper", "walker2d", "half-cheetah", "swimmer"] {
+    for name in ["hopper", "walker2d", "half-cheetah", "swimmer", "ant"] {
         let mut env = Locomotion::builtin(name).unwrap();
         let (nq, nv, act) = (env.qpos().len(), env.nv(), env.spec().act_dim);
         let mut first_reward = |vx: f32| {
@@ -284,6 +287,37 @@ fn random_policy_calibration_matches_mujoco() {
     assert_eq!(swimmer.length.mean, 1000.0);
 }
 
+/// Ant's contact-force rows: a resting ant carries its weight on its four feet (the rows of
+/// the ankle bodies push up, clipped at 1), the torso and hips touch nothing, and the
+/// contact cost is 5e-4 times the squared rows.
+#[test]
+fn ant_observes_its_foot_contacts() {
+    let mut env = Locomotion::builtin("ant").unwrap();
+    env.reset_to(&[0.0; 15], &[0.0; 14]);
+    let mut s = None;
+    for _ in 0..40 {
+        s = Some(env.step(&[0.0; 8]).unwrap());
+    }
+    let s = s.unwrap();
+    assert!(!s.terminated, "a passive ant stands: {:?}", env.qpos());
+    let cf = &s.obs[27..];
+    assert_eq!(cf.len(), 78);
+    // Bodies: torso, then per leg: the welded segment, the hip link, the ankle link.
+    for body in 0..13 {
+        let row = &cf[6 * body..6 * body + 6];
+        if body % 3 == 0 && body > 0 {
+            assert_eq!(row[5], 1.0, "foot {body} pushes up: {row:?}");
+        } else {
+            assert!(row.iter().all(|&v| v == 0.0), "body {body} has no contact: {row:?}");
+        }
+    }
+    // At rest the forward term is ~0, so the reward is the healthy reward less the contact
+    // cost (4 feet × 1² × 5e-4 at least).
+    let cost = 5e-4 * cf.iter().map(|f| f * f).sum::<f32>();
+    assert!(cost >= 4.0 * 5e-4, "{cost}");
+    assert!((s.reward - (1.0 - cost)).abs() < 0.01, "{} vs {}", s.reward, 1.0 - cost);
+}
+
 /// `mjcf:PATH` runs a user's task file; its errors name the file and the problem.
 #[test]
 fn task_files_load_from_disk_and_report_errors() {
@@ -309,3 +343,4 @@ fn task_files_load_from_disk_and_report_errors() {
     assert!(err.to_string().contains("missing.toml"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+

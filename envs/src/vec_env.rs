@@ -1,0 +1,162 @@
+//! Several envs of one task stepped together inside one actor (`envs_per_actor`): one flat
+//! action slice in, one step per env out, and the latest observations as one flat
+//! `n × obs_dim` buffer for batched policy inference. Each env keeps its own state and is
+//! reset with its own seed by the caller (the actor derives it from run seed, actor id, env
+//! index and restart count). The envs are stepped one after the other on the caller's
+//! thread: parallelism comes from running several actors, not from rapier's `parallel`
+//! feature (environments.md §1.8).
+
+use sqt_common::EnvSpec;
+
+use crate::{check_action, make_env, Env, MakeEnvError, Step, StepError};
+
+/// Why a [`VecEnv`] could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum VecEnvError {
+    /// The task cannot be built.
+    #[error(transparent)]
+    Make(#[from] MakeEnvError),
+    /// Zero envs were asked for.
+    #[error("envs_per_actor is 0; an actor needs at least one env")]
+    Empty,
+}
+
+/// `n` envs of one task.
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    spec: EnvSpec,
+    obs: Vec<f32>,
+    live: Vec<bool>,
+}
+
+impl VecEnv {
+    /// Builds `n` envs of the task `name` (as [`make_env`] names it). None is reset yet.
+    ///
+    /// # Errors
+    /// [`VecEnvError::Make`] if the task cannot be built, [`VecEnvError::Empty`] for `n = 0`.
+    pub fn new(name: &str, n: usize) -> Result<Self, VecEnvError> {
+        if n == 0 {
+            return Err(VecEnvError::Empty);
+        }
+        let envs = (0..n).map(|_| make_env(name)).collect::<Result<Vec<_>, _>>()?;
+        let spec = envs[0].spec().clone();
+        Ok(Self {
+            obs: vec![0.0; n * spec.obs_dim],
+            live: vec![false; n],
+            envs,
+            spec,
+        })
+    }
+
+    /// Number of envs.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Always false: a `VecEnv` holds at least one env.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The task's spec (the same for every env).
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Starts a new episode of env `i` from `seed`; returns its first observation.
+    ///
+    /// # Panics
+    /// If `i >= len()`.
+    pub fn reset(&mut self, i: usize, seed: u64) -> &[f32] {
+        let d = self.spec.obs_dim;
+        let obs = self.envs[i].reset(seed);
+        self.obs[i * d..(i + 1) * d].copy_from_slice(&obs);
+        self.live[i] = true;
+        &self.obs[i * d..(i + 1) * d]
+    }
+
+    /// The latest observation of every env, env `i` at `i·obs_dim..`.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Steps every env with its slice of `actions` (env `i` at `i·act_dim..`). An env whose
+    /// episode ends needs [`VecEnv::reset`] before the next call.
+    ///
+    /// # Errors
+    /// [`StepError`] (naming the task) if `actions` has the wrong length, holds a NaN or
+    /// infinite value, or an env has no live episode; then no env is stepped.
+    pub fn step(&mut self, actions: &[f32]) -> Result<Vec<Step>, StepError> {
+        let (n, a) = (self.envs.len(), self.spec.act_dim);
+        if actions.len() != n * a {
+            return Err(StepError::WrongActionDim {
+                env: format!("{} ×{n}", self.spec.name),
+                expected: n * a,
+                got: actions.len(),
+            });
+        }
+        for chunk in actions.chunks(a) {
+            check_action(&self.spec, chunk)?;
+        }
+        if self.live.iter().any(|l| !l) {
+            return Err(StepError::NeedsReset {
+                env: self.spec.name.clone(),
+            });
+        }
+        let d = self.spec.obs_dim;
+        let mut steps = Vec::with_capacity(n);
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let s = env.step(&actions[i * a..(i + 1) * a])?;
+            self.obs[i * d..(i + 1) * d].copy_from_slice(&s.obs);
+            self.live[i] = !(s.terminated || s.truncated);
+            steps.push(s);
+        }
+        Ok(steps)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steps_like_separate_envs_each_with_its_own_seed() {
+        let mut v = VecEnv::new("hopper", 3).unwrap();
+        let mut solo: Vec<_> = (0..3).map(|_| make_env("hopper").unwrap()).collect();
+        for i in 0..3 {
+            let first = v.reset(i, 10 + i as u64).to_vec();
+            assert_eq!(first, solo[i].reset(10 + i as u64));
+        }
+        assert_ne!(v.observations()[..11], v.observations()[11..22]);
+        for t in 0..30 {
+            let actions: Vec<f32> = (0..9).map(|k| ((t * 9 + k) as f32 * 0.37).sin()).collect();
+            let steps = v.step(&actions).unwrap();
+            for i in 0..3 {
+                let s = solo[i].step(&actions[3 * i..3 * i + 3]).unwrap();
+                assert_eq!(steps[i], s, "env {i} step {t}");
+                assert_eq!(&v.observations()[11 * i..11 * (i + 1)], &s.obs[..]);
+                if s.terminated || s.truncated {
+                    v.reset(i, 100 + t);
+                    solo[i].reset(100 + t);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_bad_input_without_stepping_any_env() {
+        assert!(matches!(VecEnv::new("hopper", 0), Err(VecEnvError::Empty)));
+        assert!(matches!(VecEnv::new("hoppr", 2), Err(VecEnvError::Make(_))));
+        let mut v = VecEnv::new("pendulum", 2).unwrap();
+        assert!(matches!(v.step(&[0.0, 0.0]), Err(StepError::NeedsReset { .. })));
+        v.reset(0, 1);
+        v.reset(1, 2);
+        let before = v.observations().to_vec();
+        let err = v.step(&[0.0]).unwrap_err();
+        assert!(err.to_string().contains("pendulum ×2"), "{err}");
+        assert!(matches!(v.step(&[0.0, f32::NAN]), Err(StepError::NonFiniteAction { .. })));
+        assert_eq!(v.observations(), &before[..]);
+        assert_eq!(v.step(&[0.5, -0.5]).unwrap().len(), 2);
+        assert_ne!(v.observations(), &before[..]);
+    }
+}
