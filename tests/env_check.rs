@@ -7,7 +7,15 @@ use util::{fresh_dir, sqt_err, sqt_ok};
 #[test]
 fn env_check_prints_one_json_line_of_statistics() {
     let out = sqt_ok(&[
-        "env-check", "--env", "hopper", "--policy", "random", "--episodes", "20", "--seed", "3",
+        "env-check",
+        "--env",
+        "hopper",
+        "--policy",
+        "random",
+        "--episodes",
+        "20",
+        "--seed",
+        "3",
     ]);
     let lines: Vec<&str> = out.lines().collect();
     assert_eq!(lines.len(), 1, "{out}");
@@ -19,16 +27,31 @@ fn env_check_prints_one_json_line_of_statistics() {
     assert!((5.0..100.0).contains(&len), "{v}");
     assert!(v["length"]["std"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["return"]["mean"].as_f64().is_some(), "{v}");
-    assert_eq!(v["flipped_share"], 0.0, "a hopper terminates before it lies flipped");
+    assert_eq!(
+        v["flipped_share"], 0.0,
+        "a hopper terminates before it lies flipped"
+    );
     assert!(v["steps_per_s"].as_f64().unwrap() > 0.0);
 
     // Zero actions: the same seed gives the same figures; pendulum has no flipped share.
     let zero = |seed: &str| {
-        sqt_ok(&["env-check", "--env", "pendulum", "--policy", "zero", "--episodes", "2", "--seed", seed])
+        sqt_ok(&[
+            "env-check",
+            "--env",
+            "pendulum",
+            "--policy",
+            "zero",
+            "--episodes",
+            "2",
+            "--seed",
+            seed,
+        ])
     };
     let (a, b) = (zero("1"), zero("1"));
-    let (a, b): (serde_json::Value, serde_json::Value) =
-        (serde_json::from_str(&a).unwrap(), serde_json::from_str(&b).unwrap());
+    let (a, b): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_str(&a).unwrap(),
+        serde_json::from_str(&b).unwrap(),
+    );
     assert_eq!(a["return"], b["return"]);
     assert_eq!(a["length"]["mean"], 200.0);
     assert!(a["flipped_share"].is_null(), "{a}");
@@ -51,9 +74,15 @@ fn env_check_runs_a_task_file_and_explains_bad_input() {
     assert_eq!(v["length"]["mean"], 50.0);
 
     let err = sqt_err(&["env-check", "--env", "hoppr"]);
-    assert!(err.contains("unknown env `hoppr`") && err.contains("mjcf:PATH"), "{err}");
+    assert!(
+        err.contains("unknown env `hoppr`") && err.contains("mjcf:PATH"),
+        "{err}"
+    );
     let err = sqt_err(&["env-check", "--env", "mjcf:/nonexistent/task.toml"]);
     assert!(err.contains("/nonexistent/task.toml"), "{err}");
     let err = sqt_err(&["env-check", "--env", "hopper", "--policy", "greedy"]);
-    assert!(err.contains("--policy greedy") && err.contains("random"), "{err}");
+    assert!(
+        err.contains("--policy greedy") && err.contains("random"),
+        "{err}"
+    );
 }

@@ -9,13 +9,13 @@ pub mod locomotion;
 pub mod pendulum;
 mod physics;
 mod registry;
-mod vec_env;
 #[cfg(test)]
 mod tests;
+mod vec_env;
 
 pub use env::{check_action, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
 pub use locomotion::{Locomotion, TaskFile, TaskFileError};
 pub use pendulum::Pendulum;
-pub use vec_env::{VecEnv, VecEnvError};
 pub use registry::{make_env, MakeEnvError, UnknownEnv, ENV_NAMES, MJCF_PREFIX};
+pub use vec_env::{VecEnv, VecEnvError};

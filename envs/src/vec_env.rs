@@ -38,7 +38,9 @@ impl VecEnv {
         if n == 0 {
             return Err(VecEnvError::Empty);
         }
-        let envs = (0..n).map(|_| make_env(name)).collect::<Result<Vec<_>, _>>()?;
+        let envs = (0..n)
+            .map(|_| make_env(name))
+            .collect::<Result<Vec<_>, _>>()?;
         let spec = envs[0].spec().clone();
         Ok(Self {
             obs: vec![0.0; n * spec.obs_dim],
@@ -148,13 +150,19 @@ mod tests {
         assert!(matches!(VecEnv::new("hopper", 0), Err(VecEnvError::Empty)));
         assert!(matches!(VecEnv::new("hoppr", 2), Err(VecEnvError::Make(_))));
         let mut v = VecEnv::new("pendulum", 2).unwrap();
-        assert!(matches!(v.step(&[0.0, 0.0]), Err(StepError::NeedsReset { .. })));
+        assert!(matches!(
+            v.step(&[0.0, 0.0]),
+            Err(StepError::NeedsReset { .. })
+        ));
         v.reset(0, 1);
         v.reset(1, 2);
         let before = v.observations().to_vec();
         let err = v.step(&[0.0]).unwrap_err();
         assert!(err.to_string().contains("pendulum ×2"), "{err}");
-        assert!(matches!(v.step(&[0.0, f32::NAN]), Err(StepError::NonFiniteAction { .. })));
+        assert!(matches!(
+            v.step(&[0.0, f32::NAN]),
+            Err(StepError::NonFiniteAction { .. })
+        ));
         assert_eq!(v.observations(), &before[..]);
         assert_eq!(v.step(&[0.5, -0.5]).unwrap().len(), 2);
         assert_ne!(v.observations(), &before[..]);

@@ -31,7 +31,11 @@ impl FluidBody {
         let side = |a: f32, b: f32, c: f32| (6.0 * (b + c - a) / m).max(0.0).sqrt();
         Self {
             body,
-            sides: [side(i.x, i.y, i.z), side(i.y, i.z, i.x), side(i.z, i.x, i.y)],
+            sides: [
+                side(i.x, i.y, i.z),
+                side(i.y, i.z, i.x),
+                side(i.z, i.x, i.y),
+            ],
             principal: mp.principal_inertia_local_frame,
         }
     }
@@ -49,7 +53,8 @@ impl FluidBody {
         for i in 0..3 {
             let (j, k) = ((i + 1) % 3, (i + 2) % 3);
             force[i] -= 0.5 * f.density * b[j] * b[k] * v[i].abs() * v[i];
-            torque[i] -= f.density * b[i] * (b[j].powi(4) + b[k].powi(4)) * w[i].abs() * w[i] / 64.0;
+            torque[i] -=
+                f.density * b[i] * (b[j].powi(4) + b[k].powi(4)) * w[i].abs() * w[i] / 64.0;
         }
         (frame * force, frame * torque)
     }

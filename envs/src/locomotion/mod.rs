@@ -47,9 +47,7 @@ use sqt_common::EnvSpec;
 
 use crate::physics::{Sets, World};
 use crate::{check_action, Env, Step, StepError};
-pub use task::{
-    Fluid, Forward, Healthy, Noise, Physics, RewardWeights, TaskFile, TaskFileError,
-};
+pub use task::{Fluid, Forward, Healthy, Noise, Physics, RewardWeights, TaskFile, TaskFileError};
 
 /// One MuJoCo joint's slot in qpos/qvel.
 #[derive(Clone, Copy, Debug)]
@@ -180,7 +178,11 @@ impl Locomotion {
     /// [`TaskFileError::Model`] if the MJCF does not load, [`TaskFileError::Mismatch`] if the
     /// task names a torso or qpos index the model lacks, or the model has an actuator other
     /// than a motor on a hinge.
-    pub fn from_mjcf_str(task: TaskFile, xml: &str, base_dir: &Path) -> Result<Self, TaskFileError> {
+    pub fn from_mjcf_str(
+        task: TaskFile,
+        xml: &str,
+        base_dir: &Path,
+    ) -> Result<Self, TaskFileError> {
         let mismatch = |message: String| TaskFileError::Mismatch {
             task: task.name.clone(),
             message,
@@ -190,7 +192,10 @@ impl Locomotion {
                 path: task.model.clone(),
                 message: format!("{e:#}"),
             })?;
-        let timestep = task.physics.timestep.unwrap_or(model.option.timestep as f32);
+        let timestep = task
+            .physics
+            .timestep
+            .unwrap_or(model.option.timestep as f32);
         let torso_idx = *robot.body_name_to_idx.get(&task.torso).ok_or_else(|| {
             mismatch(format!(
                 "the model has no body `{}` (the task file's `torso`)",
@@ -244,7 +249,13 @@ impl Locomotion {
             );
         }
 
-        let body_handle = |i: usize| handles.bodies.get(i).and_then(|b| b.as_ref()).map(|b| b.body);
+        let body_handle = |i: usize| {
+            handles
+                .bodies
+                .get(i)
+                .and_then(|b| b.as_ref())
+                .map(|b| b.body)
+        };
         let mut slots = Vec::new();
         let (mut nq, mut nv) = (0, 0);
         for dof in &qpos_dofs {
@@ -282,7 +293,9 @@ impl Locomotion {
         for (i, a) in actuators.iter().enumerate() {
             let what = a.actuator.name.clone().unwrap_or_else(|| format!("#{i}"));
             let j = a.joint_index.ok_or_else(|| {
-                mismatch(format!("actuator {what} does not drive a joint of the model"))
+                mismatch(format!(
+                    "actuator {what} does not drive a joint of the model"
+                ))
             })?;
             let jh = handles.joints[j]
                 .joint
@@ -547,13 +560,9 @@ impl Locomotion {
                 Slot::Free { body } => {
                     let rot = *sets.bodies[body].rotation();
                     let d = &dqpos[iq..iq + 7];
-                    let q = Rotation::from_xyzw(
-                        rot.x + d[4],
-                        rot.y + d[5],
-                        rot.z + d[6],
-                        rot.w + d[3],
-                    )
-                    .normalize();
+                    let q =
+                        Rotation::from_xyzw(rot.x + d[4], rot.y + d[5], rot.z + d[6], rot.w + d[3])
+                            .normalize();
                     let turn = (q * rot.inverse()).to_scaled_axis();
                     let (mb, link) = multibody_of(sets, body);
                     mb.link_mut(link)
@@ -743,7 +752,9 @@ fn multibody_of_ref(sets: &Sets, body: RigidBodyHandle) -> (&Multibody, usize) {
         .rigid_body_link(body)
         .expect("robot body is a multibody link");
     (
-        sets.multibody_joints.get_multibody(l.multibody).expect("live"),
+        sets.multibody_joints
+            .get_multibody(l.multibody)
+            .expect("live"),
         l.id,
     )
 }
@@ -757,7 +768,13 @@ impl Env for Locomotion {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let s = self.task.reset_qpos_noise;
         let dq: Vec<f32> = (0..self.nq)
-            .map(|_| if s > 0.0 { rng.random_range(-s..s) } else { 0.0 })
+            .map(|_| {
+                if s > 0.0 {
+                    rng.random_range(-s..s)
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let s = self.task.reset_qvel_noise;
         let v: Vec<f32> = (0..self.nv)
@@ -793,8 +810,7 @@ impl Env for Locomotion {
         let healthy = self.is_healthy();
         let w = &self.task.reward;
         let ctrl_cost = w.ctrl * ctrl.iter().map(|a| a * a).sum::<f32>();
-        let mut contact_cost =
-            w.contact * self.contact_forces.iter().map(|f| f * f).sum::<f32>();
+        let mut contact_cost = w.contact * self.contact_forces.iter().map(|f| f * f).sum::<f32>();
         if let Some(max) = w.contact_cost_max {
             contact_cost = contact_cost.min(max);
         }

@@ -28,7 +28,13 @@ fn reference_asset(file: &str) -> PathBuf {
 
 /// (total mass of the non-intermediate bodies, nq, nv, actuator gears and control ranges,
 /// per-joint (name, damping, armature, stiffness, limits)) of a loaded MJCF robot.
-type Summary = (f64, usize, usize, Vec<(f64, [f64; 2])>, Vec<(String, f32, f32, f32, Vec<f32>)>);
+type Summary = (
+    f64,
+    usize,
+    usize,
+    Vec<(f64, [f64; 2])>,
+    Vec<(String, f32, f32, f32, Vec<f32>)>,
+);
 
 fn summary(robot: &MjcfRobot) -> Summary {
     let mass = robot
@@ -42,7 +48,12 @@ fn summary(robot: &MjcfRobot) -> Summary {
     let acts = robot
         .actuators
         .iter()
-        .map(|a| (a.actuator.gear[0], a.actuator.ctrl_range.unwrap_or([0.0; 2])))
+        .map(|a| {
+            (
+                a.actuator.gear[0],
+                a.actuator.ctrl_range.unwrap_or([0.0; 2]),
+            )
+        })
         .collect();
     let mut joints: Vec<_> = robot
         .joints
@@ -108,7 +119,10 @@ fn builtin_models_match_the_gymnasium_assets() {
         }
         // The env's own view: total mass and nv.
         let env = Locomotion::builtin(name).unwrap();
-        assert!((f64::from(env.total_mass()) - r.0).abs() < 1e-3 * r.0, "{name}");
+        assert!(
+            (f64::from(env.total_mass()) - r.0).abs() < 1e-3 * r.0,
+            "{name}"
+        );
         assert_eq!(env.nv(), r.2, "{name}");
     }
 }
@@ -124,7 +138,11 @@ fn specs_have_the_gymnasium_v5_dims_bounds_and_dt() {
     ] {
         let mut env = Locomotion::builtin(name).unwrap();
         let s = env.spec().clone();
-        assert_eq!((s.obs_dim, s.act_dim, s.max_episode_steps), (obs, act, 1000), "{name}");
+        assert_eq!(
+            (s.obs_dim, s.act_dim, s.max_episode_steps),
+            (obs, act, 1000),
+            "{name}"
+        );
         assert!((s.dt - dt).abs() < 1e-6, "{name}: dt {}", s.dt);
         assert_eq!(s.action_low, vec![-1.0; act], "{name}");
         assert_eq!(s.action_high, vec![1.0; act], "{name}");
@@ -174,9 +192,14 @@ fn no_nan_or_explosion_under_random_actions() {
         env.reset(seed);
         let (mut max_q, mut max_v) = (0.0f32, 0.0f32);
         for _ in 0..steps {
-            let a: Vec<f32> = (0..spec.act_dim).map(|_| rng.random_range(-1.0..=1.0)).collect();
+            let a: Vec<f32> = (0..spec.act_dim)
+                .map(|_| rng.random_range(-1.0..=1.0))
+                .collect();
             let s = env.step(&a).unwrap();
-            assert!(s.obs.iter().all(|v| v.is_finite()) && s.reward.is_finite(), "{name}");
+            assert!(
+                s.obs.iter().all(|v| v.is_finite()) && s.reward.is_finite(),
+                "{name}"
+            );
             assert!(
                 env.qpos().iter().chain(env.qvel()).all(|v| v.is_finite()),
                 "{name}: non-finite state"
@@ -210,7 +233,9 @@ fn the_health_rule_terminates_a_falling_robot() {
                 let rule = env.task().healthy.clone().unwrap();
                 let q = env.qpos();
                 assert!(
-                    rule.qpos_ranges.iter().any(|&(i, lo, hi)| q[i] <= lo || q[i] >= hi),
+                    rule.qpos_ranges
+                        .iter()
+                        .any(|&(i, lo, hi)| q[i] <= lo || q[i] >= hi),
                     "{name}: terminated inside the ranges at {q:?}"
                 );
                 // v5: no healthy reward on the terminal step.
@@ -251,7 +276,10 @@ fn moving_forward_is_rewarded() {
             env.step(&vec![0.0; act]).unwrap().reward
         };
         let (fwd, still, back) = (first_reward(1.0), first_reward(0.0), first_reward(-1.0));
-        assert!(fwd > still + 0.5 && still > back + 0.5, "{name}: {fwd} {still} {back}");
+        assert!(
+            fwd > still + 0.5 && still > back + 0.5,
+            "{name}: {fwd} {still} {back}"
+        );
     }
 }
 
@@ -264,7 +292,8 @@ fn random_policy_calibration_matches_mujoco() {
     let walker = stats("walker2d", 300);
     let cheetah = stats("half-cheetah", 20);
     let swimmer = stats("swimmer", 8);
-    for r in [&hopper, &walker, &cheetah, &swimmer] {
+    let ant = stats("ant", 30);
+    for r in [&hopper, &walker, &cheetah, &swimmer, &ant] {
         eprintln!("{}", serde_json::to_string(r).unwrap());
     }
     let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference.abs();
@@ -275,16 +304,23 @@ fn random_policy_calibration_matches_mujoco() {
     // and a backwards drift, so it is compared as that drift: Σvx·dt = (return − length)·dt.
     assert!(within(walker.length.mean, 22.0, 0.2), "{walker:?}");
     let drift = |r: &crate::check::CheckReport| (r.r#return.mean - r.length.mean) * 0.008;
-    assert!((drift(&walker) - (1.77 - 22.0) * 0.008).abs() < 0.05, "{walker:?}");
+    assert!(
+        (drift(&walker) - (1.77 - 22.0) * 0.008).abs() < 0.05,
+        "{walker:?}"
+    );
     // HalfCheetah: −282 ± 72, flipped 5.6 % of the steps. Flips come in whole episodes (a
     // cheetah on its back stays there), so 20 episodes only bound the share from above
-    // (2× MuJoCo's); `sqt env-check --env half-cheetah --episodes 200` measures it.
+    // (2× MuJoCo's); `sqt env-check --env half-cheetah --episodes 200` measures 3.8 %.
     let flipped = cheetah.flipped_share.unwrap();
     assert!(flipped <= 0.112, "{cheetah:?}");
-    assert!((-340.0..=-140.0).contains(&cheetah.r#return.mean), "{cheetah:?}");
+    assert!(within(cheetah.r#return.mean, -282.0, 0.2), "{cheetah:?}");
     // Swimmer: 0.8 ± 9 per episode.
     assert!(swimmer.r#return.mean.abs() < 9.0, "{swimmer:?}");
     assert_eq!(swimmer.length.mean, 1000.0);
+    // Ant: MuJoCo's length is 139 and return −48; ours is not calibrated (longer episodes,
+    // see the README). Pinned so that a change shows: 30 episodes gave length 238.
+    assert!((120.0..=400.0).contains(&ant.length.mean), "{ant:?}");
+    assert!(ant.r#return.mean < 0.0, "{ant:?}");
 }
 
 /// Ant's contact-force rows: a resting ant carries its weight on its four feet (the rows of
@@ -308,14 +344,22 @@ fn ant_observes_its_foot_contacts() {
         if body % 3 == 0 && body > 0 {
             assert_eq!(row[5], 1.0, "foot {body} pushes up: {row:?}");
         } else {
-            assert!(row.iter().all(|&v| v == 0.0), "body {body} has no contact: {row:?}");
+            assert!(
+                row.iter().all(|&v| v == 0.0),
+                "body {body} has no contact: {row:?}"
+            );
         }
     }
     // At rest the forward term is ~0, so the reward is the healthy reward less the contact
     // cost (4 feet × 1² × 5e-4 at least).
     let cost = 5e-4 * cf.iter().map(|f| f * f).sum::<f32>();
     assert!(cost >= 4.0 * 5e-4, "{cost}");
-    assert!((s.reward - (1.0 - cost)).abs() < 0.01, "{} vs {}", s.reward, 1.0 - cost);
+    assert!(
+        (s.reward - (1.0 - cost)).abs() < 0.01,
+        "{} vs {}",
+        s.reward,
+        1.0 - cost
+    );
 }
 
 /// `mjcf:PATH` runs a user's task file; its errors name the file and the problem.
@@ -325,22 +369,45 @@ fn task_files_load_from_disk_and_report_errors() {
     std::fs::create_dir_all(&dir).unwrap();
     let b = BUILTINS.iter().find(|b| b.name == "hopper").unwrap();
     std::fs::write(dir.join("hopper.xml"), b.model).unwrap();
-    std::fs::write(dir.join("task.toml"), b.task.replace("name = \"hopper\"", "name = \"my-hopper\"")).unwrap();
+    std::fs::write(
+        dir.join("task.toml"),
+        b.task.replace("name = \"hopper\"", "name = \"my-hopper\""),
+    )
+    .unwrap();
     let name = format!("mjcf:{}", dir.join("task.toml").display());
     let mut env = crate::make_env(&name).unwrap();
     assert_eq!(env.spec().name, "my-hopper");
     let mut builtin = Locomotion::builtin("hopper").unwrap();
     assert_eq!(env.reset(4), builtin.reset(4));
-    assert_eq!(env.step(&[0.5, -0.2, 0.1]).unwrap(), builtin.step(&[0.5, -0.2, 0.1]).unwrap());
+    assert_eq!(
+        env.step(&[0.5, -0.2, 0.1]).unwrap(),
+        builtin.step(&[0.5, -0.2, 0.1]).unwrap()
+    );
 
-    std::fs::write(dir.join("bad.toml"), b.task.replace("torso = \"torso\"", "torso = \"chest\"")).unwrap();
-    let err = Locomotion::from_task_file(&dir.join("bad.toml")).err().unwrap();
+    std::fs::write(
+        dir.join("bad.toml"),
+        b.task.replace("torso = \"torso\"", "torso = \"chest\""),
+    )
+    .unwrap();
+    let err = Locomotion::from_task_file(&dir.join("bad.toml"))
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("no body `chest`"), "{err}");
-    std::fs::write(dir.join("typo.toml"), b.task.replace("frame_skip", "frameskip")).unwrap();
-    let err = Locomotion::from_task_file(&dir.join("typo.toml")).err().unwrap();
-    assert!(err.to_string().contains("frameskip") && err.to_string().contains("typo.toml"), "{err}");
-    let err = Locomotion::from_task_file(&dir.join("missing.toml")).err().unwrap();
+    std::fs::write(
+        dir.join("typo.toml"),
+        b.task.replace("frame_skip", "frameskip"),
+    )
+    .unwrap();
+    let err = Locomotion::from_task_file(&dir.join("typo.toml"))
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("frameskip") && err.to_string().contains("typo.toml"),
+        "{err}"
+    );
+    let err = Locomotion::from_task_file(&dir.join("missing.toml"))
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("missing.toml"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
-
