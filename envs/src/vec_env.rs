@@ -125,21 +125,21 @@ mod tests {
     fn steps_like_separate_envs_each_with_its_own_seed() {
         let mut v = VecEnv::new("hopper", 3).unwrap();
         let mut solo: Vec<_> = (0..3).map(|_| make_env("hopper").unwrap()).collect();
-        for i in 0..3 {
+        for (i, env) in solo.iter_mut().enumerate() {
             let first = v.reset(i, 10 + i as u64).to_vec();
-            assert_eq!(first, solo[i].reset(10 + i as u64));
+            assert_eq!(first, env.reset(10 + i as u64));
         }
         assert_ne!(v.observations()[..11], v.observations()[11..22]);
         for t in 0..30 {
             let actions: Vec<f32> = (0..9).map(|k| ((t * 9 + k) as f32 * 0.37).sin()).collect();
             let steps = v.step(&actions).unwrap();
-            for i in 0..3 {
-                let s = solo[i].step(&actions[3 * i..3 * i + 3]).unwrap();
+            for (i, env) in solo.iter_mut().enumerate() {
+                let s = env.step(&actions[3 * i..3 * i + 3]).unwrap();
                 assert_eq!(steps[i], s, "env {i} step {t}");
                 assert_eq!(&v.observations()[11 * i..11 * (i + 1)], &s.obs[..]);
                 if s.terminated || s.truncated {
                     v.reset(i, 100 + t);
-                    solo[i].reset(100 + t);
+                    env.reset(100 + t);
                 }
             }
         }
