@@ -411,3 +411,25 @@ fn task_files_load_from_disk_and_report_errors() {
     assert!(err.to_string().contains("missing.toml"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `limit_natural_frequency` softens the joint limits: a swimmer joint driven into its
+/// ±100° limit overshoots it further with a soft limit than with rapier's hard default.
+#[test]
+fn joint_limit_softness_lets_a_driven_joint_overshoot() {
+    let overshoot = |freq: Option<f32>| {
+        let b = BUILTINS.iter().find(|b| b.name == "swimmer").unwrap();
+        let mut task = TaskFile::parse(b.task, Path::new("swimmer.toml")).unwrap();
+        task.physics.limit_natural_frequency = freq;
+        let mut env = Locomotion::from_mjcf_str(task, b.model, Path::new(".")).unwrap();
+        env.reset_to(&[0.0; 5], &[0.0; 5]);
+        let mut max = 0.0f32;
+        for _ in 0..100 {
+            env.step(&[1.0, 0.0]).unwrap();
+            max = max.max(env.qpos()[3].abs());
+        }
+        max - 100f32.to_radians()
+    };
+    let (hard, soft) = (overshoot(None), overshoot(Some(1.0)));
+    assert!(hard < 0.02, "hard limit overshoot {hard}");
+    assert!(soft > hard + 0.05, "soft {soft} vs hard {hard}");
+}
