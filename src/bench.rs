@@ -5,7 +5,7 @@ use anyhow::Result;
 use serde_json::json;
 use sqt_common::RunConfig;
 use sqt_learner::bench::{flop_per_update, matmul_gflops, random_replay, updates_per_second};
-use sqt_learner::build_agent;
+use sqt_learner::{build_agent, compute_kind};
 use tch::Kind;
 
 use crate::cli::BenchLearnerArgs;
@@ -17,6 +17,8 @@ pub fn bench_learner(args: &BenchLearnerArgs) -> Result<()> {
         batch_size: args.batch,
         torch_threads: args.threads,
         seed: 0,
+        precision: args.precision,
+        device: args.device,
         ..RunConfig::default()
     };
     if let Some(n) = args.ensemble {
@@ -28,8 +30,10 @@ pub fn bench_learner(args: &BenchLearnerArgs) -> Result<()> {
     updates_per_second(agent.as_mut(), &mut replay, args.warmup);
     let updates_per_s = updates_per_second(agent.as_mut(), &mut replay, args.updates);
     let flop = flop_per_update(&config, args.obs, args.act);
-    // The reference matmul: a 256×768×256 product, the shape of TD7's widest layer at batch 256.
+    // The reference matmuls: a 256×768×256 product, the shape of TD7's widest layer at batch
+    // 256, in f32 (sgemm) and in the precision asked for.
     let sgemm = matmul_gflops(Kind::Float, 256, 768, 256, 200);
+    let matmul = matmul_gflops(compute_kind(args.precision), 256, 768, 256, 200);
     let line = json!({
         "algo": config.algo.name(),
         "obs": args.obs,
@@ -42,7 +46,10 @@ pub fn bench_learner(args: &BenchLearnerArgs) -> Result<()> {
         "ms_per_update": 1e3 / updates_per_s,
         "flop_per_update": flop,
         "gflops": flop as f64 * updates_per_s / 1e9,
+        "precision": args.precision.to_string(),
+        "device": args.device.to_string(),
         "sgemm_256x768x256_gflops": sgemm,
+        "matmul_gflops": matmul,
     });
     println!("{line}");
     Ok(())

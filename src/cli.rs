@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use sqt_common::{Algo, RunConfigOverrides};
+use sqt_common::{Algo, DeviceChoice, Precision, RunConfigOverrides};
 
 /// Train continuous-control policies (DDPG, TD3) on rapier3d tasks.
 #[derive(Debug, Parser)]
@@ -63,6 +63,12 @@ pub struct BenchLearnerArgs {
     /// Rows in the random replay.
     #[arg(long, default_value_t = 100_000)]
     pub replay: usize,
+    /// Number format of the matrix products.
+    #[arg(long, default_value = "f32")]
+    pub precision: Precision,
+    /// Device of the networks.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceChoice,
 }
 
 /// `sqt train`.

@@ -32,6 +32,11 @@ pub struct ActorSettings {
     pub seed: u64,
     /// Env steps of uniform random actions before the policy acts.
     pub start_steps: u64,
+    /// Whether the random phase lasts to the end of the episode that takes step
+    /// `start_steps` (TD7's `main.py`: the actor switches when `allow_train` is set at that
+    /// episode's end) instead of ending at `start_steps` exactly (`sfujim/TD3`'s
+    /// `t < start_timesteps`). True for the TD7 algorithms.
+    pub random_until_episode_end: bool,
     /// Gaussian exploration std, normalised action units.
     pub exploration_noise: f64,
     /// Episodes per evaluation.
@@ -50,6 +55,7 @@ impl ActorSettings {
         ActorSettings {
             policy_layout: config.policy_layout(spec.obs_dim, spec.act_dim),
             start_steps: config.resolved_start_steps(spec.default_start_steps),
+            random_until_episode_end: config.algo.is_td7(),
             actor_id,
             restart,
             env: config.env.clone(),
@@ -161,6 +167,8 @@ struct Actor<'t, T> {
     pending: Vec<f32>,
     pending_rows: usize,
     sequence: u64,
+    /// Still in the uniform-random phase (see [`ActorSettings::random_until_episode_end`]).
+    random_phase: bool,
 }
 
 impl<'t, T: ActorTransport> Actor<'t, T> {
@@ -205,6 +213,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             pending: Vec::with_capacity(settings.transitions_per_batch * rows.row_len()),
             pending_rows: 0,
             sequence: 0,
+            random_phase: true,
             stats: ActorStats::default(),
             transport,
             settings,
@@ -284,7 +293,10 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             }
 
             self.refresh_policy(required_version)?;
-            if self.stats.env_steps < self.settings.start_steps {
+            if !self.settings.random_until_episode_end {
+                self.random_phase = self.stats.env_steps < self.settings.start_steps;
+            }
+            if self.random_phase {
                 normalized
                     .iter_mut()
                     .for_each(|a| *a = self.noise_rng.random_range(-1.0..=1.0));
@@ -319,6 +331,11 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             episode_return += f64::from(step.reward);
             episode_len += 1;
             if step.terminated || step.truncated {
+                // TD7.py: `if t >= timesteps_before_training: allow_train = True` at an
+                // episode end, t the 0-based index of the step just taken.
+                if self.stats.env_steps > self.settings.start_steps {
+                    self.random_phase = false;
+                }
                 self.flush()?;
                 let summary = EpisodeSummary {
                     actor_id: self.settings.actor_id,
@@ -478,5 +495,93 @@ fn mismatch(spec: &EnvSpec, actor_id: u32, layout: &str) -> ActorError {
         env: spec.name.clone(),
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use sqt_common::transport::{in_process, Incoming, LearnerTransport};
+    use sqt_common::{Algo, RunConfig};
+    use sqt_envs::make_env;
+
+    use super::*;
+
+    /// The normalised actions of the first `steps` training steps of one actor on `pendulum`
+    /// (200-step episodes) with `start_steps` random steps, driven by a learner that broadcasts
+    /// an all-zero policy: with no exploration noise a policy action is exactly 0, a random one
+    /// is not.
+    fn actions(algo: Algo, start_steps: u64, steps: u64) -> Vec<f32> {
+        let config = RunConfig {
+            algo,
+            start_steps: Some(start_steps),
+            exploration_noise: 0.0,
+            hidden_dim: 8,
+            zs_dim: 4,
+            ..RunConfig::default()
+        };
+        let spec = make_env("pendulum").unwrap().spec().clone();
+        let settings = ActorSettings::from_config(&config, &spec, 0, 0);
+        let (mut learner, mut actors) = in_process(1);
+        let layout = settings.policy_layout.clone();
+        learner.publish_policy(PolicyMessage {
+            version: 0,
+            learner_step: 0,
+            layout_hash: layout.layout_hash(),
+            weights: Arc::new(vec![0.0; layout.num_params()]),
+            eval_weights: None,
+        });
+        let mut actor_end = actors.pop().unwrap();
+        let actor = std::thread::spawn(move || run_actor(&mut actor_end, &settings));
+        learner
+            .send_control(
+                0,
+                Control::Credits {
+                    steps,
+                    min_policy_version: 0,
+                    episode_bound: false,
+                },
+            )
+            .unwrap();
+        let rows = RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        };
+        let mut actions = Vec::new();
+        while (actions.len() as u64) < steps {
+            if let Some(Incoming::Transitions(b)) = learner.recv(Duration::from_secs(30)).unwrap() {
+                for row in b.rows.chunks_exact(rows.row_len()) {
+                    actions.push(row[rows.action()]);
+                }
+            }
+        }
+        learner.send_control(0, Control::Stop).unwrap();
+        actor.join().unwrap().unwrap();
+        actions
+    }
+
+    #[test]
+    fn td3_acts_randomly_for_start_steps_exactly() {
+        let a = actions(Algo::Td3, 50, 300);
+        assert!(a[..50].iter().all(|&x| x != 0.0), "{:?}", &a[..50]);
+        assert!(a[50..].iter().all(|&x| x == 0.0), "{:?}", &a[50..60]);
+    }
+
+    /// TD7's `main.py` sets `allow_train` at the end of the episode whose last step index t
+    /// (0-based) is ≥ `timesteps_before_training`: here the first episode (t = 199 ≥ 50).
+    #[test]
+    fn td7_acts_randomly_until_the_episode_that_crosses_start_steps_ends() {
+        for algo in [Algo::Td7, Algo::SqtTd7] {
+            let a = actions(algo, 50, 400);
+            assert!(a[..200].iter().all(|&x| x != 0.0), "{algo}");
+            assert!(a[200..].iter().all(|&x| x == 0.0), "{algo}: {:?}", &a[200..210]);
+        }
+        // An episode ending at step index 199 = start_steps is still random to its end, and
+        // the next one is the policy's; with start_steps = 200 the second episode is random.
+        let a = actions(Algo::Td7, 199, 400);
+        assert!(a[..200].iter().all(|&x| x != 0.0) && a[200..].iter().all(|&x| x == 0.0));
+        let a = actions(Algo::Td7, 200, 600);
+        assert!(a[..400].iter().all(|&x| x != 0.0) && a[400..].iter().all(|&x| x == 0.0));
     }
 }

@@ -126,6 +126,49 @@ impl std::fmt::Display for ClipOrder {
     }
 }
 
+/// Number format of the learner's matrix products (`--precision`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// Everything in f32.
+    F32,
+    /// Matrix products and the activations between them in bfloat16 (AMX / AVX-512-BF16 on
+    /// CPUs that have it); master weights, gradients, optimiser state, losses, targets and the
+    /// networks' outputs stay f32.
+    Bf16,
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+/// Where the learner's networks live (`--device`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeviceChoice {
+    /// The CPU.
+    Cpu,
+    /// The first CUDA GPU; an error if libtorch sees none.
+    Cuda,
+    /// The first CUDA GPU if libtorch sees one, else the CPU.
+    Auto,
+}
+
+impl std::fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            DeviceChoice::Cpu => "cpu",
+            DeviceChoice::Cuda => "cuda",
+            DeviceChoice::Auto => "auto",
+        })
+    }
+}
+
 impl std::fmt::Display for Algo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
@@ -305,6 +348,12 @@ run_config! {
     /// libtorch inter-op threads of the learner (default 1).
     #[arg(value_parser = parse_positive_usize)]
     torch_interop_threads: usize = 1;
+    /// Number format of the learner's matrix products: `f32` or `bf16` (f32 master weights,
+    /// optimiser state and losses) (default `f32`).
+    precision: Precision = Precision::F32;
+    /// Device of the learner's networks: `cpu`, `cuda` (an error without a GPU) or `auto`
+    /// (CUDA if libtorch sees a GPU) (default `cpu`).
+    device: DeviceChoice = DeviceChoice::Cpu;
     /// Seconds any process waits for a peer before giving up with an error (default 60).
     peer_timeout_s: f64 = 60.0;
 }

@@ -11,7 +11,8 @@ pub mod transport;
 mod wire;
 
 pub use config::{
-    Algo, ClipOrder, ConfigError, Penalty, PenaltyPlacement, RunConfig, RunConfigOverrides,
+    Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, Precision, RunConfig,
+    RunConfigOverrides,
 };
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
 pub use seed::derive_seed;

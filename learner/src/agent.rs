@@ -12,7 +12,7 @@
 
 use std::sync::{Mutex, OnceLock};
 
-use sqt_common::{Algo, ConfigError, PolicyLayout, RunConfig};
+use sqt_common::{Algo, ConfigError, DeviceChoice, PolicyLayout, RunConfig};
 use tch::{Device, Tensor};
 
 use crate::replay::ReplayBuffer;
@@ -138,6 +138,12 @@ pub enum AgentBuildError {
     /// A thread count does not fit libtorch's `int`.
     #[error("torch thread count {0} is too large")]
     Threads(usize),
+    /// `--device cuda` on a machine where libtorch sees no CUDA GPU.
+    #[error("device `cuda` asked for, but libtorch sees no CUDA GPU (this libtorch build {build} CUDA); use `--device cpu`, or `--device auto` to take a GPU only when there is one")]
+    NoCuda {
+        /// Whether the libtorch in use was built with CUDA: "has" or "lacks".
+        build: &'static str,
+    },
     /// libtorch failed while building networks or optimisers.
     #[error("libtorch failed to build the agent: {0}")]
     Torch(#[from] tch::TchError),
@@ -187,15 +193,36 @@ fn set_interop_once(n: i32) {
     let _ = INTEROP_SET.set(n);
 }
 
+/// The libtorch device of `choice`: the CPU, the first CUDA GPU, or (`auto`) the GPU when
+/// libtorch sees one.
+///
+/// # Errors
+/// [`AgentBuildError::NoCuda`] for `cuda` without a GPU.
+pub fn resolve_device(choice: DeviceChoice) -> Result<Device, AgentBuildError> {
+    match choice {
+        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Auto => Ok(Device::cuda_if_available()),
+        DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        DeviceChoice::Cuda => Err(AgentBuildError::NoCuda {
+            build: if tch::utils::has_cuda() {
+                "has"
+            } else {
+                "lacks"
+            },
+        }),
+    }
+}
+
 /// Builds the agent of `config.algo` for `obs_dim` observations and `act_dim` actions on the
-/// CPU. Sets libtorch's intra-op threads (`torch_threads`) on the calling thread and its
+/// device of `config.device` ([`resolve_device`]). Sets libtorch's intra-op threads (`torch_threads`) on the calling thread and its
 /// inter-op threads (`torch_interop_threads`, first call per process only), and seeds libtorch's
 /// global generator with `config.seed`. The agent's own randomness (init, target noise) comes
 /// from RNGs seeded by [`sqt_common::derive_seed`]`(config.seed, [AGENT_SEED_STREAM, …])`, so it
 /// does not depend on what else in the process uses libtorch's generator.
 ///
 /// # Errors
-/// [`AgentBuildError`] if the config is invalid, a width is zero, or a thread count overflows.
+/// [`AgentBuildError`] if the config is invalid, a width is zero, a thread count overflows, or
+/// CUDA is asked for and there is no GPU.
 pub fn build_agent(
     config: &RunConfig,
     obs_dim: usize,
@@ -213,7 +240,7 @@ pub fn build_agent(
     ensure_intra_threads(intra);
     // Wrapping into i64 keeps every u64 seed distinct.
     tch::manual_seed(config.seed as i64);
-    let device = Device::Cpu;
+    let device = resolve_device(config.device)?;
     let td3 = |mode| -> Result<Box<dyn Agent>, AgentBuildError> {
         Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
     };
@@ -279,6 +306,38 @@ mod tests {
         };
         let err = build_agent(&one_head, 3, 1).err().expect("refused");
         assert!(err.to_string().contains("std of one head"), "{err}");
+    }
+
+    /// `cuda` is refused with a reason where libtorch sees no GPU (and built where it sees
+    /// one); `auto` takes the GPU exactly when there is one; `cpu` is always the CPU.
+    #[test]
+    fn devices_resolve_to_what_libtorch_has() {
+        let gpu = tch::Cuda::is_available();
+        assert_eq!(resolve_device(DeviceChoice::Cpu).unwrap(), Device::Cpu);
+        let auto = resolve_device(DeviceChoice::Auto).unwrap();
+        assert_eq!(auto.is_cuda(), gpu);
+        let config = |device| RunConfig {
+            algo: Algo::Td7,
+            device,
+            hidden_dim: 16,
+            zs_dim: 8,
+            batch_size: 16,
+            torch_threads: 1,
+            ..RunConfig::default()
+        };
+        match build_agent(&config(DeviceChoice::Cuda), 3, 1) {
+            Ok(mut agent) => {
+                assert!(gpu);
+                let mut rb = crate::test_util::synthetic_replay(3, 1, 64, 1);
+                assert!(agent.train(&mut rb).critic_loss.is_finite());
+            }
+            Err(err) => {
+                assert!(!gpu, "{err}");
+                let msg = err.to_string();
+                assert!(msg.contains("no CUDA GPU") && msg.contains("--device cpu"), "{msg}");
+            }
+        }
+        assert!(build_agent(&config(DeviceChoice::Auto), 3, 1).is_ok());
     }
 
     #[test]

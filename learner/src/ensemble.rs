@@ -17,18 +17,20 @@
 //!   N = `ensemble`. The embeddings are shared by all heads and broadcast as stride-0 views.
 
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, Tensor};
+use tch::{nn, Kind, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_bound, uniform_tensor};
-use crate::sale::avg_l1_norm;
+use crate::sale::{avg_l1_norm, elu};
 
-/// N independent linear layers with stacked parameters.
+/// N independent linear layers with stacked f32 parameters, and the number format their
+/// products run in ([`Kind::Float`] or [`Kind::BFloat16`]).
 #[derive(Debug)]
 pub struct EnsembleLinear {
     /// `[N, in, out]`.
     pub weight: Tensor,
     /// `[N, 1, out]`.
     pub bias: Tensor,
+    compute: Kind,
 }
 
 impl EnsembleLinear {
@@ -67,6 +69,7 @@ impl EnsembleLinear {
         EnsembleLinear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
+            compute: Kind::Float,
         }
     }
 
@@ -75,15 +78,32 @@ impl EnsembleLinear {
         self.weight.size()[0]
     }
 
-    /// `[N, B, out]` for `x` of `[N, B, in]` (one input per head) or `[B, in]` (shared).
+    /// `[N, B, out]` for `x` of `[N, B, in]` (one input per head) or `[B, in]` (shared), in
+    /// the compute format (x and the parameters are cast to it, differentiably).
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        let k = self.compute;
+        let x = x.to_kind(k);
         let x = if x.dim() == 2 {
             let s = x.size();
             x.unsqueeze(0).expand([self.heads(), s[0], s[1]], false)
         } else {
-            x.shallow_clone()
+            x
         };
-        self.bias.baddbmm(&x, &self.weight, 1.0, 1.0)
+        self.bias
+            .to_kind(k)
+            .baddbmm(&x, &self.weight.to_kind(k), 1.0, 1.0)
+    }
+
+    /// The number format of the products.
+    pub fn compute_kind(&self) -> Kind {
+        self.compute
+    }
+
+    /// Runs the products in `kind` ([`Kind::Float`], the default, or [`Kind::BFloat16`]).
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        self.compute = kind;
+        self
     }
 
     /// A copy with its own storage and no gradient tracking.
@@ -91,7 +111,11 @@ impl EnsembleLinear {
         let mut p = detached_copies(&[self.weight.shallow_clone(), self.bias.shallow_clone()]);
         let bias = p.pop().expect("bias");
         let weight = p.pop().expect("weight");
-        EnsembleLinear { weight, bias }
+        EnsembleLinear {
+            weight,
+            bias,
+            compute: self.compute,
+        }
     }
 
     /// `[weight, bias]`.
@@ -99,11 +123,13 @@ impl EnsembleLinear {
         [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
-    /// Head `head` alone: `[B, out]` for `x` of `[B, in]`.
+    /// Head `head` alone: `[B, out]` for `x` of `[B, in]`, in the compute format.
     pub fn forward_head(&self, head: i64, x: &Tensor) -> Tensor {
+        let k = self.compute;
         self.bias
             .select(0, head)
-            .addmm(x, &self.weight.select(0, head))
+            .to_kind(k)
+            .addmm(&x.to_kind(k), &self.weight.select(0, head).to_kind(k))
     }
 }
 
@@ -163,7 +189,16 @@ impl EnsembleCritic {
             .collect()
     }
 
-    /// Q values `[B, N]` of every head for states `[B, S]` and actions `[B, A]`.
+    /// Runs the products (and the activations between them) in `kind` ([`Kind::Float`], the
+    /// default, or [`Kind::BFloat16`]); the Q values stay f32.
+    #[must_use]
+    pub fn compute_in(self, kind: Kind) -> Self {
+        EnsembleCritic {
+            layers: self.layers.into_iter().map(|l| l.compute_in(kind)).collect(),
+        }
+    }
+
+    /// Q values `[B, N]` f32 of every head for states `[B, S]` and actions `[B, A]`.
     pub fn forward(&self, state: &Tensor, action: &Tensor) -> Tensor {
         let mut x = Tensor::cat(&[state, action], 1);
         let last = self.layers.len() - 1;
@@ -174,10 +209,11 @@ impl EnsembleCritic {
             }
         }
         // [N, B, 1] → [B, N]
-        x.squeeze_dim(-1).transpose(0, 1)
+        x.squeeze_dim(-1).transpose(0, 1).to_kind(Kind::Float)
     }
 
-    /// Q values `[B, 1]` of head `head` alone (TD3's `Q1`), computing nothing for the others.
+    /// Q values `[B, 1]` f32 of head `head` alone (TD3's `Q1`), computing nothing for the
+    /// others.
     pub fn forward_head(&self, head: i64, state: &Tensor, action: &Tensor) -> Tensor {
         let mut x = Tensor::cat(&[state, action], 1);
         let last = self.layers.len() - 1;
@@ -187,7 +223,7 @@ impl EnsembleCritic {
                 x = x.relu();
             }
         }
-        x
+        x.to_kind(Kind::Float)
     }
 }
 
@@ -302,19 +338,41 @@ impl Td7Critic {
         }
     }
 
-    /// Q values `[B, N]` of every head for states `[B, S]`, actions `[B, A]` and their
+    /// Runs the products (and the activations between them) in `kind` ([`Kind::Float`], the
+    /// default, or [`Kind::BFloat16`]); the Q values stay f32.
+    #[must_use]
+    pub fn compute_in(self, kind: Kind) -> Self {
+        Td7Critic {
+            sa: self.sa.compute_in(kind),
+            l1: self.l1.compute_in(kind),
+            l2: self.l2.compute_in(kind),
+            out: self.out.compute_in(kind),
+            ..self
+        }
+    }
+
+    /// Q values `[B, N]` f32 of every head for states `[B, S]`, actions `[B, A]` and their
     /// embeddings z_sa, z_s (`[B, zs]` each).
     pub fn forward(&self, state: &Tensor, action: &Tensor, zsa: &Tensor, zs: &Tensor) -> Tensor {
+        let k = self.sa.compute_kind();
         let x = avg_l1_norm(&self.sa.forward(&Tensor::cat(&[state, action], 1)));
         let b = x.size()[1];
         // The embeddings' share of the second layer for all heads at once: [B, N·h] →
         // [N, B, h] (a permuted view; the batched product below adds the per-head block).
-        let emb = zsa.mm(&self.l1_zsa).addmm(zs, &self.l1_zs);
-        let emb = emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + &self.l1.bias;
-        let x = emb.baddbmm(&x, &self.l1.weight, 1.0, 1.0).elu();
-        let x = self.l2.forward(&x).elu();
+        let emb = zsa
+            .to_kind(k)
+            .mm(&self.l1_zsa.to_kind(k))
+            .addmm(&zs.to_kind(k), &self.l1_zs.to_kind(k));
+        let emb = emb.view([b, self.heads, self.hidden]).permute([1, 0, 2])
+            + self.l1.bias.to_kind(k);
+        let x = elu(emb.baddbmm(&x, &self.l1.weight.to_kind(k), 1.0, 1.0));
+        let x = elu(self.l2.forward(&x));
         // [N, B, 1] → [B, N]
-        self.out.forward(&x).squeeze_dim(-1).transpose(0, 1)
+        self.out
+            .forward(&x)
+            .squeeze_dim(-1)
+            .transpose(0, 1)
+            .to_kind(Kind::Float)
     }
 }
 

@@ -23,12 +23,13 @@ mod test_util;
 
 pub use adam::Adam;
 pub use agent::{
-    build_agent, ensure_intra_threads, torch_threads, Agent, AgentBuildError, TorchThreads,
+    build_agent, ensure_intra_threads, resolve_device, torch_threads, Agent, AgentBuildError, TorchThreads,
     UpdateMetrics, AGENT_SEED_STREAM,
 };
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
 pub use lap::{lap_huber, LapSampler};
 pub use nets::{
+    compute_kind,
     detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init, set_requires_grad,
     uniform_tensor, MlpActor,
 };

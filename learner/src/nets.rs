@@ -14,7 +14,16 @@
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, Device, Tensor};
+use sqt_common::Precision;
+use tch::{nn, Device, Kind, Tensor};
+
+/// The tensor kind the matrix products of `precision` run in.
+pub fn compute_kind(precision: Precision) -> Kind {
+    match precision {
+        Precision::F32 => Kind::Float,
+        Precision::Bf16 => Kind::BFloat16,
+    }
+}
 
 /// The bound b of `nn.Linear`'s default init U(−b, b) for weights and biases: 1/√fan_in.
 pub fn pytorch_linear_bound(fan_in: usize) -> f64 {
@@ -48,8 +57,10 @@ pub fn pytorch_linear_init(
 pub struct MlpActor {
     /// Layer widths, input first.
     dims: Vec<usize>,
-    /// `[w0, b0, w1, b1, …]`, each weight `[out, in]`.
+    /// `[w0, b0, w1, b1, …]`, each weight `[out, in]`, f32.
     params: Vec<Tensor>,
+    /// The number format of the products.
+    compute: Kind,
 }
 
 impl MlpActor {
@@ -71,6 +82,17 @@ impl MlpActor {
         MlpActor {
             dims: dims.to_vec(),
             params,
+            compute: Kind::Float,
+        }
+    }
+
+    /// Runs the products (and the activations between them) in `kind` ([`Kind::Float`], the
+    /// default, or [`Kind::BFloat16`]); the actions stay f32.
+    #[must_use]
+    pub fn compute_in(self, kind: Kind) -> Self {
+        MlpActor {
+            compute: kind,
+            ..self
         }
     }
 
@@ -79,6 +101,7 @@ impl MlpActor {
         MlpActor {
             dims: self.dims.clone(),
             params: detached_copies(&self.params),
+            compute: self.compute,
         }
     }
 
@@ -92,15 +115,16 @@ impl MlpActor {
         &self.params
     }
 
-    /// Actions `[B, act]` in [-1, 1] for observations `[B, obs]`.
+    /// Actions `[B, act]` f32 in [-1, 1] for observations `[B, obs]`.
     pub fn forward(&self, obs: &Tensor) -> Tensor {
+        let k = self.compute;
         let last = self.params.len() / 2 - 1;
-        let mut x = obs.shallow_clone();
+        let mut x = obs.to_kind(k);
         for (i, wb) in self.params.chunks_exact(2).enumerate() {
-            x = x.linear(&wb[0], Some(&wb[1]));
+            x = x.linear(&wb[0].to_kind(k), Some(&wb[1].to_kind(k)));
             x = if i < last { x.relu() } else { x.tanh() };
         }
-        x
+        x.to_kind(Kind::Float)
     }
 
     /// The weights in [`sqt_common::PolicyLayout`]'s flat order: per layer, the weight

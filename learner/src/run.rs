@@ -347,9 +347,10 @@ impl Learner<'_> {
                             .end_episode(u64::from(e.length), e.episode_return);
                         self.train_burst(transport, owed)?;
                     }
-                    // TD7.py: training is allowed from the episode after the one that crosses
-                    // the start-up steps.
-                    self.allow_train |= self.outcome.env_steps >= self.limiter.start_steps;
+                    // TD7.py: training is allowed from the episode after the one that takes
+                    // step index `start_steps` (`t >= timesteps_before_training` at its end, t
+                    // 0-based), the same episode end at which the actor leaves its random phase.
+                    self.allow_train |= self.outcome.env_steps > self.limiter.start_steps;
                 }
                 Ok(false)
             }

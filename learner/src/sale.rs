@@ -11,18 +11,35 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_init};
 
-/// AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8) over the last dimension (TD7's `AvgL1Norm`).
+/// AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8) over the last dimension (TD7's `AvgL1Norm`), in
+/// x's kind. Computed as x / (max(Σ_i |x_i|, 1e-8·d) / d) with one fused L1 reduction instead of
+/// `abs` then `mean` (one pass over x fewer, forward and backward).
 pub fn avg_l1_norm(x: &Tensor) -> Tensor {
-    x / x.abs().mean_dim(-1, true, Kind::Float).clamp_min(1e-8)
+    let d = x.size().last().copied().unwrap_or(1) as f64;
+    let mean_abs = x.norm_scalaropt_dim(1, [-1], true).clamp_min(1e-8 * d) / d;
+    x / mean_abs
 }
 
-/// One `nn.Linear`: weight `[out, in]`, bias `[out]`.
+/// ELU, in place where `x` is no part of an autograd graph (the no-grad target computation
+/// and fixed encoders): one allocation and one pass less.
+pub(crate) fn elu(x: Tensor) -> Tensor {
+    if x.requires_grad() {
+        x.elu()
+    } else {
+        let mut x = x;
+        x.elu_()
+    }
+}
+
+/// One `nn.Linear`: weight `[out, in]`, bias `[out]`, f32, and the number format its product
+/// runs in ([`Kind::Float`] or [`Kind::BFloat16`]).
 #[derive(Debug)]
 pub struct Linear {
     /// `[out, in]`.
     pub weight: Tensor,
     /// `[out]`.
     pub bias: Tensor,
+    compute: Kind,
 }
 
 impl Linear {
@@ -33,22 +50,27 @@ impl Linear {
         Linear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
+            compute: Kind::Float,
         }
     }
 
-    /// x Wᵀ + b.
+    /// x Wᵀ + b in the compute format: x, W and b are cast to it (differentiably, so the
+    /// gradients reach the f32 weights as f32), and so is the result.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.weight, Some(&self.bias))
+        let k = self.compute;
+        x.to_kind(k)
+            .linear(&self.weight.to_kind(k), Some(&self.bias.to_kind(k)))
     }
 
     fn params(&self) -> [Tensor; 2] {
         [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
-    fn from_params(p: &[Tensor]) -> Self {
+    fn from_params(p: &[Tensor], compute: Kind) -> Self {
         Linear {
             weight: p[0].shallow_clone(),
             bias: p[1].shallow_clone(),
+            compute,
         }
     }
 }
@@ -102,18 +124,30 @@ impl SaleEncoder {
         SaleEncoder { zs, zsa }
     }
 
-    /// z_s = f(s), `[B, zs]` for states `[B, S]`.
-    pub fn zs(&self, state: &Tensor) -> Tensor {
-        let x = self.zs[0].forward(state).elu();
-        let x = self.zs[1].forward(&x).elu();
-        avg_l1_norm(&self.zs[2].forward(&x))
+    /// Runs the matrix products (and the activations between them) in `kind`
+    /// ([`Kind::Float`], the default, or [`Kind::BFloat16`]); z_s and z_sa stay f32.
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        for l in self.zs.iter_mut().chain(self.zsa.iter_mut()) {
+            l.compute = kind;
+        }
+        self
     }
 
-    /// z_sa = g(z_s, a), `[B, zs]`.
+    /// z_s = f(s), `[B, zs]` f32 for states `[B, S]`.
+    pub fn zs(&self, state: &Tensor) -> Tensor {
+        let x = elu(self.zs[0].forward(state));
+        let x = elu(self.zs[1].forward(&x));
+        avg_l1_norm(&self.zs[2].forward(&x).to_kind(Kind::Float))
+    }
+
+    /// z_sa = g(z_s, a), `[B, zs]` f32.
     pub fn zsa(&self, zs: &Tensor, action: &Tensor) -> Tensor {
-        let x = self.zsa[0].forward(&Tensor::cat(&[zs, action], 1)).elu();
-        let x = self.zsa[1].forward(&x).elu();
-        self.zsa[2].forward(&x)
+        let k = self.zsa[0].compute;
+        let input = Tensor::cat(&[zs.to_kind(k), action.to_kind(k)], 1);
+        let x = elu(self.zsa[0].forward(&input));
+        let x = elu(self.zsa[1].forward(&x));
+        self.zsa[2].forward(&x).to_kind(Kind::Float)
     }
 
     /// f's parameters `[w0, b0, w1, b1, w2, b2]`: the first part of the TD7 policy layout.
@@ -132,9 +166,10 @@ impl SaleEncoder {
     /// `fixed_encoder_target`, a checkpoint encoder).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
+        let k = self.zs[0].compute;
         SaleEncoder {
-            zs: [0, 2, 4].map(|i| Linear::from_params(&p[i..i + 2])),
-            zsa: [6, 8, 10].map(|i| Linear::from_params(&p[i..i + 2])),
+            zs: [0, 2, 4].map(|i| Linear::from_params(&p[i..i + 2], k)),
+            zsa: [6, 8, 10].map(|i| Linear::from_params(&p[i..i + 2], k)),
         }
     }
 }
@@ -165,12 +200,25 @@ impl Td7Actor {
         Td7Actor { layers }
     }
 
-    /// Actions `[B, A]` in [-1, 1] for states `[B, S]` and their z_s `[B, zs]`.
+    /// Runs the matrix products (and the activations between them) in `kind`
+    /// ([`Kind::Float`], the default, or [`Kind::BFloat16`]); the actions stay f32.
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        for l in &mut self.layers {
+            l.compute = kind;
+        }
+        self
+    }
+
+    /// Actions `[B, A]` f32 in [-1, 1] for states `[B, S]` and their z_s `[B, zs]`.
     pub fn forward(&self, state: &Tensor, zs: &Tensor) -> Tensor {
+        let k = self.layers[0].compute;
         let a = avg_l1_norm(&self.layers[0].forward(state));
-        let a = self.layers[1].forward(&Tensor::cat(&[&a, zs], 1)).relu();
+        let a = self.layers[1]
+            .forward(&Tensor::cat(&[a, zs.to_kind(k)], 1))
+            .relu();
         let a = self.layers[2].forward(&a).relu();
-        self.layers[3].forward(&a).tanh()
+        self.layers[3].forward(&a).tanh().to_kind(Kind::Float)
     }
 
     /// The parameters `[w0, b0, …, w3, b3]`.
@@ -181,8 +229,9 @@ impl Td7Actor {
     /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
+        let k = self.layers[0].compute;
         Td7Actor {
-            layers: [0, 2, 4, 6].map(|i| Linear::from_params(&p[i..i + 2])),
+            layers: [0, 2, 4, 6].map(|i| Linear::from_params(&p[i..i + 2], k)),
         }
     }
 }

@@ -39,7 +39,7 @@ use crate::agent::{
     ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
 };
 use crate::ensemble::EnsembleCritic;
-use crate::nets::{polyak_update, set_requires_grad, MlpActor};
+use crate::nets::{compute_kind, polyak_update, set_requires_grad, MlpActor};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sqt::{sqt_target, SqtRule};
 
@@ -179,7 +179,9 @@ impl Td3 {
         let noise_rng =
             ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 1]));
         let actor_vs = nn::VarStore::new(device);
-        let actor = MlpActor::new(&actor_vs.root(), &[obs_dim, h, h, act_dim], &mut init_rng);
+        let kind = compute_kind(config.precision);
+        let actor = MlpActor::new(&actor_vs.root(), &[obs_dim, h, h, act_dim], &mut init_rng)
+            .compute_in(kind);
         let critic_vs = nn::VarStore::new(device);
         let critic = EnsembleCritic::new(
             &critic_vs.root(),
@@ -187,7 +189,8 @@ impl Td3 {
             obs_dim + act_dim,
             &[h, h],
             &mut init_rng,
-        );
+        )
+        .compute_in(kind);
         let actor_opt = nn::Adam::default().build(&actor_vs, config.actor_lr)?;
         let critic_opt = nn::Adam::default().build(&critic_vs, config.critic_lr)?;
         let actor_target = actor.detached_copy();

@@ -62,7 +62,7 @@ use crate::agent::{
 };
 use crate::ensemble::Td7Critic;
 use crate::lap::{lap_huber, LapSampler};
-use crate::nets::set_requires_grad;
+use crate::nets::{compute_kind, set_requires_grad};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sale::{flatten_params, SaleEncoder, Td7Actor};
 use crate::sqt::{sqt_target, SqtRule};
@@ -242,10 +242,13 @@ impl Td7 {
         let stream =
             |i| ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, i]));
         let mut init_rng = stream(0);
+        let kind = compute_kind(config.precision);
         let encoder_vs = nn::VarStore::new(device);
-        let encoder = SaleEncoder::new(&encoder_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng);
+        let encoder = SaleEncoder::new(&encoder_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng)
+            .compute_in(kind);
         let actor_vs = nn::VarStore::new(device);
-        let actor = Td7Actor::new(&actor_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng);
+        let actor =
+            Td7Actor::new(&actor_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng).compute_in(kind);
         let critic_vs = nn::VarStore::new(device);
         let critic = Td7Critic::new(
             &critic_vs.root(),
@@ -255,7 +258,8 @@ impl Td7 {
             zs,
             h,
             &mut init_rng,
-        );
+        )
+        .compute_in(kind);
         let encoder_opt = Adam::new(encoder.params(), config.encoder_lr);
         let actor_opt = Adam::new(actor.params(), config.actor_lr);
         let critic_opt = Adam::new(critic.params(), config.critic_lr);
@@ -564,7 +568,7 @@ mod tests {
     use super::*;
     use crate::sale::num_params;
     use crate::test_util::{snapshot, synthetic_replay, values};
-    use sqt_common::{Algo, PolicyNet};
+    use sqt_common::{Algo, PolicyNet, Precision};
 
     fn small_config(seed: u64, algo: Algo) -> RunConfig {
         RunConfig {
@@ -856,6 +860,68 @@ mod tests {
         assert_ne!(a.0, c.0);
         assert_ne!(a.1, c.1);
         assert_ne!(a.3, c.3);
+    }
+
+    /// bf16 runs the products in bfloat16 (the outputs differ from f32 by bf16 rounding, not
+    /// more) while weights, gradients, Adam moments, losses and outputs stay f32, and it
+    /// learns the synthetic problem about as well as f32.
+    #[test]
+    fn bf16_computes_in_bf16_and_keeps_f32_state() {
+        let f32_config = RunConfig {
+            critic_lr: 1e-3,
+            encoder_lr: 1e-3,
+            hidden_dim: 32,
+            zs_dim: 16,
+            batch_size: 64,
+            ..small_config(0, Algo::SqtTd7)
+        };
+        let bf16_config = RunConfig {
+            precision: Precision::Bf16,
+            ..f32_config.clone()
+        };
+        let mut full = agent(&f32_config, 3, 1);
+        let mut half = agent(&bf16_config, 3, 1);
+        assert_eq!(full.policy_weights(), half.policy_weights(), "same init");
+        let mut rb = synthetic_replay(3, 1, 2000, 1);
+        let q_of = |a: &Td7| {
+            tch::no_grad(|| {
+                let s = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.0, -0.4]).view([2, 3]);
+                let zs = a.fixed_encoder().zs(&s);
+                let act = a.actor().forward(&s, &zs);
+                let zsa = a.fixed_encoder().zsa(&zs, &act);
+                (a.critic().forward(&s, &act, &zsa, &zs), act)
+            })
+        };
+        let ((q32, a32), (q16, a16)) = (q_of(&full), q_of(&half));
+        for (x32, x16) in [(&q32, &q16), (&a32, &a16)] {
+            assert_eq!(x16.kind(), Kind::Float);
+            let diff = (x32 - x16).abs().max().double_value(&[]);
+            let scale = x32.abs().max().double_value(&[]);
+            assert!(diff > 0.0, "bf16 gave exactly the f32 result: not computed in bf16");
+            assert!(diff <= 0.05 * scale, "bf16 off by {diff} at scale {scale}");
+        }
+        let losses = |a: &mut Td7, rb: &mut ReplayBuffer| -> Vec<f64> {
+            (0..200).map(|_| a.train(rb).critic_loss).collect()
+        };
+        let (l32, l16) = (losses(&mut full, &mut rb), losses(&mut half, &mut rb));
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let (first, last) = (mean(&l16[..20]), mean(&l16[180..]));
+        assert!(last < 0.5 * first, "bf16 critic loss {first:.4} → {last:.4}");
+        assert!(
+            (last - mean(&l32[180..])).abs() <= 0.5 * mean(&l32[180..]),
+            "bf16 ends at {last:.4}, f32 at {:.4}",
+            mean(&l32[180..])
+        );
+        let all_params = [
+            half.encoder().params(),
+            half.critic().params(),
+            half.actor().params(),
+            half.critic_target().params(),
+            half.fixed_encoder().params(),
+        ];
+        assert!(all_params.iter().flatten().all(|p| p.kind() == Kind::Float));
+        let (m, v) = half.critic_opt.moments();
+        assert!(m.iter().chain(v).all(|t| t.kind() == Kind::Float));
     }
 
     #[test]
