@@ -139,10 +139,10 @@ pub enum AgentBuildError {
     #[error("torch thread count {0} is too large")]
     Threads(usize),
     /// `--device cuda` on a machine where libtorch sees no CUDA GPU.
-    #[error("device `cuda` asked for, but libtorch sees no CUDA GPU (this libtorch build {build} CUDA); use `--device cpu`, or `--device auto` to take a GPU only when there is one")]
+    #[error("device `cuda` asked for, but libtorch sees no CUDA GPU: {reason}; or run with `--device cpu` (`--device auto` takes a GPU only when there is one)")]
     NoCuda {
-        /// Whether the libtorch in use was built with CUDA: "has" or "lacks".
-        build: &'static str,
+        /// Why, and what to do about it.
+        reason: &'static str,
     },
     /// libtorch failed while building networks or optimisers.
     #[error("libtorch failed to build the agent: {0}")]
@@ -180,6 +180,25 @@ static INTEROP_SET: OnceLock<i32> = OnceLock::new();
 /// Serialises [`set_interop_once`] so two agents built at once do not both try.
 static INTEROP_LOCK: Mutex<()> = Mutex::new(());
 
+/// Keeps libtorch's freed tensor memory in the process (glibc `mallopt`): with glibc's
+/// defaults, buffers of a few hundred KiB (a 256×256 activation) are often served by `mmap`
+/// and handed back at every free, so each update page-faults and zeroes fresh pages for them;
+/// about 10% of a TD7 update. Heap memory then stays at the peak of one update. Applied once
+/// per process; with other C libraries nothing changes.
+fn keep_freed_tensor_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: mallopt only changes glibc's allocator thresholds; any value is valid.
+            unsafe {
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+            }
+        });
+    }
+}
+
 fn set_interop_once(n: i32) {
     let _guard = INTEROP_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     if INTEROP_SET.get().is_some() {
@@ -204,10 +223,12 @@ pub fn resolve_device(choice: DeviceChoice) -> Result<Device, AgentBuildError> {
         DeviceChoice::Auto => Ok(Device::cuda_if_available()),
         DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
         DeviceChoice::Cuda => Err(AgentBuildError::NoCuda {
-            build: if tch::utils::has_cuda() {
-                "has"
+            reason: if tch::utils::has_cuda() {
+                "this libtorch has CUDA but finds no device (check `nvidia-smi` and \
+                 CUDA_VISIBLE_DEVICES)"
             } else {
-                "lacks"
+                "this libtorch was built without CUDA (install a CUDA build of PyTorch into \
+                 .venv, then rebuild)"
             },
         }),
     }
@@ -238,6 +259,7 @@ pub fn build_agent(
         .map_err(|_| AgentBuildError::Threads(config.torch_interop_threads))?;
     set_interop_once(interop);
     ensure_intra_threads(intra);
+    keep_freed_tensor_memory();
     // Wrapping into i64 keeps every u64 seed distinct.
     tch::manual_seed(config.seed as i64);
     let device = resolve_device(config.device)?;
