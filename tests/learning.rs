@@ -11,7 +11,20 @@ use util::{fresh_dir, sqt_ok, summary};
 /// Trains `algo` on `env` for at most `steps` env steps per seed and asserts that at least
 /// `needed` of `seeds` reach `threshold` (mean of 10 deterministic evaluation episodes).
 fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], needed: usize) {
-    let dir = fresh_dir(&format!("learn-{env}-{algo}"));
+    learns_with(env, algo, &[], steps, threshold, seeds, needed);
+}
+
+/// [`learns`] with `extra` flags for `sqt train`.
+fn learns_with(
+    env: &str,
+    algo: &str,
+    extra: &[&str],
+    steps: u64,
+    threshold: f64,
+    seeds: &[u64],
+    needed: usize,
+) {
+    let dir = fresh_dir(&format!("learn-{env}-{algo}{}", extra.join("")));
     let mut passed = 0;
     let mut report = Vec::new();
     for (tried, seed) in seeds.iter().enumerate() {
@@ -19,7 +32,10 @@ fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], need
             break;
         }
         let run = dir.join(format!("seed{seed}"));
-        sqt_ok(&[
+        let seed_arg = seed.to_string();
+        let steps_arg = steps.to_string();
+        let threshold_arg = threshold.to_string();
+        let mut args = vec![
             "train",
             "--run",
             run.to_str().unwrap(),
@@ -28,16 +44,18 @@ fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], need
             "--algo",
             algo,
             "--seed",
-            &seed.to_string(),
+            &seed_arg,
             "--steps",
-            &steps.to_string(),
+            &steps_arg,
             "--eval-every",
             "1000",
             "--eval-episodes",
             "10",
             "--stop-at-return",
-            &threshold.to_string(),
-        ]);
+            &threshold_arg,
+        ];
+        args.extend_from_slice(extra);
+        sqt_ok(&args);
         let s = summary(&run);
         let best = s["best_eval_return"].as_f64().unwrap();
         let reached = best >= threshold;
@@ -91,4 +109,34 @@ fn td7_balances_the_inverted_pendulum() {
 #[ignore = "trains for minutes; run by `make test-learning`"]
 fn sqt_td7_balances_the_inverted_pendulum() {
     learns("inverted-pendulum", "sqt-td7", 20_000, 900.0, &[0, 1, 2], 2);
+}
+
+/// bf16 products (f32 master weights, optimiser state and losses) learn as well as f32: the
+/// same threshold, budget and seeds as `ci_td7_swings_up_the_pendulum`.
+#[test]
+#[ignore = "trains for minutes; run by `make test-learning`"]
+fn td7_bf16_swings_up_the_pendulum() {
+    learns_with(
+        "pendulum",
+        "td7",
+        &["--precision", "bf16"],
+        15_000,
+        -250.0,
+        &[0, 1, 2],
+        2,
+    );
+}
+
+#[test]
+#[ignore = "trains for minutes; run by `make test-learning`"]
+fn sqt_td7_bf16_balances_the_inverted_pendulum() {
+    learns_with(
+        "inverted-pendulum",
+        "sqt-td7",
+        &["--precision", "bf16"],
+        20_000,
+        900.0,
+        &[0, 1, 2],
+        2,
+    );
 }

@@ -575,7 +575,11 @@ mod tests {
         for algo in [Algo::Td7, Algo::SqtTd7] {
             let a = actions(algo, 50, 400);
             assert!(a[..200].iter().all(|&x| x != 0.0), "{algo}");
-            assert!(a[200..].iter().all(|&x| x == 0.0), "{algo}: {:?}", &a[200..210]);
+            assert!(
+                a[200..].iter().all(|&x| x == 0.0),
+                "{algo}: {:?}",
+                &a[200..210]
+            );
         }
         // An episode ending at step index 199 = start_steps is still random to its end, and
         // the next one is the policy's; with start_steps = 200 the second episode is random.

@@ -356,7 +356,10 @@ mod tests {
             Err(err) => {
                 assert!(!gpu, "{err}");
                 let msg = err.to_string();
-                assert!(msg.contains("no CUDA GPU") && msg.contains("--device cpu"), "{msg}");
+                assert!(
+                    msg.contains("no CUDA GPU") && msg.contains("--device cpu"),
+                    "{msg}"
+                );
             }
         }
         assert!(build_agent(&config(DeviceChoice::Auto), 3, 1).is_ok());

@@ -194,7 +194,11 @@ impl EnsembleCritic {
     #[must_use]
     pub fn compute_in(self, kind: Kind) -> Self {
         EnsembleCritic {
-            layers: self.layers.into_iter().map(|l| l.compute_in(kind)).collect(),
+            layers: self
+                .layers
+                .into_iter()
+                .map(|l| l.compute_in(kind))
+                .collect(),
         }
     }
 
@@ -363,8 +367,8 @@ impl Td7Critic {
             .to_kind(k)
             .mm(&self.l1_zsa.to_kind(k))
             .addmm(&zs.to_kind(k), &self.l1_zs.to_kind(k));
-        let emb = emb.view([b, self.heads, self.hidden]).permute([1, 0, 2])
-            + self.l1.bias.to_kind(k);
+        let emb =
+            emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + self.l1.bias.to_kind(k);
         let x = elu(emb.baddbmm(&x, &self.l1.weight.to_kind(k), 1.0, 1.0));
         let x = elu(self.l2.forward(&x));
         // [N, B, 1] → [B, N]

@@ -23,15 +23,14 @@ mod test_util;
 
 pub use adam::Adam;
 pub use agent::{
-    build_agent, ensure_intra_threads, resolve_device, torch_threads, Agent, AgentBuildError, TorchThreads,
-    UpdateMetrics, AGENT_SEED_STREAM,
+    build_agent, ensure_intra_threads, resolve_device, torch_threads, Agent, AgentBuildError,
+    TorchThreads, UpdateMetrics, AGENT_SEED_STREAM,
 };
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
 pub use lap::{lap_huber, LapSampler};
 pub use nets::{
-    compute_kind,
-    detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init, set_requires_grad,
-    uniform_tensor, MlpActor,
+    compute_kind, detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init,
+    set_requires_grad, uniform_tensor, MlpActor,
 };
 pub use replay::{Batch, ReplayBuffer};
 pub use sale::{avg_l1_norm, flatten_params, num_params, Linear, SaleEncoder, Td7Actor};

@@ -247,8 +247,8 @@ impl Td7 {
         let encoder = SaleEncoder::new(&encoder_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng)
             .compute_in(kind);
         let actor_vs = nn::VarStore::new(device);
-        let actor =
-            Td7Actor::new(&actor_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng).compute_in(kind);
+        let actor = Td7Actor::new(&actor_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng)
+            .compute_in(kind);
         let critic_vs = nn::VarStore::new(device);
         let critic = Td7Critic::new(
             &critic_vs.root(),
@@ -897,7 +897,10 @@ mod tests {
             assert_eq!(x16.kind(), Kind::Float);
             let diff = (x32 - x16).abs().max().double_value(&[]);
             let scale = x32.abs().max().double_value(&[]);
-            assert!(diff > 0.0, "bf16 gave exactly the f32 result: not computed in bf16");
+            assert!(
+                diff > 0.0,
+                "bf16 gave exactly the f32 result: not computed in bf16"
+            );
             assert!(diff <= 0.05 * scale, "bf16 off by {diff} at scale {scale}");
         }
         let losses = |a: &mut Td7, rb: &mut ReplayBuffer| -> Vec<f64> {
@@ -906,7 +909,10 @@ mod tests {
         let (l32, l16) = (losses(&mut full, &mut rb), losses(&mut half, &mut rb));
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
         let (first, last) = (mean(&l16[..20]), mean(&l16[180..]));
-        assert!(last < 0.5 * first, "bf16 critic loss {first:.4} → {last:.4}");
+        assert!(
+            last < 0.5 * first,
+            "bf16 critic loss {first:.4} → {last:.4}"
+        );
         assert!(
             (last - mean(&l32[180..])).abs() <= 0.5 * mean(&l32[180..]),
             "bf16 ends at {last:.4}, f32 at {:.4}",
