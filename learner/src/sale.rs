@@ -20,15 +20,11 @@ pub fn avg_l1_norm(x: &Tensor) -> Tensor {
     x / mean_abs
 }
 
-/// ELU, in place where `x` is no part of an autograd graph (the no-grad target computation
-/// and fixed encoders): one allocation and one pass less.
-pub(crate) fn elu(x: Tensor) -> Tensor {
-    if x.requires_grad() {
-        x.elu()
-    } else {
-        let mut x = x;
-        x.elu_()
-    }
+/// ELU in place, for `x` a fresh layer output that nothing else holds (a linear layer's
+/// backward keeps its inputs, not its output): one allocation less, and autograd's backward of
+/// the in-place ELU uses the result (grad·(y + 1) where x ≤ 0) instead of recomputing exp(x).
+pub(crate) fn elu(mut x: Tensor) -> Tensor {
+    x.elu_()
 }
 
 /// One `nn.Linear`: weight `[out, in]`, bias `[out]`, f32, and the number format its product
@@ -260,6 +256,21 @@ mod tests {
         let r = Tensor::randn([5, 256], (Kind::Float, Device::Cpu)) * 7.0;
         let m = avg_l1_norm(&r).abs().mean_dim(-1, false, Kind::Float);
         assert!((m - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+
+    #[test]
+    fn in_place_elu_has_elus_values_and_gradients() {
+        tch::manual_seed(1);
+        let x = (Tensor::randn([64, 32], (Kind::Float, Device::Cpu)) * 3.0).set_requires_grad(true);
+        let w = Tensor::randn([32, 32], (Kind::Float, Device::Cpu));
+        let reference = x.mm(&w).elu();
+        let ours = elu(x.mm(&w));
+        assert!((&reference - &ours).abs().max().double_value(&[]) < 1e-6);
+        let g_ref =
+            Tensor::run_backward(&[reference.square().sum(Kind::Float)], &[&x], false, false);
+        let g = Tensor::run_backward(&[ours.square().sum(Kind::Float)], &[&x], false, false);
+        let scale = g_ref[0].abs().max().double_value(&[]);
+        assert!((&g_ref[0] - &g[0]).abs().max().double_value(&[]) < 1e-5 * scale);
     }
 
     #[test]
