@@ -44,11 +44,16 @@
 //!   loss while the priority uses `min_priority`; both are 1 by default).
 //! - The actor loss averages all N heads for TD7 as well as for SQT-TD7 (TD7's −Q.mean() over
 //!   its 2 heads is the same thing for N = 2).
-//! - Policy checkpoints (§4.8) are not here yet: they need the learner loop's episode
-//!   boundaries. The pieces they need are: [`Td7Actor::detached_copy`] /
-//!   [`SaleEncoder::detached_copy`] for checkpoint_actor ← actor, checkpoint_encoder ←
-//!   fixed_encoder, [`hard_update`] to refresh them, and [`td7_policy_weights`] to export
-//!   the checkpoint policy for evaluation.
+//! - With `use_checkpoints = false` the learner loop trains once per step from `start_steps`
+//!   on, while TD7.py waits for the end of the episode that crosses it (`allow_train`), as it
+//!   does with checkpoints (the actor's random phase follows TD7.py either way).
+//!
+//! Policy checkpoints (§4.8) are the agent's ([`Agent::end_episode`],
+//! [`Agent::eval_policy_weights`]); the learner loop runs the training bursts.
+//!
+//! Precision (`--precision bf16`): every network's products and the activations between them
+//! run in bfloat16; the weights, gradients, Adam moments, losses, the target y and the
+//! networks' outputs (z_s, z_sa, actions, Q) are f32.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
