@@ -229,6 +229,41 @@ fn bench_learner_prints_one_json_line_with_rates_and_flops() {
 }
 
 #[test]
+fn bench_learner_runs_td7_in_bf16_and_refuses_cuda_without_a_gpu() {
+    let small = [
+        "bench",
+        "learner",
+        "--algo",
+        "td7",
+        "--obs",
+        "3",
+        "--act",
+        "1",
+        "--batch",
+        "8",
+        "--updates",
+        "3",
+        "--warmup",
+        "1",
+        "--replay",
+        "100",
+    ];
+    let stdout = sqt_ok(&[&small[..], &["--precision", "bf16"]].concat());
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["precision"], "bf16");
+    assert_eq!(v["device"], "cpu");
+    assert!(v["updates_per_s"].as_f64().unwrap() > 0.0);
+    assert!(v["matmul_gflops"].as_f64().unwrap() > 0.0);
+    if !tch::Cuda::is_available() {
+        let err = sqt_err(&[&small[..], &["--device", "cuda"]].concat());
+        assert!(
+            err.contains("no CUDA GPU") && err.contains("--device cpu"),
+            "{err}"
+        );
+    }
+}
+
+#[test]
 fn sqt_with_one_head_is_refused() {
     let err = sqt_err(&[
         "train",
