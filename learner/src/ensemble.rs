@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::{nn, Kind, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_bound, uniform_tensor};
-use crate::sale::{avg_l1_norm, elu};
+use crate::sale::{avg_l1_norm, compute_copy_of, elu};
 
 /// N independent linear layers with stacked f32 parameters, and the number format their
 /// products run in ([`Kind::Float`] or [`Kind::BFloat16`]).
@@ -31,6 +31,9 @@ pub struct EnsembleLinear {
     /// `[N, 1, out]`.
     pub bias: Tensor,
     compute: Kind,
+    /// A never-trained copy's weight and bias in the compute format (see
+    /// [`crate::Linear`]'s), `None` in f32 and for trained layers.
+    compute_copy: Option<[Tensor; 2]>,
 }
 
 impl EnsembleLinear {
@@ -70,6 +73,7 @@ impl EnsembleLinear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
             compute: Kind::Float,
+            compute_copy: None,
         }
     }
 
@@ -89,9 +93,40 @@ impl EnsembleLinear {
         } else {
             x
         };
-        self.bias
-            .to_kind(k)
-            .baddbmm(&x, &self.weight.to_kind(k), 1.0, 1.0)
+        self.bias_in_compute()
+            .baddbmm(&x, &self.weight_in_compute(), 1.0, 1.0)
+    }
+
+    /// The weight in the compute format (the cached copy of a never-trained layer, else a
+    /// differentiable cast).
+    fn weight_in_compute(&self) -> Tensor {
+        match &self.compute_copy {
+            Some([w, _]) => w.shallow_clone(),
+            None => self.weight.to_kind(self.compute),
+        }
+    }
+
+    /// The bias in the compute format, like [`EnsembleLinear::weight_in_compute`].
+    fn bias_in_compute(&self) -> Tensor {
+        match &self.compute_copy {
+            Some([_, b]) => b.shallow_clone(),
+            None => self.bias.to_kind(self.compute),
+        }
+    }
+
+    fn frozen_copy(&self) -> Option<[Tensor; 2]> {
+        Some([
+            compute_copy_of(&self.weight, self.compute)?,
+            compute_copy_of(&self.bias, self.compute)?,
+        ])
+    }
+
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// overwritten; nothing to do in f32.
+    pub fn refresh_compute_copy(&mut self) {
+        if self.compute_copy.is_some() {
+            self.compute_copy = self.frozen_copy();
+        }
     }
 
     /// The number format of the products.
@@ -111,11 +146,14 @@ impl EnsembleLinear {
         let mut p = detached_copies(&[self.weight.shallow_clone(), self.bias.shallow_clone()]);
         let bias = p.pop().expect("bias");
         let weight = p.pop().expect("weight");
-        EnsembleLinear {
+        let mut copy = EnsembleLinear {
             weight,
             bias,
             compute: self.compute,
-        }
+            compute_copy: None,
+        };
+        copy.compute_copy = copy.frozen_copy();
+        copy
     }
 
     /// `[weight, bias]`.
@@ -125,11 +163,10 @@ impl EnsembleLinear {
 
     /// Head `head` alone: `[B, out]` for `x` of `[B, in]`, in the compute format.
     pub fn forward_head(&self, head: i64, x: &Tensor) -> Tensor {
-        let k = self.compute;
-        self.bias
-            .select(0, head)
-            .to_kind(k)
-            .addmm(&x.to_kind(k), &self.weight.select(0, head).to_kind(k))
+        self.bias_in_compute().select(0, head).addmm(
+            &x.to_kind(self.compute),
+            &self.weight_in_compute().select(0, head),
+        )
     }
 }
 
@@ -168,6 +205,14 @@ impl EnsembleCritic {
             .map(EnsembleLinear::detached_copy)
             .collect();
         EnsembleCritic { layers }
+    }
+
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// changed (a Polyak update); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.layers
+            .iter_mut()
+            .for_each(EnsembleLinear::refresh_compute_copy);
     }
 
     /// Number of heads.
@@ -257,6 +302,8 @@ pub struct Td7Critic {
     l2: EnsembleLinear,
     /// `h → 1`.
     out: EnsembleLinear,
+    /// A never-trained copy's `l1_zsa`, `l1_zs` in the compute format (see [`EnsembleLinear`]).
+    embedding_copy: Option<[Tensor; 2]>,
 }
 
 impl Td7Critic {
@@ -285,6 +332,7 @@ impl Td7Critic {
             l1_zs: emb("l1_zs", rng),
             l2: EnsembleLinear::new(&(path / "l2"), heads, hidden, hidden, rng),
             out: EnsembleLinear::new(&(path / "out"), heads, hidden, 1, rng),
+            embedding_copy: None,
         }
     }
 
@@ -330,6 +378,8 @@ impl Td7Critic {
         let mut emb = detached_copies(&[self.l1_zsa.shallow_clone(), self.l1_zs.shallow_clone()]);
         let l1_zs = emb.pop().expect("l1_zs");
         let l1_zsa = emb.pop().expect("l1_zsa");
+        let k = self.sa.compute_kind();
+        let embedding_copy = compute_copy_of(&l1_zsa, k).zip(compute_copy_of(&l1_zs, k));
         Td7Critic {
             heads: self.heads,
             hidden: self.hidden,
@@ -339,6 +389,21 @@ impl Td7Critic {
             l1_zs,
             l2: self.l2.detached_copy(),
             out: self.out.detached_copy(),
+            embedding_copy: embedding_copy.map(|(a, b)| [a, b]),
+        }
+    }
+
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        for l in [&mut self.sa, &mut self.l1, &mut self.l2, &mut self.out] {
+            l.refresh_compute_copy();
+        }
+        if self.embedding_copy.is_some() {
+            let k = self.sa.compute_kind();
+            self.embedding_copy = compute_copy_of(&self.l1_zsa, k)
+                .zip(compute_copy_of(&self.l1_zs, k))
+                .map(|(a, b)| [a, b]);
         }
     }
 
@@ -363,13 +428,14 @@ impl Td7Critic {
         let b = x.size()[1];
         // The embeddings' share of the second layer for all heads at once: [B, N·h] →
         // [N, B, h] (a permuted view; the batched product below adds the per-head block).
-        let emb = zsa
-            .to_kind(k)
-            .mm(&self.l1_zsa.to_kind(k))
-            .addmm(&zs.to_kind(k), &self.l1_zs.to_kind(k));
+        let [w_zsa, w_zs] = match &self.embedding_copy {
+            Some([a, b]) => [a.shallow_clone(), b.shallow_clone()],
+            None => [self.l1_zsa.to_kind(k), self.l1_zs.to_kind(k)],
+        };
+        let emb = zsa.to_kind(k).mm(&w_zsa).addmm(&zs.to_kind(k), &w_zs);
         let emb =
-            emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + self.l1.bias.to_kind(k);
-        let x = elu(emb.baddbmm(&x, &self.l1.weight.to_kind(k), 1.0, 1.0));
+            emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + self.l1.bias_in_compute();
+        let x = elu(emb.baddbmm(&x, &self.l1.weight_in_compute(), 1.0, 1.0));
         let x = elu(self.l2.forward(&x));
         // [N, B, 1] → [B, N]
         self.out

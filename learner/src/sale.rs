@@ -36,6 +36,15 @@ pub struct Linear {
     /// `[out]`.
     pub bias: Tensor,
     compute: Kind,
+    /// For a copy that is never trained (a target, a fixed encoder) with a compute format other
+    /// than f32: weight and bias already in it, so the forward passes need no cast.
+    /// [`Linear::refresh_compute_copy`] renews them after the f32 values change.
+    compute_copy: Option<[Tensor; 2]>,
+}
+
+/// `t` in `kind` with no gradient tracking, or `None` where `kind` is f32 (nothing to cache).
+pub(crate) fn compute_copy_of(t: &Tensor, kind: Kind) -> Option<Tensor> {
+    (kind != Kind::Float).then(|| tch::no_grad(|| t.to_kind(kind)))
 }
 
 impl Linear {
@@ -47,6 +56,7 @@ impl Linear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
             compute: Kind::Float,
+            compute_copy: None,
         }
     }
 
@@ -54,20 +64,45 @@ impl Linear {
     /// gradients reach the f32 weights as f32), and so is the result.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let k = self.compute;
-        x.to_kind(k)
-            .linear(&self.weight.to_kind(k), Some(&self.bias.to_kind(k)))
+        match &self.compute_copy {
+            Some([w, b]) => x.to_kind(k).linear(w, Some(b)),
+            None => x
+                .to_kind(k)
+                .linear(&self.weight.to_kind(k), Some(&self.bias.to_kind(k))),
+        }
+    }
+
+    /// Renews the cached compute-format weight and bias of a never-trained copy from the f32
+    /// values (after a hard copy into them); nothing to do for f32.
+    fn refresh_compute_copy(&mut self) {
+        if self.compute_copy.is_some() {
+            self.compute_copy = self.frozen_copy();
+        }
+    }
+
+    fn frozen_copy(&self) -> Option<[Tensor; 2]> {
+        let k = self.compute;
+        Some([
+            compute_copy_of(&self.weight, k)?,
+            compute_copy_of(&self.bias, k)?,
+        ])
     }
 
     fn params(&self) -> [Tensor; 2] {
         [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
-    fn from_params(p: &[Tensor], compute: Kind) -> Self {
-        Linear {
+    /// A layer of the detached parameters `p`, never trained: it caches its compute-format
+    /// copies.
+    fn frozen_from_params(p: &[Tensor], compute: Kind) -> Self {
+        let mut l = Linear {
             weight: p[0].shallow_clone(),
             bias: p[1].shallow_clone(),
             compute,
-        }
+            compute_copy: None,
+        };
+        l.compute_copy = l.frozen_copy();
+        l
     }
 }
 
@@ -158,14 +193,24 @@ impl SaleEncoder {
         p
     }
 
+    /// Renews a detached copy's cached compute-format weights after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.zs
+            .iter_mut()
+            .chain(self.zsa.iter_mut())
+            .for_each(Linear::refresh_compute_copy);
+    }
+
     /// A copy with its own storage and no gradient tracking (`fixed_encoder`,
-    /// `fixed_encoder_target`, a checkpoint encoder).
+    /// `fixed_encoder_target`, a checkpoint encoder); with a compute format other than f32 it
+    /// keeps its weights in that format too ([`SaleEncoder::refresh_compute_copies`]).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
         let k = self.zs[0].compute;
         SaleEncoder {
-            zs: [0, 2, 4].map(|i| Linear::from_params(&p[i..i + 2], k)),
-            zsa: [6, 8, 10].map(|i| Linear::from_params(&p[i..i + 2], k)),
+            zs: [0, 2, 4].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
+            zsa: [6, 8, 10].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
         }
     }
 }
@@ -222,12 +267,22 @@ impl Td7Actor {
         params_of(&self.layers.each_ref())
     }
 
-    /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint).
+    /// Renews a detached copy's cached compute-format weights after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.layers
+            .iter_mut()
+            .for_each(Linear::refresh_compute_copy);
+    }
+
+    /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint);
+    /// with a compute format other than f32 it keeps its weights in that format too
+    /// ([`Td7Actor::refresh_compute_copies`]).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
         let k = self.layers[0].compute;
         Td7Actor {
-            layers: [0, 2, 4, 6].map(|i| Linear::from_params(&p[i..i + 2], k)),
+            layers: [0, 2, 4, 6].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
         }
     }
 }

@@ -334,6 +334,7 @@ impl Td3 {
 
     fn update_targets(&mut self) {
         polyak_update(&self.critic_target_params, &self.critic_params, self.tau);
+        self.critic_target.refresh_compute_copies();
         polyak_update(self.actor_target.params(), self.actor.params(), self.tau);
     }
 }
@@ -762,5 +763,27 @@ mod tests {
             agent.policy_weights().len(),
             agent.policy_layout().num_params()
         );
+    }
+
+    /// bf16 target critics keep bf16 weights for their forward passes, renewed after every
+    /// Polyak update: the target computes what a fresh copy of its f32 weights computes.
+    #[test]
+    fn bf16_target_critic_follows_its_polyak_updates() {
+        let config = RunConfig {
+            precision: sqt_common::Precision::Bf16,
+            ..small_config(2)
+        };
+        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 200, 3);
+        let s = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.0, -0.4]).view([2, 3]);
+        let a = Tensor::from_slice(&[0.5f32, -0.2]).view([2, 1]);
+        let q = |c: &EnsembleCritic| values(&tch::no_grad(|| c.forward(&s, &a)));
+        let before = q(agent.critic_target());
+        for _ in 0..4 {
+            agent.train(&mut rb);
+        }
+        let fresh = agent.critic_target().detached_copy();
+        assert_eq!(q(agent.critic_target()), q(&fresh));
+        assert_ne!(q(agent.critic_target()), before);
     }
 }

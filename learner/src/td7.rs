@@ -421,6 +421,10 @@ impl Td7 {
             &self.fixed_encoder.params(),
         );
         hard_update(&self.fixed_encoder.params(), &self.encoder.params());
+        self.actor_target.refresh_compute_copies();
+        self.critic_target.refresh_compute_copies();
+        self.fixed_encoder_target.refresh_compute_copies();
+        self.fixed_encoder.refresh_compute_copies();
     }
 }
 
@@ -933,6 +937,48 @@ mod tests {
         assert!(all_params.iter().flatten().all(|p| p.kind() == Kind::Float));
         let (m, v) = half.critic_opt.moments();
         assert!(m.iter().chain(v).all(|t| t.kind() == Kind::Float));
+    }
+
+    /// The never-trained copies keep bf16 weights for their forward passes; each target copy
+    /// renews them, so right after one a copy computes exactly what its source computes.
+    #[test]
+    fn bf16_copies_follow_their_f32_weights_at_every_target_copy() {
+        let config = RunConfig {
+            precision: Precision::Bf16,
+            target_interval: 2,
+            ..small_config(6, Algo::SqtTd7)
+        };
+        let mut a = agent(&config, 3, 2);
+        let mut rb = synthetic_replay(3, 2, 200, 4);
+        let s = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.0, -0.4]).view([2, 3]);
+        let outputs = |a: &Td7| {
+            tch::no_grad(|| {
+                let zs = a.encoder().zs(&s);
+                let act = a.actor().forward(&s, &zs);
+                let zsa = a.encoder().zsa(&zs, &act);
+                [
+                    zs.shallow_clone(),
+                    a.fixed_encoder().zs(&s),
+                    act.shallow_clone(),
+                    a.actor_target().forward(&s, &zs),
+                    a.critic().forward(&s, &act, &zsa, &zs),
+                    a.critic_target().forward(&s, &act, &zsa, &zs),
+                ]
+                .map(|t| values(&t))
+            })
+        };
+        for _ in 0..3 {
+            a.train(&mut rb);
+            a.train(&mut rb); // a target copy
+            let [zs, fixed_zs, act, target_act, q, target_q] = outputs(&a);
+            assert_eq!(fixed_zs, zs);
+            assert_eq!(target_act, act);
+            assert_eq!(target_q, q);
+        }
+        a.train(&mut rb);
+        let [zs, fixed_zs, _, _, q, target_q] = outputs(&a);
+        assert_ne!(fixed_zs, zs, "one update after the copy they differ");
+        assert_ne!(target_q, q);
     }
 
     #[test]
