@@ -12,7 +12,7 @@
 
 use std::sync::{Mutex, OnceLock};
 
-use sqt_common::{Algo, ConfigError, PolicyLayout, RunConfig};
+use sqt_common::{Algo, ConfigError, DeviceChoice, PolicyLayout, RunConfig};
 use tch::{Device, Tensor};
 
 use crate::replay::ReplayBuffer;
@@ -138,6 +138,12 @@ pub enum AgentBuildError {
     /// A thread count does not fit libtorch's `int`.
     #[error("torch thread count {0} is too large")]
     Threads(usize),
+    /// `--device cuda` on a machine where libtorch sees no CUDA GPU.
+    #[error("device `cuda` asked for, but libtorch sees no CUDA GPU: {reason}; or run with `--device cpu` (`--device auto` takes a GPU only when there is one)")]
+    NoCuda {
+        /// Why, and what to do about it.
+        reason: &'static str,
+    },
     /// libtorch failed while building networks or optimisers.
     #[error("libtorch failed to build the agent: {0}")]
     Torch(#[from] tch::TchError),
@@ -174,6 +180,25 @@ static INTEROP_SET: OnceLock<i32> = OnceLock::new();
 /// Serialises [`set_interop_once`] so two agents built at once do not both try.
 static INTEROP_LOCK: Mutex<()> = Mutex::new(());
 
+/// Keeps libtorch's freed tensor memory in the process (glibc `mallopt`): with glibc's
+/// defaults, buffers of a few hundred KiB (a 256×256 activation) are often served by `mmap`
+/// and handed back at every free, so each update page-faults and zeroes fresh pages for them;
+/// about 10% of a TD7 update. Heap memory then stays at the peak of one update. Applied once
+/// per process; with other C libraries nothing changes.
+fn keep_freed_tensor_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: mallopt only changes glibc's allocator thresholds; any value is valid.
+            unsafe {
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+            }
+        });
+    }
+}
+
 fn set_interop_once(n: i32) {
     let _guard = INTEROP_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     if INTEROP_SET.get().is_some() {
@@ -187,15 +212,38 @@ fn set_interop_once(n: i32) {
     let _ = INTEROP_SET.set(n);
 }
 
+/// The libtorch device of `choice`: the CPU, the first CUDA GPU, or (`auto`) the GPU when
+/// libtorch sees one.
+///
+/// # Errors
+/// [`AgentBuildError::NoCuda`] for `cuda` without a GPU.
+pub fn resolve_device(choice: DeviceChoice) -> Result<Device, AgentBuildError> {
+    match choice {
+        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Auto => Ok(Device::cuda_if_available()),
+        DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        DeviceChoice::Cuda => Err(AgentBuildError::NoCuda {
+            reason: if tch::utils::has_cuda() {
+                "this libtorch has CUDA but finds no device (check `nvidia-smi` and \
+                 CUDA_VISIBLE_DEVICES)"
+            } else {
+                "this libtorch was built without CUDA (install a CUDA build of PyTorch into \
+                 .venv, then rebuild)"
+            },
+        }),
+    }
+}
+
 /// Builds the agent of `config.algo` for `obs_dim` observations and `act_dim` actions on the
-/// CPU. Sets libtorch's intra-op threads (`torch_threads`) on the calling thread and its
+/// device of `config.device` ([`resolve_device`]). Sets libtorch's intra-op threads (`torch_threads`) on the calling thread and its
 /// inter-op threads (`torch_interop_threads`, first call per process only), and seeds libtorch's
 /// global generator with `config.seed`. The agent's own randomness (init, target noise) comes
 /// from RNGs seeded by [`sqt_common::derive_seed`]`(config.seed, [AGENT_SEED_STREAM, …])`, so it
 /// does not depend on what else in the process uses libtorch's generator.
 ///
 /// # Errors
-/// [`AgentBuildError`] if the config is invalid, a width is zero, or a thread count overflows.
+/// [`AgentBuildError`] if the config is invalid, a width is zero, a thread count overflows, or
+/// CUDA is asked for and there is no GPU.
 pub fn build_agent(
     config: &RunConfig,
     obs_dim: usize,
@@ -211,9 +259,10 @@ pub fn build_agent(
         .map_err(|_| AgentBuildError::Threads(config.torch_interop_threads))?;
     set_interop_once(interop);
     ensure_intra_threads(intra);
+    keep_freed_tensor_memory();
     // Wrapping into i64 keeps every u64 seed distinct.
     tch::manual_seed(config.seed as i64);
-    let device = Device::Cpu;
+    let device = resolve_device(config.device)?;
     let td3 = |mode| -> Result<Box<dyn Agent>, AgentBuildError> {
         Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
     };
@@ -279,6 +328,41 @@ mod tests {
         };
         let err = build_agent(&one_head, 3, 1).err().expect("refused");
         assert!(err.to_string().contains("std of one head"), "{err}");
+    }
+
+    /// `cuda` is refused with a reason where libtorch sees no GPU (and built where it sees
+    /// one); `auto` takes the GPU exactly when there is one; `cpu` is always the CPU.
+    #[test]
+    fn devices_resolve_to_what_libtorch_has() {
+        let gpu = tch::Cuda::is_available();
+        assert_eq!(resolve_device(DeviceChoice::Cpu).unwrap(), Device::Cpu);
+        let auto = resolve_device(DeviceChoice::Auto).unwrap();
+        assert_eq!(auto.is_cuda(), gpu);
+        let config = |device| RunConfig {
+            algo: Algo::Td7,
+            device,
+            hidden_dim: 16,
+            zs_dim: 8,
+            batch_size: 16,
+            torch_threads: 1,
+            ..RunConfig::default()
+        };
+        match build_agent(&config(DeviceChoice::Cuda), 3, 1) {
+            Ok(mut agent) => {
+                assert!(gpu);
+                let mut rb = crate::test_util::synthetic_replay(3, 1, 64, 1);
+                assert!(agent.train(&mut rb).critic_loss.is_finite());
+            }
+            Err(err) => {
+                assert!(!gpu, "{err}");
+                let msg = err.to_string();
+                assert!(
+                    msg.contains("no CUDA GPU") && msg.contains("--device cpu"),
+                    "{msg}"
+                );
+            }
+        }
+        assert!(build_agent(&config(DeviceChoice::Auto), 3, 1).is_ok());
     }
 
     #[test]

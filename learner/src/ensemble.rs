@@ -17,18 +17,23 @@
 //!   N = `ensemble`. The embeddings are shared by all heads and broadcast as stride-0 views.
 
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, Tensor};
+use tch::{nn, Kind, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_bound, uniform_tensor};
-use crate::sale::avg_l1_norm;
+use crate::sale::{avg_l1_norm, compute_copy_of, elu};
 
-/// N independent linear layers with stacked parameters.
+/// N independent linear layers with stacked f32 parameters, and the number format their
+/// products run in ([`Kind::Float`] or [`Kind::BFloat16`]).
 #[derive(Debug)]
 pub struct EnsembleLinear {
     /// `[N, in, out]`.
     pub weight: Tensor,
     /// `[N, 1, out]`.
     pub bias: Tensor,
+    compute: Kind,
+    /// A never-trained copy's weight and bias in the compute format (see
+    /// [`crate::Linear`]'s), `None` in f32 and for trained layers.
+    compute_copy: Option<[Tensor; 2]>,
 }
 
 impl EnsembleLinear {
@@ -67,6 +72,8 @@ impl EnsembleLinear {
         EnsembleLinear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
+            compute: Kind::Float,
+            compute_copy: None,
         }
     }
 
@@ -75,15 +82,63 @@ impl EnsembleLinear {
         self.weight.size()[0]
     }
 
-    /// `[N, B, out]` for `x` of `[N, B, in]` (one input per head) or `[B, in]` (shared).
+    /// `[N, B, out]` for `x` of `[N, B, in]` (one input per head) or `[B, in]` (shared), in
+    /// the compute format (x and the parameters are cast to it, differentiably).
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        let k = self.compute;
+        let x = x.to_kind(k);
         let x = if x.dim() == 2 {
             let s = x.size();
             x.unsqueeze(0).expand([self.heads(), s[0], s[1]], false)
         } else {
-            x.shallow_clone()
+            x
         };
-        self.bias.baddbmm(&x, &self.weight, 1.0, 1.0)
+        self.bias_in_compute()
+            .baddbmm(&x, &self.weight_in_compute(), 1.0, 1.0)
+    }
+
+    /// The weight in the compute format (the cached copy of a never-trained layer, else a
+    /// differentiable cast).
+    fn weight_in_compute(&self) -> Tensor {
+        match &self.compute_copy {
+            Some([w, _]) => w.shallow_clone(),
+            None => self.weight.to_kind(self.compute),
+        }
+    }
+
+    /// The bias in the compute format, like [`EnsembleLinear::weight_in_compute`].
+    fn bias_in_compute(&self) -> Tensor {
+        match &self.compute_copy {
+            Some([_, b]) => b.shallow_clone(),
+            None => self.bias.to_kind(self.compute),
+        }
+    }
+
+    fn frozen_copy(&self) -> Option<[Tensor; 2]> {
+        Some([
+            compute_copy_of(&self.weight, self.compute)?,
+            compute_copy_of(&self.bias, self.compute)?,
+        ])
+    }
+
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// overwritten; nothing to do in f32.
+    pub fn refresh_compute_copy(&mut self) {
+        if self.compute_copy.is_some() {
+            self.compute_copy = self.frozen_copy();
+        }
+    }
+
+    /// The number format of the products.
+    pub fn compute_kind(&self) -> Kind {
+        self.compute
+    }
+
+    /// Runs the products in `kind` ([`Kind::Float`], the default, or [`Kind::BFloat16`]).
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        self.compute = kind;
+        self
     }
 
     /// A copy with its own storage and no gradient tracking.
@@ -91,7 +146,14 @@ impl EnsembleLinear {
         let mut p = detached_copies(&[self.weight.shallow_clone(), self.bias.shallow_clone()]);
         let bias = p.pop().expect("bias");
         let weight = p.pop().expect("weight");
-        EnsembleLinear { weight, bias }
+        let mut copy = EnsembleLinear {
+            weight,
+            bias,
+            compute: self.compute,
+            compute_copy: None,
+        };
+        copy.compute_copy = copy.frozen_copy();
+        copy
     }
 
     /// `[weight, bias]`.
@@ -99,11 +161,12 @@ impl EnsembleLinear {
         [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
-    /// Head `head` alone: `[B, out]` for `x` of `[B, in]`.
+    /// Head `head` alone: `[B, out]` for `x` of `[B, in]`, in the compute format.
     pub fn forward_head(&self, head: i64, x: &Tensor) -> Tensor {
-        self.bias
-            .select(0, head)
-            .addmm(x, &self.weight.select(0, head))
+        self.bias_in_compute().select(0, head).addmm(
+            &x.to_kind(self.compute),
+            &self.weight_in_compute().select(0, head),
+        )
     }
 }
 
@@ -144,6 +207,14 @@ impl EnsembleCritic {
         EnsembleCritic { layers }
     }
 
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// changed (a Polyak update); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.layers
+            .iter_mut()
+            .for_each(EnsembleLinear::refresh_compute_copy);
+    }
+
     /// Number of heads.
     pub fn heads(&self) -> i64 {
         self.layers[0].heads()
@@ -163,7 +234,20 @@ impl EnsembleCritic {
             .collect()
     }
 
-    /// Q values `[B, N]` of every head for states `[B, S]` and actions `[B, A]`.
+    /// Runs the products (and the activations between them) in `kind` ([`Kind::Float`], the
+    /// default, or [`Kind::BFloat16`]); the Q values stay f32.
+    #[must_use]
+    pub fn compute_in(self, kind: Kind) -> Self {
+        EnsembleCritic {
+            layers: self
+                .layers
+                .into_iter()
+                .map(|l| l.compute_in(kind))
+                .collect(),
+        }
+    }
+
+    /// Q values `[B, N]` f32 of every head for states `[B, S]` and actions `[B, A]`.
     pub fn forward(&self, state: &Tensor, action: &Tensor) -> Tensor {
         let mut x = Tensor::cat(&[state, action], 1);
         let last = self.layers.len() - 1;
@@ -174,10 +258,11 @@ impl EnsembleCritic {
             }
         }
         // [N, B, 1] → [B, N]
-        x.squeeze_dim(-1).transpose(0, 1)
+        x.squeeze_dim(-1).transpose(0, 1).to_kind(Kind::Float)
     }
 
-    /// Q values `[B, 1]` of head `head` alone (TD3's `Q1`), computing nothing for the others.
+    /// Q values `[B, 1]` f32 of head `head` alone (TD3's `Q1`), computing nothing for the
+    /// others.
     pub fn forward_head(&self, head: i64, state: &Tensor, action: &Tensor) -> Tensor {
         let mut x = Tensor::cat(&[state, action], 1);
         let last = self.layers.len() - 1;
@@ -187,7 +272,7 @@ impl EnsembleCritic {
                 x = x.relu();
             }
         }
-        x
+        x.to_kind(Kind::Float)
     }
 }
 
@@ -217,6 +302,8 @@ pub struct Td7Critic {
     l2: EnsembleLinear,
     /// `h → 1`.
     out: EnsembleLinear,
+    /// A never-trained copy's `l1_zsa`, `l1_zs` in the compute format (see [`EnsembleLinear`]).
+    embedding_copy: Option<[Tensor; 2]>,
 }
 
 impl Td7Critic {
@@ -245,6 +332,7 @@ impl Td7Critic {
             l1_zs: emb("l1_zs", rng),
             l2: EnsembleLinear::new(&(path / "l2"), heads, hidden, hidden, rng),
             out: EnsembleLinear::new(&(path / "out"), heads, hidden, 1, rng),
+            embedding_copy: None,
         }
     }
 
@@ -290,6 +378,8 @@ impl Td7Critic {
         let mut emb = detached_copies(&[self.l1_zsa.shallow_clone(), self.l1_zs.shallow_clone()]);
         let l1_zs = emb.pop().expect("l1_zs");
         let l1_zsa = emb.pop().expect("l1_zsa");
+        let k = self.sa.compute_kind();
+        let embedding_copy = compute_copy_of(&l1_zsa, k).zip(compute_copy_of(&l1_zs, k));
         Td7Critic {
             heads: self.heads,
             hidden: self.hidden,
@@ -299,22 +389,60 @@ impl Td7Critic {
             l1_zs,
             l2: self.l2.detached_copy(),
             out: self.out.detached_copy(),
+            embedding_copy: embedding_copy.map(|(a, b)| [a, b]),
         }
     }
 
-    /// Q values `[B, N]` of every head for states `[B, S]`, actions `[B, A]` and their
+    /// Renews a detached copy's cached compute-format parameters after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        for l in [&mut self.sa, &mut self.l1, &mut self.l2, &mut self.out] {
+            l.refresh_compute_copy();
+        }
+        if self.embedding_copy.is_some() {
+            let k = self.sa.compute_kind();
+            self.embedding_copy = compute_copy_of(&self.l1_zsa, k)
+                .zip(compute_copy_of(&self.l1_zs, k))
+                .map(|(a, b)| [a, b]);
+        }
+    }
+
+    /// Runs the products (and the activations between them) in `kind` ([`Kind::Float`], the
+    /// default, or [`Kind::BFloat16`]); the Q values stay f32.
+    #[must_use]
+    pub fn compute_in(self, kind: Kind) -> Self {
+        Td7Critic {
+            sa: self.sa.compute_in(kind),
+            l1: self.l1.compute_in(kind),
+            l2: self.l2.compute_in(kind),
+            out: self.out.compute_in(kind),
+            ..self
+        }
+    }
+
+    /// Q values `[B, N]` f32 of every head for states `[B, S]`, actions `[B, A]` and their
     /// embeddings z_sa, z_s (`[B, zs]` each).
     pub fn forward(&self, state: &Tensor, action: &Tensor, zsa: &Tensor, zs: &Tensor) -> Tensor {
+        let k = self.sa.compute_kind();
         let x = avg_l1_norm(&self.sa.forward(&Tensor::cat(&[state, action], 1)));
         let b = x.size()[1];
         // The embeddings' share of the second layer for all heads at once: [B, N·h] →
         // [N, B, h] (a permuted view; the batched product below adds the per-head block).
-        let emb = zsa.mm(&self.l1_zsa).addmm(zs, &self.l1_zs);
-        let emb = emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + &self.l1.bias;
-        let x = emb.baddbmm(&x, &self.l1.weight, 1.0, 1.0).elu();
-        let x = self.l2.forward(&x).elu();
+        let [w_zsa, w_zs] = match &self.embedding_copy {
+            Some([a, b]) => [a.shallow_clone(), b.shallow_clone()],
+            None => [self.l1_zsa.to_kind(k), self.l1_zs.to_kind(k)],
+        };
+        let emb = zsa.to_kind(k).mm(&w_zsa).addmm(&zs.to_kind(k), &w_zs);
+        let emb =
+            emb.view([b, self.heads, self.hidden]).permute([1, 0, 2]) + self.l1.bias_in_compute();
+        let x = elu(emb.baddbmm(&x, &self.l1.weight_in_compute(), 1.0, 1.0));
+        let x = elu(self.l2.forward(&x));
         // [N, B, 1] → [B, N]
-        self.out.forward(&x).squeeze_dim(-1).transpose(0, 1)
+        self.out
+            .forward(&x)
+            .squeeze_dim(-1)
+            .transpose(0, 1)
+            .to_kind(Kind::Float)
     }
 }
 

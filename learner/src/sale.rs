@@ -11,18 +11,40 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::nets::{detached_copies, pytorch_linear_init};
 
-/// AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8) over the last dimension (TD7's `AvgL1Norm`).
+/// AvgL1Norm(x) = x / max(mean_i |x_i|, 1e-8) over the last dimension (TD7's `AvgL1Norm`), in
+/// x's kind. Computed as x / (max(Σ_i |x_i|, 1e-8·d) / d) with one fused L1 reduction instead of
+/// `abs` then `mean` (one pass over x fewer, forward and backward).
 pub fn avg_l1_norm(x: &Tensor) -> Tensor {
-    x / x.abs().mean_dim(-1, true, Kind::Float).clamp_min(1e-8)
+    let d = x.size().last().copied().unwrap_or(1) as f64;
+    let mean_abs = x.norm_scalaropt_dim(1, [-1], true).clamp_min(1e-8 * d) / d;
+    x / mean_abs
 }
 
-/// One `nn.Linear`: weight `[out, in]`, bias `[out]`.
+/// ELU in place, for `x` a fresh layer output that nothing else holds (a linear layer's
+/// backward keeps its inputs, not its output): one allocation less, and autograd's backward of
+/// the in-place ELU uses the result (grad·(y + 1) where x ≤ 0) instead of recomputing exp(x).
+pub(crate) fn elu(mut x: Tensor) -> Tensor {
+    x.elu_()
+}
+
+/// One `nn.Linear`: weight `[out, in]`, bias `[out]`, f32, and the number format its product
+/// runs in ([`Kind::Float`] or [`Kind::BFloat16`]).
 #[derive(Debug)]
 pub struct Linear {
     /// `[out, in]`.
     pub weight: Tensor,
     /// `[out]`.
     pub bias: Tensor,
+    compute: Kind,
+    /// For a copy that is never trained (a target, a fixed encoder) with a compute format other
+    /// than f32: weight and bias already in it, so the forward passes need no cast.
+    /// [`Linear::refresh_compute_copy`] renews them after the f32 values change.
+    compute_copy: Option<[Tensor; 2]>,
+}
+
+/// `t` in `kind` with no gradient tracking, or `None` where `kind` is f32 (nothing to cache).
+pub(crate) fn compute_copy_of(t: &Tensor, kind: Kind) -> Option<Tensor> {
+    (kind != Kind::Float).then(|| tch::no_grad(|| t.to_kind(kind)))
 }
 
 impl Linear {
@@ -33,23 +55,54 @@ impl Linear {
         Linear {
             weight: path.var_copy("weight", &w),
             bias: path.var_copy("bias", &b),
+            compute: Kind::Float,
+            compute_copy: None,
         }
     }
 
-    /// x Wᵀ + b.
+    /// x Wᵀ + b in the compute format: x, W and b are cast to it (differentiably, so the
+    /// gradients reach the f32 weights as f32), and so is the result.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.weight, Some(&self.bias))
+        let k = self.compute;
+        match &self.compute_copy {
+            Some([w, b]) => x.to_kind(k).linear(w, Some(b)),
+            None => x
+                .to_kind(k)
+                .linear(&self.weight.to_kind(k), Some(&self.bias.to_kind(k))),
+        }
+    }
+
+    /// Renews the cached compute-format weight and bias of a never-trained copy from the f32
+    /// values (after a hard copy into them); nothing to do for f32.
+    fn refresh_compute_copy(&mut self) {
+        if self.compute_copy.is_some() {
+            self.compute_copy = self.frozen_copy();
+        }
+    }
+
+    fn frozen_copy(&self) -> Option<[Tensor; 2]> {
+        let k = self.compute;
+        Some([
+            compute_copy_of(&self.weight, k)?,
+            compute_copy_of(&self.bias, k)?,
+        ])
     }
 
     fn params(&self) -> [Tensor; 2] {
         [self.weight.shallow_clone(), self.bias.shallow_clone()]
     }
 
-    fn from_params(p: &[Tensor]) -> Self {
-        Linear {
+    /// A layer of the detached parameters `p`, never trained: it caches its compute-format
+    /// copies.
+    fn frozen_from_params(p: &[Tensor], compute: Kind) -> Self {
+        let mut l = Linear {
             weight: p[0].shallow_clone(),
             bias: p[1].shallow_clone(),
-        }
+            compute,
+            compute_copy: None,
+        };
+        l.compute_copy = l.frozen_copy();
+        l
     }
 }
 
@@ -102,18 +155,30 @@ impl SaleEncoder {
         SaleEncoder { zs, zsa }
     }
 
-    /// z_s = f(s), `[B, zs]` for states `[B, S]`.
-    pub fn zs(&self, state: &Tensor) -> Tensor {
-        let x = self.zs[0].forward(state).elu();
-        let x = self.zs[1].forward(&x).elu();
-        avg_l1_norm(&self.zs[2].forward(&x))
+    /// Runs the matrix products (and the activations between them) in `kind`
+    /// ([`Kind::Float`], the default, or [`Kind::BFloat16`]); z_s and z_sa stay f32.
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        for l in self.zs.iter_mut().chain(self.zsa.iter_mut()) {
+            l.compute = kind;
+        }
+        self
     }
 
-    /// z_sa = g(z_s, a), `[B, zs]`.
+    /// z_s = f(s), `[B, zs]` f32 for states `[B, S]`.
+    pub fn zs(&self, state: &Tensor) -> Tensor {
+        let x = elu(self.zs[0].forward(state));
+        let x = elu(self.zs[1].forward(&x));
+        avg_l1_norm(&self.zs[2].forward(&x).to_kind(Kind::Float))
+    }
+
+    /// z_sa = g(z_s, a), `[B, zs]` f32.
     pub fn zsa(&self, zs: &Tensor, action: &Tensor) -> Tensor {
-        let x = self.zsa[0].forward(&Tensor::cat(&[zs, action], 1)).elu();
-        let x = self.zsa[1].forward(&x).elu();
-        self.zsa[2].forward(&x)
+        let k = self.zsa[0].compute;
+        let input = Tensor::cat(&[zs.to_kind(k), action.to_kind(k)], 1);
+        let x = elu(self.zsa[0].forward(&input));
+        let x = elu(self.zsa[1].forward(&x));
+        self.zsa[2].forward(&x).to_kind(Kind::Float)
     }
 
     /// f's parameters `[w0, b0, w1, b1, w2, b2]`: the first part of the TD7 policy layout.
@@ -128,13 +193,24 @@ impl SaleEncoder {
         p
     }
 
+    /// Renews a detached copy's cached compute-format weights after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.zs
+            .iter_mut()
+            .chain(self.zsa.iter_mut())
+            .for_each(Linear::refresh_compute_copy);
+    }
+
     /// A copy with its own storage and no gradient tracking (`fixed_encoder`,
-    /// `fixed_encoder_target`, a checkpoint encoder).
+    /// `fixed_encoder_target`, a checkpoint encoder); with a compute format other than f32 it
+    /// keeps its weights in that format too ([`SaleEncoder::refresh_compute_copies`]).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
+        let k = self.zs[0].compute;
         SaleEncoder {
-            zs: [0, 2, 4].map(|i| Linear::from_params(&p[i..i + 2])),
-            zsa: [6, 8, 10].map(|i| Linear::from_params(&p[i..i + 2])),
+            zs: [0, 2, 4].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
+            zsa: [6, 8, 10].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
         }
     }
 }
@@ -165,12 +241,25 @@ impl Td7Actor {
         Td7Actor { layers }
     }
 
-    /// Actions `[B, A]` in [-1, 1] for states `[B, S]` and their z_s `[B, zs]`.
+    /// Runs the matrix products (and the activations between them) in `kind`
+    /// ([`Kind::Float`], the default, or [`Kind::BFloat16`]); the actions stay f32.
+    #[must_use]
+    pub fn compute_in(mut self, kind: Kind) -> Self {
+        for l in &mut self.layers {
+            l.compute = kind;
+        }
+        self
+    }
+
+    /// Actions `[B, A]` f32 in [-1, 1] for states `[B, S]` and their z_s `[B, zs]`.
     pub fn forward(&self, state: &Tensor, zs: &Tensor) -> Tensor {
+        let k = self.layers[0].compute;
         let a = avg_l1_norm(&self.layers[0].forward(state));
-        let a = self.layers[1].forward(&Tensor::cat(&[&a, zs], 1)).relu();
+        let a = self.layers[1]
+            .forward(&Tensor::cat(&[a, zs.to_kind(k)], 1))
+            .relu();
         let a = self.layers[2].forward(&a).relu();
-        self.layers[3].forward(&a).tanh()
+        self.layers[3].forward(&a).tanh().to_kind(Kind::Float)
     }
 
     /// The parameters `[w0, b0, …, w3, b3]`.
@@ -178,11 +267,22 @@ impl Td7Actor {
         params_of(&self.layers.each_ref())
     }
 
-    /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint).
+    /// Renews a detached copy's cached compute-format weights after its f32 values were
+    /// overwritten ([`crate::hard_update`]); nothing to do in f32.
+    pub fn refresh_compute_copies(&mut self) {
+        self.layers
+            .iter_mut()
+            .for_each(Linear::refresh_compute_copy);
+    }
+
+    /// A copy with its own storage and no gradient tracking (`actor_target`, a checkpoint);
+    /// with a compute format other than f32 it keeps its weights in that format too
+    /// ([`Td7Actor::refresh_compute_copies`]).
     pub fn detached_copy(&self) -> Self {
         let p = detached_copies(&self.params());
+        let k = self.layers[0].compute;
         Td7Actor {
-            layers: [0, 2, 4, 6].map(|i| Linear::from_params(&p[i..i + 2])),
+            layers: [0, 2, 4, 6].map(|i| Linear::frozen_from_params(&p[i..i + 2], k)),
         }
     }
 }
@@ -211,6 +311,21 @@ mod tests {
         let r = Tensor::randn([5, 256], (Kind::Float, Device::Cpu)) * 7.0;
         let m = avg_l1_norm(&r).abs().mean_dim(-1, false, Kind::Float);
         assert!((m - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+
+    #[test]
+    fn in_place_elu_has_elus_values_and_gradients() {
+        tch::manual_seed(1);
+        let x = (Tensor::randn([64, 32], (Kind::Float, Device::Cpu)) * 3.0).set_requires_grad(true);
+        let w = Tensor::randn([32, 32], (Kind::Float, Device::Cpu));
+        let reference = x.mm(&w).elu();
+        let ours = elu(x.mm(&w));
+        assert!((&reference - &ours).abs().max().double_value(&[]) < 1e-6);
+        let g_ref =
+            Tensor::run_backward(&[reference.square().sum(Kind::Float)], &[&x], false, false);
+        let g = Tensor::run_backward(&[ours.square().sum(Kind::Float)], &[&x], false, false);
+        let scale = g_ref[0].abs().max().double_value(&[]);
+        assert!((&g_ref[0] - &g[0]).abs().max().double_value(&[]) < 1e-5 * scale);
     }
 
     #[test]

@@ -39,7 +39,7 @@ use crate::agent::{
     ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
 };
 use crate::ensemble::EnsembleCritic;
-use crate::nets::{polyak_update, set_requires_grad, MlpActor};
+use crate::nets::{compute_kind, polyak_update, set_requires_grad, MlpActor};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sqt::{sqt_target, SqtRule};
 
@@ -179,7 +179,9 @@ impl Td3 {
         let noise_rng =
             ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 1]));
         let actor_vs = nn::VarStore::new(device);
-        let actor = MlpActor::new(&actor_vs.root(), &[obs_dim, h, h, act_dim], &mut init_rng);
+        let kind = compute_kind(config.precision);
+        let actor = MlpActor::new(&actor_vs.root(), &[obs_dim, h, h, act_dim], &mut init_rng)
+            .compute_in(kind);
         let critic_vs = nn::VarStore::new(device);
         let critic = EnsembleCritic::new(
             &critic_vs.root(),
@@ -187,7 +189,8 @@ impl Td3 {
             obs_dim + act_dim,
             &[h, h],
             &mut init_rng,
-        );
+        )
+        .compute_in(kind);
         let actor_opt = nn::Adam::default().build(&actor_vs, config.actor_lr)?;
         let critic_opt = nn::Adam::default().build(&critic_vs, config.critic_lr)?;
         let actor_target = actor.detached_copy();
@@ -331,6 +334,7 @@ impl Td3 {
 
     fn update_targets(&mut self) {
         polyak_update(&self.critic_target_params, &self.critic_params, self.tau);
+        self.critic_target.refresh_compute_copies();
         polyak_update(self.actor_target.params(), self.actor.params(), self.tau);
     }
 }
@@ -759,5 +763,27 @@ mod tests {
             agent.policy_weights().len(),
             agent.policy_layout().num_params()
         );
+    }
+
+    /// bf16 target critics keep bf16 weights for their forward passes, renewed after every
+    /// Polyak update: the target computes what a fresh copy of its f32 weights computes.
+    #[test]
+    fn bf16_target_critic_follows_its_polyak_updates() {
+        let config = RunConfig {
+            precision: sqt_common::Precision::Bf16,
+            ..small_config(2)
+        };
+        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut rb = synthetic_replay(3, 1, 200, 3);
+        let s = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.0, -0.4]).view([2, 3]);
+        let a = Tensor::from_slice(&[0.5f32, -0.2]).view([2, 1]);
+        let q = |c: &EnsembleCritic| values(&tch::no_grad(|| c.forward(&s, &a)));
+        let before = q(agent.critic_target());
+        for _ in 0..4 {
+            agent.train(&mut rb);
+        }
+        let fresh = agent.critic_target().detached_copy();
+        assert_eq!(q(agent.critic_target()), q(&fresh));
+        assert_ne!(q(agent.critic_target()), before);
     }
 }
