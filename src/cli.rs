@@ -71,9 +71,15 @@ pub struct TrainArgs {
     /// TOML file with config fields; flags given on the command line override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Run directory (default: a fresh folder under `runs/`). Must be new or empty.
+    /// Run directory (default: a fresh folder under `runs/`). New or empty: a fresh run; one
+    /// holding a run (its config.toml): resume it from its latest checkpoint.
     #[arg(long)]
     pub run: Option<PathBuf>,
+    /// Resuming with changed config fields (beyond steps, stop_at_return, checkpoint_every,
+    /// save_replay, peer_timeout_s): start the run over in the same directory instead of
+    /// refusing.
+    #[arg(long)]
+    pub force: bool,
     /// Config fields.
     #[command(flatten)]
     pub overrides: RunConfigOverrides,

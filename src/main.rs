@@ -3,6 +3,7 @@
 
 mod bench;
 mod cli;
+mod run_dir;
 mod train;
 
 use clap::Parser;

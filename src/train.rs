@@ -3,36 +3,43 @@
 
 use std::fs;
 use std::io::Write;
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sqt_actor::{run_actor, ActorSettings};
 use sqt_common::transport::in_process;
-use sqt_common::{fnv1a, EvaluationReport, RunConfig};
+use sqt_common::{fnv1a, EvaluationReport};
 use sqt_envs::make_env;
-use sqt_learner::{build_agent, run_learner, LearnerEvent};
+use sqt_learner::{build_agent, run_learner_from, LearnerEvent, ResumePoint};
 
 use crate::cli::TrainArgs;
+use crate::run_dir::{RunDir, TrainRequest};
 
 /// Runs `sqt train`.
 pub fn train(args: &TrainArgs) -> Result<()> {
-    let mut config = match &args.config {
-        Some(path) => RunConfig::from_toml_file(path)?,
-        None => RunConfig::default(),
+    let request = TrainRequest {
+        run: args.run.as_deref(),
+        config: args.config.as_deref(),
+        overrides: &args.overrides,
+        force: args.force,
     };
-    args.overrides.apply(&mut config);
-    config.validate()?;
-    if !config.single_process {
-        bail!("multi-process training needs the iceoryx2 transport, which this build does not have yet; run with --single-process");
-    }
+    let (config, run) = RunDir::open_for_training(&request, |config| {
+        config.validate()?;
+        if !config.single_process {
+            bail!("multi-process training needs the iceoryx2 transport, which this build does not have yet; run with --single-process");
+        }
+        let spec = make_env(&config.env)?.spec().clone();
+        config.start_steps = Some(config.resolved_start_steps(spec.default_start_steps));
+        Ok(())
+    })?;
     let spec = make_env(&config.env)?.spec().clone();
     let start_steps = config.resolved_start_steps(spec.default_start_steps);
-    config.start_steps = Some(start_steps);
-
-    let run_dir = prepare_run_dir(args.run.as_deref(), &config)?;
-    fs::write(run_dir.join("config.toml"), config.to_toml()).context("writing config.toml")?;
+    let run_dir = run.path.clone();
+    let resume_point = match &run.resume {
+        Some(c) => ResumePoint::of(c)?,
+        None => ResumePoint::default(),
+    };
     println!(
         "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, run dir {}",
         config.algo,
@@ -44,6 +51,12 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         if config.sync { ", step-locked" } else { "" },
         run_dir.display()
     );
+    if run.resume.is_some() {
+        println!(
+            "resuming from the checkpoint at {} env steps ({} episodes)",
+            resume_point.env_steps, resume_point.episodes
+        );
+    }
 
     let mut agent = build_agent(&config, spec.obs_dim, spec.act_dim)?;
     let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
@@ -54,11 +67,16 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             expected.describe()
         );
     }
-    let settings = ActorSettings::from_config(&config, &spec, 0, 0);
+    let settings = ActorSettings {
+        first_episode: resume_point.episodes,
+        first_env_step: resume_point.env_steps,
+        ..ActorSettings::from_config(&config, &spec, 0, 0)
+    };
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");
 
     let started = Instant::now();
+    let mut checkpoint_error = None;
     let mut on_event = |event: &LearnerEvent<'_>| match event {
         LearnerEvent::Evaluation(e) => println!(
             "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
@@ -73,15 +91,21 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
         }
         LearnerEvent::Episode(_) => {}
+        LearnerEvent::Checkpoint { payload, .. } => {
+            if let Err(e) = run.save_checkpoint(payload) {
+                checkpoint_error.get_or_insert(e);
+            }
+        }
     };
     let (outcome, actor_result) = std::thread::scope(|scope| {
         let actor = scope.spawn(|| run_actor(&mut actor_end, &settings));
-        let outcome = run_learner(
+        let outcome = run_learner_from(
             &mut learner_end,
             agent.as_mut(),
             &config,
             start_steps,
             u64::from(spec.max_episode_steps),
+            run.resume.as_ref(),
             &mut on_event,
         );
         (outcome, actor.join())
@@ -93,6 +117,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let outcome = outcome?;
     actor_stats?;
+    if let Some(e) = checkpoint_error {
+        return Err(e.context("the run finished, but a checkpoint could not be written"));
+    }
 
     let policy_bytes: Vec<u8> = outcome
         .final_policy
@@ -161,39 +188,4 @@ fn evaluation_json(e: &EvaluationReport) -> serde_json::Value {
         "max": e.max(),
         "returns": e.returns,
     })
-}
-
-/// The run directory: `dir` if it is new or empty, else a fresh one under `runs/`.
-fn prepare_run_dir(dir: Option<&Path>, config: &RunConfig) -> Result<PathBuf> {
-    let dir = match dir {
-        Some(d) => d.to_path_buf(),
-        None => {
-            let stamp = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0);
-            let base = format!("{}-{}-s{}-{stamp}", config.env, config.algo, config.seed);
-            let mut candidate = Path::new("runs").join(&base);
-            let mut n = 1;
-            while candidate.exists() {
-                candidate = Path::new("runs").join(format!("{base}-{n}"));
-                n += 1;
-            }
-            candidate
-        }
-    };
-    if dir.exists()
-        && fs::read_dir(&dir)
-            .with_context(|| format!("reading {}", dir.display()))?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "run directory {} is not empty; pass a new --run directory (resuming a run is not supported yet)",
-            dir.display()
-        );
-    }
-    fs::create_dir_all(&dir)
-        .with_context(|| format!("creating run directory {}", dir.display()))?;
-    Ok(dir)
 }

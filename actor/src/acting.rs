@@ -42,6 +42,12 @@ pub struct ActorSettings {
     pub peer_timeout: Duration,
     /// The layout of the weights the learner broadcasts (checked by hash on every message).
     pub policy_layout: PolicyLayout,
+    /// Training episodes already done (a resumed run: the learner's `ResumePoint`); the
+    /// actor starts with episode number `first_episode` (default 0).
+    pub first_episode: u64,
+    /// Env steps already taken by this actor (a resumed run; default 0): decides whether the
+    /// random start-up steps are over.
+    pub first_env_step: u64,
 }
 
 impl ActorSettings {
@@ -62,6 +68,8 @@ impl ActorSettings {
                 config.transitions_per_batch
             },
             peer_timeout: Duration::from_secs_f64(config.peer_timeout_s),
+            first_episode: 0,
+            first_env_step: 0,
         }
     }
 }
@@ -195,17 +203,17 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             act_dim: spec.act_dim,
         };
         Ok(Actor {
-            noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(
-                settings.seed,
-                &[NOISE_SEED_STREAM, u64::from(id), settings.restart],
-            )),
+            noise_rng: episode_noise_rng(settings, settings.first_episode),
             noise: Normal::new(0.0, settings.exploration_noise)
                 .expect("exploration noise is finite and ≥ 0"),
             policy_version: first.version,
             pending: Vec::with_capacity(settings.transitions_per_batch * rows.row_len()),
             pending_rows: 0,
             sequence: 0,
-            stats: ActorStats::default(),
+            stats: ActorStats {
+                env_steps: settings.first_env_step,
+                ..ActorStats::default()
+            },
             transport,
             settings,
             env,
@@ -226,7 +234,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
 
     fn run(&mut self) -> Result<ActorStats, ActorError> {
         let id = u64::from(self.settings.actor_id);
-        let mut episode = 0u64;
+        let mut episode = self.settings.first_episode;
         let mut obs = self.env.reset(derive_seed(
             self.settings.seed,
             &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
@@ -336,6 +344,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     credits = 0;
                 }
                 (episode_return, episode_len) = (0.0, 0);
+                self.noise_rng = episode_noise_rng(self.settings, episode);
                 obs = self.env.reset(derive_seed(
                     self.settings.seed,
                     &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
@@ -440,6 +449,20 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             returns,
         })
     }
+}
+
+/// The exploration RNG of training episode `episode`: one stream per episode, so an actor
+/// resumed at an episode boundary draws exactly what it would have drawn without the stop.
+fn episode_noise_rng(settings: &ActorSettings, episode: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(derive_seed(
+        settings.seed,
+        &[
+            NOISE_SEED_STREAM,
+            u64::from(settings.actor_id),
+            settings.restart,
+            episode,
+        ],
+    ))
 }
 
 /// Loads broadcast weights into `policy` (and the evaluation weights, if sent apart, into

@@ -194,6 +194,17 @@ run_config! {
     /// Stop as soon as an evaluation mean reaches this return (default: never).
     stop_at_return: Option<f64> = None;
 
+    // ---- checkpoints (run directories, `sqt train --run DIR` resumes) ----
+    /// Updates between checkpoints; each is written at the first episode end at or after the
+    /// multiple (so a resumed actor starts a fresh episode), and one more at the end of the run
+    /// (default 10,000).
+    #[arg(value_parser = parse_positive_u64)]
+    checkpoint_every: u64 = 10_000;
+    /// Store the replay buffer in every checkpoint, so a resumed run continues exactly where it
+    /// stopped (default false: a resumed run refills the replay from new experience).
+    #[arg(num_args = 0..=1, default_missing_value = "true")]
+    save_replay: bool = false;
+
     // ---- exploration ----
     /// Uniform-random env steps before learning starts (default: the env's, 1,000 for the
     /// pendulum tasks and 25,000 otherwise, as in `sfujim/TD3/run_experiments.sh`).

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 mod config;
+mod config_diff;
 mod policy;
 mod seed;
 mod spec;
@@ -13,6 +14,7 @@ mod wire;
 pub use config::{
     Algo, ClipOrder, ConfigError, Penalty, PenaltyPlacement, RunConfig, RunConfigOverrides,
 };
+pub use config_diff::{config_changes, ConfigChange, RESUMABLE_FIELDS};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
 pub use seed::derive_seed;
 pub use spec::EnvSpec;

@@ -201,6 +201,27 @@ fn update_with_tensor_ops(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, c: &Co
     let _ = p.g_sub_(&(&m / denom * f64::from(c.step_size)));
 }
 
+/// Checkpoint state: the moment estimates and the step count (the parameters belong to the
+/// networks and are saved with them).
+impl Adam {
+    pub(crate) fn save_state(&self, w: &mut crate::checkpoint::StateWriter, name: &str) {
+        w.tensors(&format!("{name}.exp_avg"), &self.exp_avg);
+        w.tensors(&format!("{name}.exp_avg_sq"), &self.exp_avg_sq);
+        w.u64(&format!("{name}.step"), self.step);
+    }
+
+    pub(crate) fn load_state(
+        &mut self,
+        r: &crate::checkpoint::StateReader,
+        name: &str,
+    ) -> Result<(), crate::checkpoint::CheckpointLoadError> {
+        r.tensors_into(&format!("{name}.exp_avg"), &self.exp_avg)?;
+        r.tensors_into(&format!("{name}.exp_avg_sq"), &self.exp_avg_sq)?;
+        self.step = r.u64(&format!("{name}.step"))?;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -15,6 +15,7 @@ use std::sync::{Mutex, OnceLock};
 use sqt_common::{Algo, ConfigError, PolicyLayout, RunConfig};
 use tch::{Device, Tensor};
 
+use crate::checkpoint::Checkpointable;
 use crate::replay::ReplayBuffer;
 use crate::td3::{Td3, Td3Mode};
 use crate::td7::Td7;
@@ -81,8 +82,9 @@ impl HostSync {
     }
 }
 
-/// A learning algorithm: owns its networks, optimisers and targets.
-pub trait Agent: Send {
+/// A learning algorithm: owns its networks, optimisers and targets, and saves and restores
+/// them as checkpoints ([`Checkpointable`]).
+pub trait Agent: Send + Checkpointable {
     /// One training iteration: sample one batch of `batch_size` from `replay`, update the
     /// critics, and (when the algorithm's schedule says so) the actor and the targets.
     ///

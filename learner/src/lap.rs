@@ -160,6 +160,51 @@ impl LapSampler {
     }
 }
 
+/// Checkpoint state: the priorities of the stored slots (the tree's inner sums are a function
+/// of them), max priority, sync position and the sampling RNG.
+impl LapSampler {
+    pub(crate) fn save_state(&self, w: &mut crate::checkpoint::StateWriter, name: &str) {
+        w.f64(&format!("{name}.max_priority"), self.max_priority);
+        w.u64(&format!("{name}.seen_pushed"), self.seen_pushed);
+        w.u64(&format!("{name}.len"), self.len as u64);
+        w.u64(
+            &format!("{name}.capacity"),
+            self.tree.as_ref().map_or(0, |t| t.capacity() as u64),
+        );
+        let leaves: Vec<f64> = (0..self.len).map(|i| self.slot_priority(i)).collect();
+        w.f64s(&format!("{name}.priorities"), &leaves);
+        w.rng(&format!("{name}.rng"), &self.rng);
+    }
+
+    pub(crate) fn load_state(
+        &mut self,
+        r: &crate::checkpoint::StateReader,
+        name: &str,
+    ) -> Result<(), crate::checkpoint::CheckpointLoadError> {
+        self.max_priority = r.f64(&format!("{name}.max_priority"))?;
+        self.seen_pushed = r.u64(&format!("{name}.seen_pushed"))?;
+        self.len = r.usize(&format!("{name}.len"))?;
+        let capacity = r.usize(&format!("{name}.capacity"))?;
+        let priorities = r.f64s(&format!("{name}.priorities"))?;
+        if priorities.len() != self.len || (capacity > 0 && self.len > capacity) {
+            return Err(crate::checkpoint::CheckpointLoadError::Mismatch {
+                name: format!("{name}.priorities"),
+                expected: format!("{} priorities within capacity {capacity}", self.len),
+                found: format!("{}", priorities.len()),
+            });
+        }
+        self.tree = (capacity > 0).then(|| {
+            let mut tree = SumTree::new(capacity);
+            for (i, &p) in priorities.iter().enumerate() {
+                tree.set(i, p);
+            }
+            tree
+        });
+        self.rng = r.rng(&format!("{name}.rng"))?;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,6 +9,7 @@
 
 mod adam;
 mod agent;
+mod checkpoint;
 mod ensemble;
 mod lap;
 mod nets;
@@ -26,6 +27,11 @@ pub use agent::{
     build_agent, ensure_intra_threads, torch_threads, Agent, AgentBuildError, TorchThreads,
     UpdateMetrics, AGENT_SEED_STREAM,
 };
+pub use checkpoint::{
+    latest_checkpoint, read_checkpoint, write_checkpoint, CheckpointLoadError,
+    CheckpointWriteError, Checkpointable, StateReader, StateWriter, CHECKPOINT_FILE,
+    CHECKPOINT_FORMAT_VERSION, PREVIOUS_CHECKPOINT_FILE,
+};
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
 pub use lap::{lap_huber, LapSampler};
 pub use nets::{
@@ -40,6 +46,8 @@ pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
 pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 
 mod run;
-pub use run::{run_learner, LearnerError, LearnerEvent, LearnerOutcome};
+pub use run::{
+    run_learner, run_learner_from, LearnerError, LearnerEvent, LearnerOutcome, ResumePoint,
+};
 /// Shared by `sqt bench learner` and the criterion benches.
 pub mod bench;

@@ -6,10 +6,11 @@ use std::time::{Duration, Instant};
 
 use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
 use sqt_common::{
-    derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport, PolicyMessage, RowLayout,
-    RunConfig, TransitionBatch,
+    config_changes, derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport,
+    PolicyMessage, RowLayout, RunConfig, TransitionBatch,
 };
 
+use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 use crate::{Agent, ReplayBuffer, UpdateMetrics};
 
 const REPLAY_SEED_STREAM: u64 = 0x5e91a;
@@ -31,6 +32,9 @@ pub enum LearnerError {
         /// Its message.
         message: String,
     },
+    /// The checkpoint to resume from does not fit this run.
+    #[error("cannot resume: {0}")]
+    Resume(#[from] CheckpointLoadError),
 }
 
 /// Things worth showing while a run goes on.
@@ -47,6 +51,40 @@ pub enum LearnerEvent<'a> {
         /// Why.
         reason: &'a str,
     },
+    /// A checkpoint is due: the learner's whole state as a payload for
+    /// [`crate::write_checkpoint`]. Taken at episode ends (every `checkpoint_every` updates)
+    /// and once when the run stops.
+    Checkpoint {
+        /// Updates done.
+        updates: u64,
+        /// Transitions stored.
+        env_steps: u64,
+        /// The state.
+        payload: &'a [u8],
+    },
+}
+
+/// Where a resumed run's actor picks up: the learner's counts at the checkpoint. The actor
+/// starts episode number `episodes` (a fresh one) with `env_steps` steps already taken.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ResumePoint {
+    /// Transitions stored.
+    pub env_steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+}
+
+impl ResumePoint {
+    /// The resume point of a checkpoint.
+    ///
+    /// # Errors
+    /// If the learner's entries are missing.
+    pub fn of(checkpoint: &StateReader) -> Result<Self, CheckpointLoadError> {
+        Ok(ResumePoint {
+            env_steps: checkpoint.u64("learner.env_steps")?,
+            episodes: checkpoint.u64("learner.episodes")?,
+        })
+    }
 }
 
 /// How the run went.
@@ -143,6 +181,35 @@ pub fn run_learner<T: LearnerTransport>(
     episode_limit: u64,
     on_event: &mut dyn FnMut(&LearnerEvent<'_>),
 ) -> Result<LearnerOutcome, LearnerError> {
+    run_learner_from(
+        transport,
+        agent,
+        config,
+        start_steps,
+        episode_limit,
+        None,
+        on_event,
+    )
+}
+
+/// [`run_learner`], resuming from `checkpoint` if one is given: agent, counters, evaluations so
+/// far and (if it holds one) the replay come back as they were; the step-0 evaluation is not
+/// repeated. The actors must start at [`ResumePoint::of`] the same checkpoint. A `--sync` run
+/// resumed from a checkpoint with its replay continues exactly as if it had not stopped
+/// (with `policy_every` = 1, the default: the resumed actor gets the agent's current weights).
+///
+/// # Errors
+/// [`LearnerError::Resume`] if the checkpoint does not fit `config` or `agent`; otherwise as
+/// [`run_learner`].
+pub fn run_learner_from<T: LearnerTransport>(
+    transport: &mut T,
+    agent: &mut dyn Agent,
+    config: &RunConfig,
+    start_steps: u64,
+    episode_limit: u64,
+    checkpoint: Option<&StateReader>,
+    on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+) -> Result<LearnerOutcome, LearnerError> {
     let layout = agent.policy_layout();
     let rows = RowLayout {
         obs_dim: layout.obs_dim(),
@@ -164,9 +231,14 @@ pub fn run_learner<T: LearnerTransport>(
         episodic: agent.trains_at_episode_ends(),
         allow_train: false,
         episode_limit,
+        next_checkpoint_at: config.checkpoint_every,
+        resumed: false,
         config,
         agent,
     };
+    if let Some(c) = checkpoint {
+        learner.load_state(c)?;
+    }
     learner.publish(transport);
     let result = if config.sync {
         learner.run_sync(transport, on_event)
@@ -177,6 +249,7 @@ pub fn run_learner<T: LearnerTransport>(
         let _ = transport.send_control(id, Control::Stop);
     }
     result?;
+    learner.checkpoint(on_event);
     learner.outcome.updates = learner.agent.updates();
     learner.outcome.final_policy = learner.agent.policy_weights();
     Ok(learner.outcome)
@@ -200,6 +273,104 @@ struct Learner<'a> {
     allow_train: bool,
     /// Longest episode of the task: the credits of one episode in episodic mode.
     episode_limit: u64,
+    /// Updates at which the next periodic checkpoint is due (taken at the next episode end).
+    next_checkpoint_at: u64,
+    /// Started from a checkpoint: the step-0 evaluation is already in `outcome`.
+    resumed: bool,
+}
+
+/// Checkpoint state of the learner loop: counters, the evaluations so far, the agent, and the
+/// replay with `save_replay`. The config goes in too, so a checkpoint refuses another run's.
+impl Learner<'_> {
+    fn save_state(&self) -> Vec<u8> {
+        let mut w = StateWriter::new();
+        w.bytes("learner.config", self.config.to_toml().as_bytes());
+        let o = &self.outcome;
+        w.u64("learner.env_steps", o.env_steps);
+        w.u64("learner.policy_version", o.policy_version);
+        w.u64("learner.episodes", o.episodes);
+        w.u64("learner.rejected_batches", o.rejected_batches);
+        w.u64("learner.next_request", self.next_request);
+        w.bool("learner.allow_train", self.allow_train);
+        w.u64("learner.evaluations", o.evaluations.len() as u64);
+        for (i, e) in o.evaluations.iter().enumerate() {
+            w.u64(&format!("learner.evaluation.{i}.request"), e.request);
+            w.u64(
+                &format!("learner.evaluation.{i}.policy_version"),
+                e.policy_version,
+            );
+            w.u64(&format!("learner.evaluation.{i}.env_steps"), e.env_steps);
+            w.f64s(&format!("learner.evaluation.{i}.returns"), &e.returns);
+        }
+        self.agent.save_state(&mut w, self.config.save_replay);
+        if self.config.save_replay {
+            self.replay.save_state(&mut w, true);
+        }
+        w.into_bytes()
+    }
+
+    fn load_state(&mut self, r: &StateReader) -> Result<(), CheckpointLoadError> {
+        let text = String::from_utf8_lossy(r.bytes("learner.config")?).into_owned();
+        let saved = RunConfig::from_toml_str(&text).map_err(CheckpointLoadError::Malformed)?;
+        let changed: Vec<String> = config_changes(&saved, self.config)
+            .into_iter()
+            .filter(|c| !c.is_resumable())
+            .map(|c| c.to_string())
+            .collect();
+        if !changed.is_empty() {
+            return Err(CheckpointLoadError::ConfigMismatch(changed));
+        }
+        let o = &mut self.outcome;
+        o.env_steps = r.u64("learner.env_steps")?;
+        o.policy_version = r.u64("learner.policy_version")?;
+        o.episodes = r.u64("learner.episodes")?;
+        o.rejected_batches = r.u64("learner.rejected_batches")?;
+        self.next_request = r.u64("learner.next_request")?;
+        self.allow_train = r.bool("learner.allow_train")?;
+        o.evaluations.clear();
+        for i in 0..r.u64("learner.evaluations")? {
+            o.evaluations.push(EvaluationReport {
+                request: r.u64(&format!("learner.evaluation.{i}.request"))?,
+                policy_version: r.u64(&format!("learner.evaluation.{i}.policy_version"))?,
+                env_steps: r.u64(&format!("learner.evaluation.{i}.env_steps"))?,
+                returns: r.f64s(&format!("learner.evaluation.{i}.returns"))?.to_vec(),
+            });
+        }
+        // An early stop holds only while the threshold does (a resume may raise it).
+        o.stopped_early = self
+            .config
+            .stop_at_return
+            .is_some_and(|threshold| o.evaluations.last().is_some_and(|e| e.mean() >= threshold));
+        self.agent.load_state(r)?;
+        if r.has("replay.len") {
+            self.replay.load_state(r)?;
+        }
+        let every = self.config.checkpoint_every;
+        self.next_checkpoint_at = (self.agent.updates() / every + 1) * every;
+        self.resumed = true;
+        Ok(())
+    }
+
+    /// Hands the whole state to `on_event` as a checkpoint.
+    fn checkpoint(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        let payload = self.save_state();
+        let updates = self.agent.updates();
+        let every = self.config.checkpoint_every;
+        self.next_checkpoint_at = (updates / every + 1) * every;
+        on_event(&LearnerEvent::Checkpoint {
+            updates,
+            env_steps: self.outcome.env_steps,
+            payload: &payload,
+        });
+    }
+
+    /// A periodic checkpoint, if one is due: called at episode ends with no evaluation
+    /// outstanding.
+    fn checkpoint_if_due(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        if self.agent.updates() >= self.next_checkpoint_at && self.pending_eval.is_none() {
+            self.checkpoint(on_event);
+        }
+    }
 }
 
 impl Learner<'_> {
@@ -260,6 +431,10 @@ impl Learner<'_> {
 
     /// One training iteration, and a broadcast every `policy_every` of them.
     fn train<T: LearnerTransport>(&mut self, transport: &mut T) {
+        if self.replay.is_empty() {
+            // Resumed without its replay: nothing to learn from until new rows arrive.
+            return;
+        }
         self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
         if self.agent.updates() % self.config.policy_every == 0 {
             self.outcome.policy_version += 1;
@@ -409,8 +584,10 @@ impl Learner<'_> {
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
-        self.request_evaluation(transport)?;
-        self.await_evaluation(transport, on_event)?;
+        if !self.resumed {
+            self.request_evaluation(transport)?;
+            self.await_evaluation(transport, on_event)?;
+        }
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
             transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
@@ -451,6 +628,9 @@ impl Learner<'_> {
                 self.request_evaluation(transport)?;
                 self.await_evaluation(transport, on_event)?;
             }
+            if episode_ended && self.outcome.env_steps < self.config.steps {
+                self.checkpoint_if_due(on_event);
+            }
         }
         Ok(())
     }
@@ -461,9 +641,11 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         let actors = transport.num_actors() as u64;
-        let mut granted = 0u64;
-        let mut episodes_granted = 0u64;
-        self.request_evaluation(transport)?;
+        let mut granted = self.outcome.env_steps;
+        let mut episodes_granted = self.outcome.episodes;
+        if !self.resumed {
+            self.request_evaluation(transport)?;
+        }
         let mut last_progress = Instant::now();
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
             if self.episodic {
@@ -497,11 +679,16 @@ impl Learner<'_> {
             }
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
+            let episodes_before = self.outcome.episodes;
             while let Some(m) = transport.try_recv()? {
                 progressed = true;
                 self.take(m, transport, on_event)?;
             }
-            if !self.episodic
+            if self.outcome.episodes > episodes_before {
+                self.checkpoint_if_due(on_event);
+            }
+            if !self.replay.is_empty()
+                && !self.episodic
                 && self
                     .limiter
                     .may_update(self.agent.updates(), self.outcome.env_steps)

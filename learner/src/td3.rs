@@ -33,7 +33,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 
 use crate::agent::{
     ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
@@ -120,12 +123,12 @@ pub struct Td3 {
     intra_threads: i32,
     actor: MlpActor,
     actor_target: MlpActor,
-    actor_opt: nn::Optimizer,
+    actor_opt: Adam,
     critic: EnsembleCritic,
     critic_params: Vec<Tensor>,
     critic_target: EnsembleCritic,
     critic_target_params: Vec<Tensor>,
-    critic_opt: nn::Optimizer,
+    critic_opt: Adam,
     // The var stores own the optimisers' variable lists; kept alive with the agent.
     _actor_vs: nn::VarStore,
     _critic_vs: nn::VarStore,
@@ -188,8 +191,12 @@ impl Td3 {
             &[h, h],
             &mut init_rng,
         );
-        let actor_opt = nn::Adam::default().build(&actor_vs, config.actor_lr)?;
-        let critic_opt = nn::Adam::default().build(&critic_vs, config.critic_lr)?;
+        // sqt's Adam (PyTorch's defaults) rather than tch's: its moments can be checkpointed.
+        let actor_opt = Adam::new(
+            actor.params().iter().map(Tensor::shallow_clone).collect(),
+            config.actor_lr,
+        );
+        let critic_opt = Adam::new(critic.params(), config.critic_lr);
         let actor_target = actor.detached_copy();
         let critic_target = critic.detached_copy();
         let policy_freq = match mode {
@@ -383,6 +390,33 @@ impl Agent for Td3 {
 
     fn updates(&self) -> u64 {
         self.total_it
+    }
+}
+
+/// Checkpoint state (issue 6): networks, targets, optimiser moments and steps, the target-noise
+/// RNG and the iteration counter.
+impl Checkpointable for Td3 {
+    fn save_state(&self, w: &mut StateWriter, _with_replay: bool) {
+        w.tensors("td3.actor", self.actor.params());
+        w.tensors("td3.actor_target", self.actor_target.params());
+        w.tensors("td3.critic", &self.critic_params);
+        w.tensors("td3.critic_target", &self.critic_target_params);
+        self.actor_opt.save_state(w, "td3.actor_opt");
+        self.critic_opt.save_state(w, "td3.critic_opt");
+        w.rng("td3.noise_rng", &self.noise_rng);
+        w.u64("td3.total_it", self.total_it);
+    }
+
+    fn load_state(&mut self, r: &StateReader) -> Result<(), CheckpointLoadError> {
+        r.tensors_into("td3.actor", self.actor.params())?;
+        r.tensors_into("td3.actor_target", self.actor_target.params())?;
+        r.tensors_into("td3.critic", &self.critic_params)?;
+        r.tensors_into("td3.critic_target", &self.critic_target_params)?;
+        self.actor_opt.load_state(r, "td3.actor_opt")?;
+        self.critic_opt.load_state(r, "td3.critic_opt")?;
+        self.noise_rng = r.rng("td3.noise_rng")?;
+        self.total_it = r.u64("td3.total_it")?;
+        Ok(())
     }
 }
 
