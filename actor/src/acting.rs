@@ -12,10 +12,8 @@ use sqt_common::{
 };
 use sqt_envs::{make_env, Env, StepError, UnknownEnv};
 
-/// Seed-path tag of the evaluation episodes: every evaluation of a run replays the same
-/// `eval_episodes` start states (as `sfujim/TD3` re-seeds its eval env with `seed + 100`), and
-/// no training episode shares them.
-pub const EVAL_SEED_STREAM: u64 = 0xe7a1;
+use crate::evaluation::evaluate_policy;
+
 const EPISODE_SEED_STREAM: u64 = 0xe915;
 const NOISE_SEED_STREAM: u64 = 0x4015e;
 
@@ -414,33 +412,17 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             Some(p) => p,
             None => &mut self.policy,
         };
-        let mut normalized = vec![0.0f32; self.spec.act_dim];
-        let mut env_action = vec![0.0f32; self.spec.act_dim];
-        let mut returns = Vec::with_capacity(self.settings.eval_episodes as usize);
-        for k in 0..u64::from(self.settings.eval_episodes) {
-            let mut obs = self
-                .eval_env
-                .reset(derive_seed(self.settings.seed, &[EVAL_SEED_STREAM, k]));
-            let mut total = 0.0f64;
-            loop {
-                policy.act(&obs, &mut normalized);
-                self.spec
-                    .action_from_normalized(&normalized, &mut env_action);
-                let step = self
-                    .eval_env
-                    .step(&env_action)
-                    .map_err(|source| ActorError::Step {
-                        actor_id: self.settings.actor_id,
-                        source,
-                    })?;
-                total += f64::from(step.reward);
-                if step.terminated || step.truncated {
-                    break;
-                }
-                obs = step.obs;
-            }
-            returns.push(total);
-        }
+        let returns = evaluate_policy(
+            self.eval_env.as_mut(),
+            policy,
+            self.settings.seed,
+            self.settings.eval_episodes,
+            &mut |_| {},
+        )
+        .map_err(|source| ActorError::Step {
+            actor_id: self.settings.actor_id,
+            source,
+        })?;
         self.stats.evaluations += 1;
         Ok(EvaluationReport {
             request,

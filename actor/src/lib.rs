@@ -6,5 +6,7 @@
 #![warn(missing_docs)]
 
 mod acting;
+mod evaluation;
 
-pub use acting::{run_actor, ActorError, ActorSettings, ActorStats, EVAL_SEED_STREAM};
+pub use acting::{run_actor, ActorError, ActorSettings, ActorStats};
+pub use evaluation::{evaluate_policy, EvalStep, EVAL_SEED_STREAM};

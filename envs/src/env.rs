@@ -46,6 +46,50 @@ pub enum StepError {
     },
 }
 
+/// The primitive shape of a body, in the body's own frame.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BodyShape {
+    /// A box with these half-extents, centred on the body origin.
+    Box {
+        /// Half-extents along x, y, z.
+        half_extents: [f32; 3],
+    },
+    /// A sphere centred on the body origin.
+    Sphere {
+        /// Radius.
+        radius: f32,
+    },
+    /// A capsule: the points within `radius` of the segment from `a` to `b`.
+    Capsule {
+        /// One end of the axis.
+        a: [f32; 3],
+        /// The other end.
+        b: [f32; 3],
+        /// Radius.
+        radius: f32,
+    },
+    /// A cylinder along the body's y axis, centred on the body origin (rapier's convention).
+    Cylinder {
+        /// Half the length.
+        half_height: f32,
+        /// Radius.
+        radius: f32,
+    },
+}
+
+/// Where one body of a task is: for recording rollouts (Foxglove scenes).
+#[derive(Clone, Debug, PartialEq)]
+pub struct BodyPose {
+    /// The body's name, unique within the task.
+    pub name: String,
+    /// World position of the body frame, metres (Z up).
+    pub position: [f32; 3],
+    /// World orientation of the body frame as a unit quaternion (x, y, z, w).
+    pub orientation: [f32; 4],
+    /// Its shape, in the body frame.
+    pub shape: BodyShape,
+}
+
 /// A continuous-control task with Gymnasium semantics.
 ///
 /// Actions are in the task's own units (see [`EnvSpec::action_low`]/`action_high`); values
@@ -64,6 +108,12 @@ pub trait Env: Send {
     /// [`StepError`] for an action of the wrong length, a NaN or infinite component, or a step
     /// without a live episode. The env's state is untouched by a refused action.
     fn step(&mut self, action: &[f32]) -> Result<Step, StepError>;
+
+    /// Every moving body's pose and shape now, in a fixed order (for recordings). Tasks
+    /// without a body description return none.
+    fn body_poses(&self) -> Vec<BodyPose> {
+        Vec::new()
+    }
 }
 
 /// Checks an action against a spec: the shared part of every [`Env::step`].

@@ -37,8 +37,8 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use sqt_common::EnvSpec;
 
-use crate::physics::{Sets, World};
-use crate::{check_action, Env, Step, StepError};
+use crate::physics::{Sets, ShownBody, World};
+use crate::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 
 /// Registry name.
 pub const NAME: &str = "inverted-pendulum";
@@ -83,6 +83,7 @@ pub struct InvertedPendulum {
     spec: EnvSpec,
     world: World,
     cart: RigidBodyHandle,
+    pole: RigidBodyHandle,
     slider: MultibodyJointHandle,
     hinge: MultibodyJointHandle,
     steps: u32,
@@ -143,6 +144,7 @@ impl InvertedPendulum {
             spec,
             world,
             cart,
+            pole,
             slider,
             hinge,
             steps: 0,
@@ -216,6 +218,24 @@ impl Env for InvertedPendulum {
             terminated,
             truncated,
         })
+    }
+
+    /// The cart and the pole: the capsules of InvertedPendulum-v5's geoms.
+    fn body_poses(&self) -> Vec<BodyPose> {
+        let capsule =
+            |(a, b, radius): ([f32; 3], [f32; 3], f32)| BodyShape::Capsule { a, b, radius };
+        self.world.body_poses(&[
+            ShownBody {
+                name: "cart",
+                handle: self.cart,
+                shape: capsule(CART),
+            },
+            ShownBody {
+                name: "pole",
+                handle: self.pole,
+                shape: capsule(POLE),
+            },
+        ])
     }
 }
 

@@ -10,7 +10,7 @@ mod registry;
 #[cfg(test)]
 mod tests;
 
-pub use env::{check_action, Env, Step, StepError};
+pub use env::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
 pub use pendulum::Pendulum;
 pub use registry::{make_env, UnknownEnv, ENV_NAMES};

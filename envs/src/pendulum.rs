@@ -42,8 +42,8 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use sqt_common::EnvSpec;
 
-use crate::physics::{Sets, World};
-use crate::{check_action, Env, Step, StepError};
+use crate::physics::{Sets, ShownBody, World};
+use crate::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 
 /// Registry name.
 pub const NAME: &str = "pendulum";
@@ -226,6 +226,19 @@ impl Env for Pendulum {
             terminated: false,
             truncated,
         })
+    }
+
+    /// The rod: a capsule of radius 0.05 from the pivot to its tip (body origin at the pivot).
+    fn body_poses(&self) -> Vec<BodyPose> {
+        self.world.body_poses(&[ShownBody {
+            name: "rod",
+            handle: self.rod,
+            shape: BodyShape::Capsule {
+                a: [0.0; 3],
+                b: [0.0, 0.0, LENGTH],
+                radius: 0.05,
+            },
+        }])
     }
 }
 

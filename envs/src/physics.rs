@@ -5,6 +5,8 @@
 
 use rapier3d::prelude::*;
 
+use crate::env::{BodyPose, BodyShape};
+
 /// Everything rapier mutates while stepping; all of it is `Clone`.
 #[derive(Clone)]
 pub(crate) struct Sets {
@@ -146,5 +148,80 @@ impl World {
             mb.damping_mut()[a] = damping;
             mb.armature_mut()[a] = armature;
         }
+    }
+}
+
+/// A body a task shows in recordings: its handle, name, and its shape where it has no
+/// collider (the tasks' bodies carry mass properties only; a collider's own shape wins).
+pub(crate) struct ShownBody {
+    pub name: &'static str,
+    pub handle: RigidBodyHandle,
+    pub shape: BodyShape,
+}
+
+impl World {
+    /// The poses of `shown`, read from the live body and collider sets: one per collider of a
+    /// body that has colliders of a primitive shape (ball, cuboid, capsule, cylinder; named
+    /// `name`, then `name/1`, ...), else one with the given shape at the body frame.
+    pub fn body_poses(&self, shown: &[ShownBody]) -> Vec<BodyPose> {
+        let mut poses = Vec::with_capacity(shown.len());
+        for body in shown {
+            let rb = &self.sets.bodies[body.handle];
+            let mut from_colliders = 0;
+            for &ch in rb.colliders() {
+                let collider = &self.sets.colliders[ch];
+                let Some(shape) = primitive(collider.shape()) else {
+                    continue;
+                };
+                let name = if from_colliders == 0 {
+                    body.name.to_owned()
+                } else {
+                    format!("{}/{from_colliders}", body.name)
+                };
+                poses.push(pose(name, collider.position(), shape));
+                from_colliders += 1;
+            }
+            if from_colliders == 0 {
+                poses.push(pose(
+                    body.name.to_owned(),
+                    rb.position(),
+                    body.shape.clone(),
+                ));
+            }
+        }
+        poses
+    }
+}
+
+fn pose(name: String, at: &Pose, shape: BodyShape) -> BodyPose {
+    let (t, q) = (at.translation, at.rotation);
+    BodyPose {
+        name,
+        position: [t.x, t.y, t.z],
+        orientation: [q.x, q.y, q.z, q.w],
+        shape,
+    }
+}
+
+fn primitive(shape: &dyn Shape) -> Option<BodyShape> {
+    if let Some(b) = shape.as_ball() {
+        Some(BodyShape::Sphere { radius: b.radius })
+    } else if let Some(c) = shape.as_cuboid() {
+        let h = c.half_extents;
+        Some(BodyShape::Box {
+            half_extents: [h.x, h.y, h.z],
+        })
+    } else if let Some(c) = shape.as_capsule() {
+        let (a, b) = (c.segment.a, c.segment.b);
+        Some(BodyShape::Capsule {
+            a: [a.x, a.y, a.z],
+            b: [b.x, b.y, b.z],
+            radius: c.radius,
+        })
+    } else {
+        shape.as_cylinder().map(|c| BodyShape::Cylinder {
+            half_height: c.half_height,
+            radius: c.radius,
+        })
     }
 }

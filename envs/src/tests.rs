@@ -268,3 +268,61 @@ fn inverted_pendulum_truncates_at_1000_when_balanced() {
     }
     assert!(env.step(&[0.0]).is_err());
 }
+
+/// Rotates `v` by the unit quaternion `q` = (x, y, z, w).
+fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
+    let (u, w) = ([q[0], q[1], q[2]], q[3]);
+    let cross = |a: [f32; 3], b: [f32; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let t = cross(u, v).map(|c| 2.0 * c);
+    let ut = cross(u, t);
+    [0, 1, 2].map(|i| v[i] + w * t[i] + ut[i])
+}
+
+#[test]
+fn pendulum_rod_pose_follows_the_angle() {
+    let mut env = crate::Pendulum::new();
+    for theta in [0.0f32, 0.7, -2.0, 3.0] {
+        env.reset_to(theta, 0.5);
+        let poses = env.body_poses();
+        assert_eq!(poses.len(), 1);
+        let rod = &poses[0];
+        assert_eq!(rod.name, "rod");
+        let crate::BodyShape::Capsule { b, .. } = rod.shape else {
+            panic!("rod is a capsule: {:?}", rod.shape)
+        };
+        let tip = rotate(rod.orientation, b);
+        let want = [theta.sin(), 0.0, theta.cos()];
+        for i in 0..3 {
+            assert!(
+                (rod.position[i] + tip[i] - want[i]).abs() < 1e-5,
+                "θ {theta}: tip {tip:?} at {:?}",
+                rod.position
+            );
+        }
+    }
+}
+
+#[test]
+fn inverted_pendulum_poses_match_the_observation() {
+    let mut env = make_env("inverted-pendulum").unwrap();
+    let mut obs = env.reset(3);
+    for _ in 0..5 {
+        obs = env.step(&[0.2]).unwrap().obs;
+    }
+    let poses = env.body_poses();
+    let names: Vec<&str> = poses.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names, ["cart", "pole"]);
+    assert!(
+        (poses[0].position[0] - obs[0]).abs() < 1e-5,
+        "{poses:?} {obs:?}"
+    );
+    // The pole's local +Z leans by the hinge angle about Y.
+    let up = rotate(poses[1].orientation, [0.0, 0.0, 1.0]);
+    assert!((up[0].atan2(up[2]) - obs[1]).abs() < 1e-5, "{up:?} {obs:?}");
+}
