@@ -3,6 +3,7 @@
 
 mod bench;
 mod cli;
+mod record;
 mod run_dir;
 mod train;
 

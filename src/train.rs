@@ -14,6 +14,7 @@ use sqt_envs::make_env;
 use sqt_learner::{build_agent, run_learner_from, LearnerEvent, ResumePoint};
 
 use crate::cli::TrainArgs;
+use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest};
 
 /// Runs `sqt train`.
@@ -75,10 +76,23 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");
 
+    let mut recorder = if config.record {
+        Some(RunRecorder::create(
+            &next_recording_path(&run_dir),
+            &config,
+            expected.clone(),
+        )?)
+    } else {
+        None
+    };
     let started = Instant::now();
     let mut checkpoint_error = None;
-    let mut on_event = |event: &LearnerEvent<'_>| match event {
-        LearnerEvent::Evaluation(e) => println!(
+    let mut on_event = |event: &LearnerEvent<'_>| {
+        if let Some(r) = recorder.as_mut() {
+            r.on_event(event);
+        }
+        match event {
+            LearnerEvent::Evaluation(e) => println!(
             "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
             e.env_steps,
             started.elapsed().as_secs_f64(),
@@ -87,14 +101,17 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             e.max(),
             e.policy_version
         ),
-        LearnerEvent::Rejected { actor_id, reason } => {
-            eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
-        }
-        LearnerEvent::Episode(_) => {}
-        LearnerEvent::Checkpoint { payload, .. } => {
-            if let Err(e) = run.save_checkpoint(payload) {
-                checkpoint_error.get_or_insert(e);
+            LearnerEvent::Rejected { actor_id, reason } => {
+                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
+            LearnerEvent::Checkpoint { payload, .. } => {
+                if let Err(e) = run.save_checkpoint(payload) {
+                    checkpoint_error.get_or_insert(e);
+                }
+            }
+            LearnerEvent::Episode(_)
+            | LearnerEvent::Metrics { .. }
+            | LearnerEvent::EvaluatedPolicy { .. } => {}
         }
     };
     let (outcome, actor_result) = std::thread::scope(|scope| {
@@ -117,6 +134,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let outcome = outcome?;
     actor_stats?;
+    if let Some(r) = recorder {
+        r.finish().context("recording run.mcap")?;
+    }
     if let Some(e) = checkpoint_error {
         return Err(e.context("the run finished, but a checkpoint could not be written"));
     }

@@ -204,6 +204,10 @@ run_config! {
     /// stopped (default false: a resumed run refills the replay from new experience).
     #[arg(num_args = 0..=1, default_missing_value = "true")]
     save_replay: bool = false;
+    /// Record metrics, episodes, evaluations and one evaluation rollout per evaluation (every
+    /// body's pose per step) into the run directory's `run.mcap` (default true).
+    #[arg(num_args = 0..=1, default_missing_value = "true")]
+    record: bool = true;
 
     // ---- exploration ----
     /// Uniform-random env steps before learning starts (default: the env's, 1,000 for the

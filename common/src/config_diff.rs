@@ -10,6 +10,7 @@ pub const RESUMABLE_FIELDS: &[&str] = &[
     "stop_at_return",
     "checkpoint_every",
     "save_replay",
+    "record",
     "peer_timeout_s",
 ];
 

@@ -48,6 +48,7 @@ pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 mod run;
 pub use run::{
     run_learner, run_learner_from, LearnerError, LearnerEvent, LearnerOutcome, ResumePoint,
+    METRICS_EVERY,
 };
 /// Shared by `sqt bench learner` and the criterion benches.
 pub mod bench;

@@ -15,6 +15,9 @@ use crate::{Agent, ReplayBuffer, UpdateMetrics};
 
 const REPLAY_SEED_STREAM: u64 = 0x5e91a;
 
+/// Updates between [`LearnerEvent::Metrics`] reports.
+pub const METRICS_EVERY: u64 = 100;
+
 /// The actor that runs evaluations.
 const EVAL_ACTOR: u32 = 0;
 
@@ -50,6 +53,27 @@ pub enum LearnerEvent<'a> {
         actor_id: u32,
         /// Why.
         reason: &'a str,
+    },
+    /// Every [`METRICS_EVERY`] updates: the latest update's metrics.
+    Metrics {
+        /// Transitions stored.
+        env_steps: u64,
+        /// Updates done.
+        updates: u64,
+        /// Policy versions between the newest broadcast and the one that collected the latest
+        /// stored batch.
+        policy_lag: u64,
+        /// The latest update's metrics.
+        metrics: &'a UpdateMetrics,
+    },
+    /// Right after [`LearnerEvent::Evaluation`]: the weights evaluations use now (TD7: the
+    /// checkpoint policy), for recording a rollout. In `--sync` runs they are the ones the
+    /// evaluation ran.
+    EvaluatedPolicy {
+        /// The evaluation.
+        report: &'a EvaluationReport,
+        /// Flat policy weights.
+        weights: &'a [f32],
     },
     /// A checkpoint is due: the learner's whole state as a payload for
     /// [`crate::write_checkpoint`]. Taken at episode ends (every `checkpoint_every` updates)
@@ -233,6 +257,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         episode_limit,
         next_checkpoint_at: config.checkpoint_every,
         resumed: false,
+        policy_lag: 0,
         config,
         agent,
     };
@@ -277,6 +302,8 @@ struct Learner<'a> {
     next_checkpoint_at: u64,
     /// Started from a checkpoint: the step-0 evaluation is already in `outcome`.
     resumed: bool,
+    /// Policy lag of the latest stored batch.
+    policy_lag: u64,
 }
 
 /// Checkpoint state of the learner loop: counters, the evaluations so far, the agent, and the
@@ -396,6 +423,7 @@ impl Learner<'_> {
         &mut self,
         transport: &mut T,
         n: u64,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         if n == 0 {
             return Ok(());
@@ -403,6 +431,7 @@ impl Learner<'_> {
         let mut beat = Instant::now();
         for _ in 0..n {
             self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
+            self.report_metrics(on_event);
             if beat.elapsed() >= Duration::from_secs(1) {
                 for id in 0..transport.num_actors() as u32 {
                     transport.send_control(id, Control::Heartbeat)?;
@@ -430,12 +459,29 @@ impl Learner<'_> {
     }
 
     /// One training iteration, and a broadcast every `policy_every` of them.
-    fn train<T: LearnerTransport>(&mut self, transport: &mut T) {
+    fn report_metrics(&self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        let updates = self.agent.updates();
+        if let (Some(metrics), true) = (&self.outcome.last_metrics, updates % METRICS_EVERY == 0) {
+            on_event(&LearnerEvent::Metrics {
+                env_steps: self.outcome.env_steps,
+                updates,
+                policy_lag: self.policy_lag,
+                metrics,
+            });
+        }
+    }
+
+    fn train<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) {
         if self.replay.is_empty() {
             // Resumed without its replay: nothing to learn from until new rows arrive.
             return;
         }
         self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
+        self.report_metrics(on_event);
         if self.agent.updates() % self.config.policy_every == 0 {
             self.outcome.policy_version += 1;
             self.publish(transport);
@@ -495,6 +541,7 @@ impl Learner<'_> {
             return (0, false);
         }
         self.replay.push_rows(&batch.rows);
+        self.policy_lag = self.outcome.policy_version.saturating_sub(h.policy_version);
         let n = (batch.rows.len() / row_len) as u64;
         self.outcome.env_steps += n;
         let ended = batch.rows.chunks_exact(row_len).last().is_some_and(|row| {
@@ -520,7 +567,7 @@ impl Learner<'_> {
                         let owed = self
                             .agent
                             .end_episode(u64::from(e.length), e.episode_return);
-                        self.train_burst(transport, owed)?;
+                        self.train_burst(transport, owed, on_event)?;
                     }
                     // TD7.py: training is allowed from the episode after the one that crosses
                     // the start-up steps.
@@ -534,6 +581,14 @@ impl Learner<'_> {
                     self.pending_eval = None;
                 }
                 on_event(&LearnerEvent::Evaluation(&e));
+                let weights = self
+                    .agent
+                    .eval_policy_weights()
+                    .unwrap_or_else(|| self.agent.policy_weights());
+                on_event(&LearnerEvent::EvaluatedPolicy {
+                    report: &e,
+                    weights: &weights,
+                });
                 if self.config.stop_at_return.is_some_and(|r| e.mean() >= r) {
                     self.outcome.stopped_early = true;
                 }
@@ -622,7 +677,7 @@ impl Learner<'_> {
                 }
             }
             if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
-                self.train(transport);
+                self.train(transport, on_event);
             }
             if self.eval_due(before) {
                 self.request_evaluation(transport)?;
@@ -693,7 +748,7 @@ impl Learner<'_> {
                     .limiter
                     .may_update(self.agent.updates(), self.outcome.env_steps)
             {
-                self.train(transport);
+                self.train(transport, on_event);
             } else if !progressed {
                 match transport.recv(self.timeout())? {
                     Some(m) => self.take(m, transport, on_event)?,

@@ -1,0 +1,621 @@
+//! Recording a run into MCAP (`DIR/run.mcap`) for Foxglove: training metrics, episode
+//! summaries, evaluation summaries, and evaluation rollouts as `foxglove.SceneUpdate` scenes of
+//! every body's primitive shape per step, so the robot moves next to the plots.
+//!
+//! Messages are JSON with JSON-schema schemas (Foxglove recognises its well-known schemas by
+//! name). Chunks are zstd-compressed and closed (and flushed to the OS) after every evaluation
+//! and every [`FLUSH_EVERY`] other messages, so a file left by a killed process reads back up
+//! to its last closed chunk (with the reader's `IgnoreEndMagic` option).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result};
+use mcap::records::MessageHeader;
+use mcap::{Compression, WriteOptions, Writer};
+use serde_json::{json, Value};
+use sqt_actor::evaluate_policy;
+use sqt_common::{EpisodeSummary, EvaluationReport, PolicyLayout, PolicyNet, RunConfig};
+use sqt_envs::{make_env, BodyPose, BodyShape, Env};
+use sqt_learner::{LearnerEvent, UpdateMetrics};
+
+/// Topic of the training metrics (`sqt.Metrics`).
+pub const METRICS_TOPIC: &str = "/metrics";
+/// Topic of the training episode summaries (`sqt.Episode`).
+pub const EPISODE_TOPIC: &str = "/episodes";
+/// Topic of the evaluation summaries (`sqt.Evaluation`).
+pub const EVALUATION_TOPIC: &str = "/evaluations";
+/// Topic of the evaluation rollouts (`foxglove.SceneUpdate`).
+pub const SCENE_TOPIC: &str = "/eval/scene";
+/// Non-evaluation messages between chunk flushes.
+pub const FLUSH_EVERY: u32 = 200;
+
+/// The part of Foxglove's `foxglove.SceneUpdate` JSON schema sqt writes (entities of cubes,
+/// spheres and cylinders).
+const SCENE_UPDATE_SCHEMA: &str = r##"{"title":"foxglove.SceneUpdate","type":"object","properties":{"deletions":{"type":"array","items":{"type":"object"}},"entities":{"type":"array","items":{"type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"id":{"type":"string"},"lifetime":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_locked":{"type":"boolean"},"metadata":{"type":"array"},"arrows":{"type":"array"},"cubes":{"type":"array"},"spheres":{"type":"array"},"cylinders":{"type":"array"},"lines":{"type":"array"},"triangles":{"type":"array"},"texts":{"type":"array"},"models":{"type":"array"}}}}}}"##;
+
+fn object_schema(title: &str, fields: &[(&str, &str)]) -> String {
+    let props: serde_json::Map<String, Value> = fields
+        .iter()
+        .map(|(name, ty)| ((*name).to_owned(), json!({ "type": ty })))
+        .collect();
+    json!({ "title": title, "type": "object", "properties": props }).to_string()
+}
+
+/// An open MCAP recording.
+pub struct Recorder {
+    writer: Writer<BufWriter<File>>,
+    metrics: u16,
+    episodes: u16,
+    evaluations: u16,
+    scene: u16,
+    sequence: u32,
+    since_flush: u32,
+    /// Log time of the latest scene: rollouts follow each other on the timeline, never overlap.
+    scene_clock: u64,
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+impl Recorder {
+    /// Creates `path` (replacing it) with sqt's four channels.
+    ///
+    /// # Errors
+    /// If the file cannot be created.
+    pub fn create(path: &Path) -> Result<Self> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut writer = WriteOptions::new()
+            .compression(Some(Compression::Zstd))
+            .chunk_size(Some(1 << 20))
+            .profile("")
+            .library(concat!("sqt ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .context("starting the MCAP file")?;
+        let mut channel = |topic: &str, schema: &str, data: &str| -> Result<u16> {
+            let id = writer.add_schema(schema, "jsonschema", data.as_bytes())?;
+            Ok(writer.add_channel(id, topic, "json", &BTreeMap::new())?)
+        };
+        let metrics = channel(
+            METRICS_TOPIC,
+            "sqt.Metrics",
+            &object_schema(
+                "sqt.Metrics",
+                &[
+                    ("env_steps", "integer"),
+                    ("updates", "integer"),
+                    ("utd", "number"),
+                    ("policy_lag", "integer"),
+                    ("env_steps_per_s", "number"),
+                    ("updates_per_s", "number"),
+                    ("critic_loss", "number"),
+                    ("actor_loss", "number"),
+                    ("mean_q", "number"),
+                    ("encoder_loss", "number"),
+                    ("sqt_penalty", "number"),
+                    ("target_std", "number"),
+                    ("max_priority", "number"),
+                ],
+            ),
+        )?;
+        let episodes = channel(
+            EPISODE_TOPIC,
+            "sqt.Episode",
+            &object_schema(
+                "sqt.Episode",
+                &[
+                    ("env_steps", "integer"),
+                    ("return", "number"),
+                    ("length", "integer"),
+                    ("policy_version", "integer"),
+                ],
+            ),
+        )?;
+        let evaluations = channel(
+            EVALUATION_TOPIC,
+            "sqt.Evaluation",
+            &object_schema(
+                "sqt.Evaluation",
+                &[
+                    ("env_steps", "integer"),
+                    ("mean", "number"),
+                    ("min", "number"),
+                    ("max", "number"),
+                    ("returns", "array"),
+                ],
+            ),
+        )?;
+        let scene = channel(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA)?;
+        Ok(Recorder {
+            writer,
+            metrics,
+            episodes,
+            evaluations,
+            scene,
+            sequence: 0,
+            since_flush: 0,
+            scene_clock: 0,
+        })
+    }
+
+    fn write(&mut self, channel_id: u16, log_time: u64, message: &Value) -> Result<()> {
+        self.sequence += 1;
+        let header = MessageHeader {
+            channel_id,
+            sequence: self.sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        self.writer
+            .write_to_known_channel(&header, message.to_string().as_bytes())
+            .context("writing to the MCAP file")?;
+        self.since_flush += 1;
+        if self.since_flush >= FLUSH_EVERY {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the current chunk and hands it to the OS.
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn flush(&mut self) -> Result<()> {
+        self.since_flush = 0;
+        self.writer.flush().context("flushing the MCAP file")
+    }
+
+    /// One training-metrics message.
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn metrics(&mut self, m: &MetricsRecord<'_>) -> Result<()> {
+        let u = m.metrics;
+        let message = json!({
+            "env_steps": m.env_steps,
+            "updates": m.updates,
+            "utd": m.utd,
+            "policy_lag": m.policy_lag,
+            "env_steps_per_s": m.env_steps_per_s,
+            "updates_per_s": m.updates_per_s,
+            "critic_loss": u.critic_loss,
+            "actor_loss": u.actor_loss,
+            "mean_q": u.mean_q,
+            "encoder_loss": u.encoder_loss,
+            "sqt_penalty": u.penalty,
+            "target_std": u.target_std,
+            "max_priority": u.max_priority,
+        });
+        self.write(self.metrics, now_ns(), &message)
+    }
+
+    /// One training episode.
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn episode(&mut self, e: &EpisodeSummary) -> Result<()> {
+        let message = json!({
+            "env_steps": e.env_steps,
+            "return": e.episode_return,
+            "length": e.length,
+            "policy_version": e.policy_version,
+        });
+        self.write(self.episodes, now_ns(), &message)
+    }
+
+    /// One evaluation's summary.
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn evaluation(&mut self, e: &EvaluationReport) -> Result<()> {
+        let message = json!({
+            "env_steps": e.env_steps,
+            "mean": e.mean(),
+            "min": e.min(),
+            "max": e.max(),
+            "returns": e.returns,
+        });
+        self.write(self.evaluations, now_ns(), &message)?;
+        self.flush()
+    }
+
+    /// One scene of an evaluation rollout: every body, at `log_time` (ns).
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn scene(&mut self, log_time: u64, at: SceneStep, poses: &[BodyPose]) -> Result<()> {
+        let stamp = json!({ "sec": log_time / 1_000_000_000, "nsec": log_time % 1_000_000_000 });
+        let metadata = json!([
+            { "key": "episode", "value": at.episode.to_string() },
+            { "key": "step", "value": at.step.to_string() },
+        ]);
+        let entities: Vec<Value> = poses
+            .iter()
+            .map(|p| scene_entity(p, &stamp, &metadata))
+            .collect();
+        self.scene_clock = self.scene_clock.max(log_time);
+        let message = json!({ "deletions": [], "entities": entities });
+        self.write(self.scene, log_time, &message)
+    }
+
+    /// Writes the summary section and closes the file.
+    ///
+    /// # Errors
+    /// If the write fails.
+    pub fn finish(mut self) -> Result<()> {
+        self.writer.finish().context("finishing the MCAP file")?;
+        Ok(())
+    }
+}
+
+/// Which evaluation episode and step a scene shows.
+#[derive(Clone, Copy, Debug)]
+pub struct SceneStep {
+    /// Episode within the evaluation.
+    pub episode: u32,
+    /// Env steps into the episode (0: right after the reset).
+    pub step: u32,
+}
+
+/// What one metrics message holds.
+pub struct MetricsRecord<'a> {
+    /// Transitions stored.
+    pub env_steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Updates per env step after the random start-up.
+    pub utd: f64,
+    /// Policy versions between the newest broadcast and the latest batch's.
+    pub policy_lag: u64,
+    /// Since the start of this process.
+    pub env_steps_per_s: f64,
+    /// Since the start of this process.
+    pub updates_per_s: f64,
+    /// The latest update's metrics.
+    pub metrics: &'a UpdateMetrics,
+}
+
+/// Where a run's next recording goes: `run.mcap`, or `run.2.mcap`, `run.3.mcap`, ... for
+/// each resumed segment (an MCAP file cannot be appended to after its summary).
+pub fn next_recording_path(dir: &Path) -> std::path::PathBuf {
+    let first = dir.join("run.mcap");
+    if !first.exists() {
+        return first;
+    }
+    (2..)
+        .map(|n| dir.join(format!("run.{n}.mcap")))
+        .find(|p| !p.exists())
+        .expect("a free name")
+}
+
+/// Every recording of a run, in order.
+pub fn recording_paths(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut paths = vec![];
+    let first = dir.join("run.mcap");
+    if first.exists() {
+        paths.push(first);
+        paths.extend(
+            (2..)
+                .map(|n| dir.join(format!("run.{n}.mcap")))
+                .take_while(|p| p.exists()),
+        );
+    }
+    paths
+}
+
+/// Simulated nanoseconds of `step` env steps of `dt` seconds.
+pub fn sim_time_ns(step: u32, dt: f32) -> u64 {
+    (f64::from(step) * f64::from(dt) * 1e9).round() as u64
+}
+
+/// Wall-clock nanoseconds now, the base of a rollout's timestamps.
+pub fn wall_time_ns() -> u64 {
+    now_ns()
+}
+
+fn vec3(v: [f32; 3]) -> Value {
+    json!({ "x": v[0], "y": v[1], "z": v[2] })
+}
+
+fn quat(q: [f32; 4]) -> Value {
+    json!({ "x": q[0], "y": q[1], "z": q[2], "w": q[3] })
+}
+
+/// Hamilton product a·b of (x, y, z, w) quaternions.
+fn quat_mul(a: [f32; 4], b: [f32; 4]) -> [f32; 4] {
+    let [ax, ay, az, aw] = a;
+    let [bx, by, bz, bw] = b;
+    [
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ]
+}
+
+/// `v` rotated by the unit quaternion `q`.
+fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
+    let p = quat_mul(
+        quat_mul(q, [v[0], v[1], v[2], 0.0]),
+        [-q[0], -q[1], -q[2], q[3]],
+    );
+    [p[0], p[1], p[2]]
+}
+
+/// The shortest rotation taking +Z to the unit vector `d`.
+fn z_to(d: [f32; 3]) -> [f32; 4] {
+    let w = 1.0 + d[2];
+    if w < 1e-6 {
+        return [1.0, 0.0, 0.0, 0.0];
+    }
+    let q = [-d[1], d[0], 0.0, w];
+    let n = q.iter().map(|c| c * c).sum::<f32>().sqrt();
+    q.map(|c| c / n)
+}
+
+const BODY_COLOR: [f32; 4] = [0.2, 0.5, 0.9, 1.0];
+
+fn primitive(position: [f32; 3], orientation: [f32; 4], size: [f32; 3]) -> Value {
+    let [r, g, b, a] = BODY_COLOR;
+    json!({
+        "pose": { "position": vec3(position), "orientation": quat(orientation) },
+        "size": vec3(size),
+        "color": { "r": r, "g": g, "b": b, "a": a },
+    })
+}
+
+/// A body's Foxglove entity: its shape as cubes, spheres and cylinders in the world frame (a
+/// capsule is a cylinder with a sphere at each end).
+fn scene_entity(pose: &BodyPose, stamp: &Value, metadata: &Value) -> Value {
+    let at = |local: [f32; 3]| {
+        let r = rotate(pose.orientation, local);
+        [0, 1, 2].map(|i| pose.position[i] + r[i])
+    };
+    let (mut cubes, mut spheres, mut cylinders) = (vec![], vec![], vec![]);
+    match pose.shape {
+        BodyShape::Box { half_extents } => cubes.push(primitive(
+            pose.position,
+            pose.orientation,
+            half_extents.map(|h| 2.0 * h),
+        )),
+        BodyShape::Sphere { radius } => spheres.push(primitive(
+            pose.position,
+            pose.orientation,
+            [2.0 * radius; 3],
+        )),
+        BodyShape::Cylinder {
+            half_height,
+            radius,
+        } => {
+            // Rapier's cylinders run along y, Foxglove's along z: turn +z onto +y first.
+            let z_to_y = [
+                -std::f32::consts::FRAC_1_SQRT_2,
+                0.0,
+                0.0,
+                std::f32::consts::FRAC_1_SQRT_2,
+            ];
+            cylinders.push(primitive(
+                pose.position,
+                quat_mul(pose.orientation, z_to_y),
+                [2.0 * radius, 2.0 * radius, 2.0 * half_height],
+            ))
+        }
+        BodyShape::Capsule { a, b, radius } => {
+            let d = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let len = d.iter().map(|c| c * c).sum::<f32>().sqrt();
+            let mid = [0, 1, 2].map(|i| (a[i] + b[i]) / 2.0);
+            let along = if len > 0.0 {
+                z_to(d.map(|c| c / len))
+            } else {
+                [0.0, 0.0, 0.0, 1.0]
+            };
+            cylinders.push(primitive(
+                at(mid),
+                quat_mul(pose.orientation, along),
+                [2.0 * radius, 2.0 * radius, len],
+            ));
+            for end in [a, b] {
+                spheres.push(primitive(at(end), pose.orientation, [2.0 * radius; 3]));
+            }
+        }
+    }
+    json!({
+        "timestamp": stamp,
+        "frame_id": "world",
+        "id": pose.name,
+        "lifetime": { "sec": 0, "nsec": 0 },
+        "frame_locked": false,
+        "metadata": metadata,
+        "arrows": [],
+        "cubes": cubes,
+        "spheres": spheres,
+        "cylinders": cylinders,
+        "lines": [],
+        "triangles": [],
+        "texts": [],
+        "models": [],
+    })
+}
+
+/// The recording of a training run: turns learner events into messages, and replays the first
+/// episode of each evaluation with the evaluated weights to record its scenes.
+pub struct RunRecorder {
+    recorder: Recorder,
+    env: Box<dyn Env>,
+    policy: PolicyNet,
+    seed: u64,
+    start_steps: u64,
+    started: Instant,
+    /// The first error; recording stops there and the run reports it at the end.
+    error: Option<anyhow::Error>,
+}
+
+impl RunRecorder {
+    /// Starts `path` for a run of `config` whose learner exports `layout`.
+    ///
+    /// # Errors
+    /// If the file cannot be created or the env built.
+    pub fn create(path: &Path, config: &RunConfig, layout: PolicyLayout) -> Result<Self> {
+        let policy = PolicyNet::new(layout.clone(), vec![0.0; layout.num_params()])?;
+        Ok(RunRecorder {
+            recorder: Recorder::create(path)?,
+            env: make_env(&config.env)?,
+            policy,
+            seed: config.seed,
+            start_steps: config.start_steps.unwrap_or(0),
+            started: Instant::now(),
+            error: None,
+        })
+    }
+
+    /// Records what `event` says.
+    pub fn on_event(&mut self, event: &LearnerEvent<'_>) {
+        if self.error.is_some() {
+            return;
+        }
+        let result = match event {
+            LearnerEvent::Metrics {
+                env_steps,
+                updates,
+                policy_lag,
+                metrics,
+            } => {
+                let secs = self.started.elapsed().as_secs_f64().max(1e-9);
+                self.recorder.metrics(&MetricsRecord {
+                    env_steps: *env_steps,
+                    updates: *updates,
+                    utd: *updates as f64 / env_steps.saturating_sub(self.start_steps).max(1) as f64,
+                    policy_lag: *policy_lag,
+                    env_steps_per_s: *env_steps as f64 / secs,
+                    updates_per_s: *updates as f64 / secs,
+                    metrics,
+                })
+            }
+            LearnerEvent::Episode(e) => self.recorder.episode(e),
+            LearnerEvent::Evaluation(e) => self.recorder.evaluation(e),
+            LearnerEvent::EvaluatedPolicy { weights, .. } => self.rollout(weights),
+            LearnerEvent::Rejected { .. } | LearnerEvent::Checkpoint { .. } => Ok(()),
+        };
+        if let Err(e) = result {
+            self.error = Some(e);
+        }
+    }
+
+    /// The first evaluation episode of `weights`, one scene per step.
+    fn rollout(&mut self, weights: &[f32]) -> Result<()> {
+        self.policy.set_weights(weights)?;
+        record_rollouts(
+            &mut self.recorder,
+            self.env.as_mut(),
+            &mut self.policy,
+            self.seed,
+            1,
+        )?;
+        Ok(())
+    }
+
+    /// Closes the file; reports the first error recording met.
+    ///
+    /// # Errors
+    /// That error, or a failure to finish the file.
+    pub fn finish(self) -> Result<()> {
+        if let Some(e) = self.error {
+            return Err(e);
+        }
+        self.recorder.finish()
+    }
+}
+
+/// Runs `episodes` evaluation episodes of `policy` (the fixed eval seeds of `seed`), recording
+/// every body's pose after each reset and step; returns the episode returns.
+///
+/// # Errors
+/// If the env refuses an action or a write fails.
+pub fn record_rollouts(
+    recorder: &mut Recorder,
+    env: &mut dyn Env,
+    policy: &mut PolicyNet,
+    seed: u64,
+    episodes: u32,
+) -> Result<Vec<f64>> {
+    let dt = env.spec().dt;
+    // Each episode starts a second after the previous scene.
+    let mut last = wall_time_ns().max(recorder.scene_clock + 1_000_000_000) - 1_000_000_000;
+    let mut episode_base = last;
+    let mut failed = None;
+    let returns = evaluate_policy(env, policy, seed, episodes, &mut |s| {
+        if failed.is_some() {
+            return;
+        }
+        if s.step == 0 {
+            episode_base = last + 1_000_000_000;
+        }
+        last = episode_base + sim_time_ns(s.step, dt);
+        let at = SceneStep {
+            episode: s.episode,
+            step: s.step,
+        };
+        if let Err(e) = recorder.scene(last, at, &s.env.body_poses()) {
+            failed = Some(e);
+        }
+    })?;
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    recorder.flush()?;
+    Ok(returns)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn z_to_turns_z_onto_the_direction() {
+        for d in [
+            [1.0, 0.0, 0.0],
+            [0.0, -1.0, 0.0],
+            [0.6, 0.0, 0.8],
+            [0.0, 0.0, 1.0],
+        ] {
+            let r = rotate(z_to(d), [0.0, 0.0, 1.0]);
+            for i in 0..3 {
+                assert!((r[i] - d[i]).abs() < 1e-6, "{d:?} -> {r:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_capsule_becomes_a_cylinder_between_two_spheres() {
+        let pose = BodyPose {
+            name: "rod".into(),
+            position: [1.0, 0.0, 0.0],
+            orientation: [0.0, 0.0, 0.0, 1.0],
+            shape: BodyShape::Capsule {
+                a: [0.0, 0.0, 0.0],
+                b: [0.0, 0.0, 2.0],
+                radius: 0.1,
+            },
+        };
+        let e = scene_entity(&pose, &json!({"sec": 0, "nsec": 0}), &json!([]));
+        assert_eq!(e["id"], "rod");
+        let c = &e["cylinders"][0];
+        assert_eq!(c["pose"]["position"]["z"], 1.0);
+        assert_eq!(c["pose"]["position"]["x"], 1.0);
+        assert!((c["size"]["z"].as_f64().unwrap() - 2.0).abs() < 1e-6);
+        let tips: Vec<f64> = e["spheres"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["pose"]["position"]["z"].as_f64().unwrap())
+            .collect();
+        assert_eq!(tips, [0.0, 2.0]);
+    }
+}
