@@ -20,9 +20,61 @@ pub enum Command {
     /// Train a policy; writes config.toml, summary.json and final_policy.bin into the run
     /// directory.
     Train(Box<TrainArgs>),
+    /// Evaluate a saved run's policy (its latest checkpoint) on the run's fixed eval seeds;
+    /// prints one JSON line.
+    Eval(EvalArgs),
+    /// Plot evaluation return against env steps for one or more runs (mean and spread across
+    /// the runs of each algorithm).
+    Plot(PlotArgs),
+    /// Export a run's recorded metrics.
+    Export(ExportArgs),
     /// Measure a component.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+/// `sqt eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// The run directory.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Episodes (default: the run's eval_episodes).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub episodes: Option<u32>,
+    /// Also write the episodes, every body's pose per step, to DIR/eval.mcap.
+    #[arg(long)]
+    pub record: bool,
+}
+
+/// `sqt plot`.
+#[derive(Debug, clap::Args)]
+pub struct PlotArgs {
+    /// Run directories.
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// The PNG to write.
+    #[arg(short, long, default_value = "curves.png")]
+    pub output: PathBuf,
+    /// Image width in pixels.
+    #[arg(long, default_value_t = 1024)]
+    pub width: u32,
+    /// Image height in pixels.
+    #[arg(long, default_value_t = 640)]
+    pub height: u32,
+}
+
+/// `sqt export`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// The run directory.
+    pub run: PathBuf,
+    /// Write the training metrics (every recorded `/metrics` message) as CSV.
+    #[arg(long, required = true)]
+    pub csv: bool,
+    /// Output file (default: standard output).
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
 }
 
 /// `sqt bench`.

@@ -3,6 +3,9 @@
 
 mod bench;
 mod cli;
+mod eval;
+mod export;
+mod plot;
 mod record;
 mod run_dir;
 mod train;
@@ -13,6 +16,9 @@ fn main() {
     let cli = cli::Cli::parse();
     let result = match cli.command {
         cli::Command::Train(args) => train::train(&args),
+        cli::Command::Eval(args) => eval::eval(&args),
+        cli::Command::Plot(args) => plot::plot(&args),
+        cli::Command::Export(args) => export::export(&args),
         cli::Command::Bench(cli::BenchCommand::Learner(args)) => bench::bench_learner(&args),
     };
     if let Err(e) = result {

@@ -30,6 +30,22 @@ pub const EPISODE_TOPIC: &str = "/episodes";
 pub const EVALUATION_TOPIC: &str = "/evaluations";
 /// Topic of the evaluation rollouts (`foxglove.SceneUpdate`).
 pub const SCENE_TOPIC: &str = "/eval/scene";
+/// The fields of a `/metrics` message and their JSON types, in export order.
+pub const METRICS_FIELDS: &[(&str, &str)] = &[
+    ("env_steps", "integer"),
+    ("updates", "integer"),
+    ("utd", "number"),
+    ("policy_lag", "integer"),
+    ("env_steps_per_s", "number"),
+    ("updates_per_s", "number"),
+    ("critic_loss", "number"),
+    ("actor_loss", "number"),
+    ("mean_q", "number"),
+    ("encoder_loss", "number"),
+    ("sqt_penalty", "number"),
+    ("target_std", "number"),
+    ("max_priority", "number"),
+];
 /// Non-evaluation messages between chunk flushes.
 pub const FLUSH_EVERY: u32 = 200;
 
@@ -86,24 +102,7 @@ impl Recorder {
         let metrics = channel(
             METRICS_TOPIC,
             "sqt.Metrics",
-            &object_schema(
-                "sqt.Metrics",
-                &[
-                    ("env_steps", "integer"),
-                    ("updates", "integer"),
-                    ("utd", "number"),
-                    ("policy_lag", "integer"),
-                    ("env_steps_per_s", "number"),
-                    ("updates_per_s", "number"),
-                    ("critic_loss", "number"),
-                    ("actor_loss", "number"),
-                    ("mean_q", "number"),
-                    ("encoder_loss", "number"),
-                    ("sqt_penalty", "number"),
-                    ("target_std", "number"),
-                    ("max_priority", "number"),
-                ],
-            ),
+            &object_schema("sqt.Metrics", METRICS_FIELDS),
         )?;
         let episodes = channel(
             EPISODE_TOPIC,
@@ -308,6 +307,30 @@ pub fn recording_paths(dir: &Path) -> Vec<std::path::PathBuf> {
         );
     }
     paths
+}
+
+/// The JSON messages of `topic` in the MCAP file `path`, in order, up to the first unreadable
+/// record (a killed writer's unfinished chunk).
+///
+/// # Errors
+/// If the file cannot be read or is not MCAP.
+pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<Value>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+    let mut out = vec![];
+    for message in stream {
+        let Ok(m) = message else { break };
+        if m.channel.topic == topic {
+            out.push(
+                serde_json::from_slice(&m.data).with_context(|| {
+                    format!("a {topic} message of {} is not JSON", path.display())
+                })?,
+            );
+        }
+    }
+    Ok(out)
 }
 
 /// Simulated nanoseconds of `step` env steps of `dt` seconds.
