@@ -6,6 +6,7 @@ mod cli;
 mod eval;
 mod export;
 mod plot;
+mod progress;
 mod record;
 mod run_dir;
 mod train;

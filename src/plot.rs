@@ -66,8 +66,11 @@ fn evaluation_point(e: &serde_json::Value, from: &Path) -> Result<(u64, f64)> {
     ))
 }
 
+/// (env steps, mean, min, max) across runs.
+type Spread = (u64, f64, f64, f64);
+
 /// Mean, min and max across runs at each env-step count any run evaluated at.
-fn aggregate(curves: &[Vec<(u64, f64)>]) -> Vec<(u64, f64, f64, f64)> {
+fn aggregate(curves: &[Vec<(u64, f64)>]) -> Vec<Spread> {
     let mut at: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
     for curve in curves {
         for &(step, ret) in curve {
@@ -106,7 +109,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         let (label, curve) = run_curve(dir)?;
         groups.entry(label).or_default().push(curve);
     }
-    let series: Vec<(String, usize, Vec<(u64, f64, f64, f64)>)> = groups
+    let series: Vec<(String, usize, Vec<Spread>)> = groups
         .into_iter()
         .map(|(label, curves)| (label, curves.len(), aggregate(&curves)))
         .collect();

@@ -14,6 +14,7 @@ use sqt_envs::make_env;
 use sqt_learner::{build_agent, run_learner_from, LearnerEvent, ResumePoint};
 
 use crate::cli::TrainArgs;
+use crate::progress::Progress;
 use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest};
 
@@ -85,14 +86,16 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     } else {
         None
     };
+    let mut progress = Progress::new(config.steps, resume_point.env_steps);
     let started = Instant::now();
     let mut checkpoint_error = None;
     let mut on_event = |event: &LearnerEvent<'_>| {
         if let Some(r) = recorder.as_mut() {
             r.on_event(event);
         }
+        progress.on_event(event);
         match event {
-            LearnerEvent::Evaluation(e) => println!(
+            LearnerEvent::Evaluation(e) => progress.println(&format!(
             "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
             e.env_steps,
             started.elapsed().as_secs_f64(),
@@ -100,7 +103,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             e.min(),
             e.max(),
             e.policy_version
-        ),
+        )),
             LearnerEvent::Rejected { actor_id, reason } => {
                 eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
@@ -127,6 +130,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         );
         (outcome, actor.join())
     });
+    progress.finish();
     let wall_s = started.elapsed().as_secs_f64();
     let actor_stats = match actor_result {
         Ok(r) => r,

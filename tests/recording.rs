@@ -140,7 +140,7 @@ fn run_mcap_holds_metrics_episodes_evaluations_and_one_pose_per_body_per_step() 
     }
     assert_eq!(rollouts.len(), evals.len(), "{rollouts:?}");
     for n in rollouts {
-        assert!(n >= 2 && n <= 1001, "{n}");
+        assert!((2..=1001).contains(&n), "{n}");
     }
 }
 
