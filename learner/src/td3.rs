@@ -612,29 +612,20 @@ mod tests {
         let mut rb = synthetic_replay(3, 1, 200, 5);
         agent.train(&mut rb);
         let weights = snapshot(&agent.critic().params());
-        let grads: Vec<Vec<f32>> = agent
-            .critic()
-            .params()
-            .iter()
-            .map(|p| values(&p.grad()))
-            .collect();
+        let actor_before = snapshot(agent.actor().params());
         let _ = agent.actor_step();
         assert_eq!(snapshot(&agent.critic().params()), weights);
-        let grads_after: Vec<Vec<f32>> = agent
-            .critic()
-            .params()
-            .iter()
-            .map(|p| values(&p.grad()))
-            .collect();
-        assert_eq!(
-            grads_after, grads,
-            "the actor step touched the critic's gradients"
+        assert_ne!(snapshot(agent.actor().params()), actor_before);
+        // sqt's Adam asks autograd for its own parameters' gradients only: nothing is
+        // accumulated into any `.grad`, the critic's included.
+        assert!(
+            agent.critic().params().iter().all(|p| !p.grad().defined()),
+            "the actor step wrote critic gradients"
         );
         assert!(
             agent.critic().params().iter().all(|p| p.requires_grad()),
             "critic left frozen"
         );
-        assert!(agent.actor().params().iter().all(|p| p.grad().defined()));
     }
 
     #[test]
