@@ -210,3 +210,36 @@ fn a_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable() {
         point.env_steps + 200
     );
 }
+
+/// A free-running (not `--sync`) run resumes too: the rate limiter and the evaluation
+/// schedule pick up at the checkpoint's counts.
+#[test]
+fn an_async_run_resumes_to_its_new_length() {
+    let dir = fresh_dir("resume-async");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let args = |steps| {
+        let mut a = sync_args("td3", run_s, steps);
+        a.retain(|s| *s != "--sync");
+        a
+    };
+    sqt_ok(&args("1200"));
+    let out = sqt_ok(&args("2000"));
+    assert!(
+        out.contains("resuming from the checkpoint at 1200 env steps"),
+        "{out}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 2000);
+    let at: Vec<u64> = s["evaluations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["env_steps"].as_u64().unwrap())
+        .collect();
+    assert_eq!(at, [0, 400, 800, 1200, 1600, 2000]);
+    // Held to samples_per_insert (256) / batch_size (32) = 8 updates per env step after the
+    // 400 random ones (+10% / − one message of slack), across the resume.
+    let updates = s["updates"].as_u64().unwrap();
+    assert!((11_500..=14_080).contains(&updates), "{updates}");
+}
