@@ -4,6 +4,12 @@
 mod bench;
 mod cli;
 mod env_check;
+mod eval;
+mod export;
+mod plot;
+mod progress;
+mod record;
+mod run_dir;
 mod train;
 
 use clap::Parser;
@@ -12,6 +18,9 @@ fn main() {
     let cli = cli::Cli::parse();
     let result = match cli.command {
         cli::Command::Train(args) => train::train(&args),
+        cli::Command::Eval(args) => eval::eval(&args),
+        cli::Command::Plot(args) => plot::plot(&args),
+        cli::Command::Export(args) => export::export(&args),
         cli::Command::Bench(cli::BenchCommand::Learner(args)) => bench::bench_learner(&args),
         cli::Command::EnvCheck(args) => env_check::env_check(&args),
     };

@@ -12,10 +12,8 @@ use sqt_common::{
 };
 use sqt_envs::{make_env, Env, MakeEnvError, StepError};
 
-/// Seed-path tag of the evaluation episodes: every evaluation of a run replays the same
-/// `eval_episodes` start states (as `sfujim/TD3` re-seeds its eval env with `seed + 100`), and
-/// no training episode shares them.
-pub const EVAL_SEED_STREAM: u64 = 0xe7a1;
+use crate::evaluation::evaluate_policy;
+
 const EPISODE_SEED_STREAM: u64 = 0xe915;
 const NOISE_SEED_STREAM: u64 = 0x4015e;
 
@@ -47,6 +45,12 @@ pub struct ActorSettings {
     pub peer_timeout: Duration,
     /// The layout of the weights the learner broadcasts (checked by hash on every message).
     pub policy_layout: PolicyLayout,
+    /// Training episodes already done (a resumed run: the learner's `ResumePoint`); the
+    /// actor starts with episode number `first_episode` (default 0).
+    pub first_episode: u64,
+    /// Env steps already taken by this actor (a resumed run; default 0): decides whether the
+    /// random start-up steps are over.
+    pub first_env_step: u64,
 }
 
 impl ActorSettings {
@@ -68,6 +72,8 @@ impl ActorSettings {
                 config.transitions_per_batch
             },
             peer_timeout: Duration::from_secs_f64(config.peer_timeout_s),
+            first_episode: 0,
+            first_env_step: 0,
         }
     }
 }
@@ -203,18 +209,19 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             act_dim: spec.act_dim,
         };
         Ok(Actor {
-            noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(
-                settings.seed,
-                &[NOISE_SEED_STREAM, u64::from(id), settings.restart],
-            )),
+            noise_rng: episode_noise_rng(settings, settings.first_episode),
             noise: Normal::new(0.0, settings.exploration_noise)
                 .expect("exploration noise is finite and ≥ 0"),
             policy_version: first.version,
             pending: Vec::with_capacity(settings.transitions_per_batch * rows.row_len()),
             pending_rows: 0,
             sequence: 0,
-            random_phase: true,
-            stats: ActorStats::default(),
+            // A resumed run starts at an episode end: past start_steps the random phase is over.
+            random_phase: settings.first_env_step <= settings.start_steps,
+            stats: ActorStats {
+                env_steps: settings.first_env_step,
+                ..ActorStats::default()
+            },
             transport,
             settings,
             env,
@@ -235,7 +242,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
 
     fn run(&mut self) -> Result<ActorStats, ActorError> {
         let id = u64::from(self.settings.actor_id);
-        let mut episode = 0u64;
+        let mut episode = self.settings.first_episode;
         let mut obs = self.env.reset(derive_seed(
             self.settings.seed,
             &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
@@ -353,6 +360,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     credits = 0;
                 }
                 (episode_return, episode_len) = (0.0, 0);
+                self.noise_rng = episode_noise_rng(self.settings, episode);
                 obs = self.env.reset(derive_seed(
                     self.settings.seed,
                     &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
@@ -422,33 +430,17 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             Some(p) => p,
             None => &mut self.policy,
         };
-        let mut normalized = vec![0.0f32; self.spec.act_dim];
-        let mut env_action = vec![0.0f32; self.spec.act_dim];
-        let mut returns = Vec::with_capacity(self.settings.eval_episodes as usize);
-        for k in 0..u64::from(self.settings.eval_episodes) {
-            let mut obs = self
-                .eval_env
-                .reset(derive_seed(self.settings.seed, &[EVAL_SEED_STREAM, k]));
-            let mut total = 0.0f64;
-            loop {
-                policy.act(&obs, &mut normalized);
-                self.spec
-                    .action_from_normalized(&normalized, &mut env_action);
-                let step = self
-                    .eval_env
-                    .step(&env_action)
-                    .map_err(|source| ActorError::Step {
-                        actor_id: self.settings.actor_id,
-                        source,
-                    })?;
-                total += f64::from(step.reward);
-                if step.terminated || step.truncated {
-                    break;
-                }
-                obs = step.obs;
-            }
-            returns.push(total);
-        }
+        let returns = evaluate_policy(
+            self.eval_env.as_mut(),
+            policy,
+            self.settings.seed,
+            self.settings.eval_episodes,
+            &mut |_| {},
+        )
+        .map_err(|source| ActorError::Step {
+            actor_id: self.settings.actor_id,
+            source,
+        })?;
         self.stats.evaluations += 1;
         Ok(EvaluationReport {
             request,
@@ -457,6 +449,20 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             returns,
         })
     }
+}
+
+/// The exploration RNG of training episode `episode`: one stream per episode, so an actor
+/// resumed at an episode boundary draws exactly what it would have drawn without the stop.
+fn episode_noise_rng(settings: &ActorSettings, episode: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(derive_seed(
+        settings.seed,
+        &[
+            NOISE_SEED_STREAM,
+            u64::from(settings.actor_id),
+            settings.restart,
+            episode,
+        ],
+    ))
 }
 
 /// Loads broadcast weights into `policy` (and the evaluation weights, if sent apart, into

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 mod config;
+mod config_diff;
 mod policy;
 mod seed;
 mod spec;
@@ -14,6 +15,7 @@ pub use config::{
     Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, Precision, RunConfig,
     RunConfigOverrides,
 };
+pub use config_diff::{config_changes, ConfigChange, RESUMABLE_FIELDS};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
 pub use seed::derive_seed;
 pub use spec::EnvSpec;

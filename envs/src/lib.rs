@@ -13,7 +13,7 @@ mod registry;
 mod tests;
 mod vec_env;
 
-pub use env::{check_action, Env, Step, StepError};
+pub use env::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
 pub use locomotion::{Locomotion, TaskFile, TaskFileError};
 pub use pendulum::Pendulum;

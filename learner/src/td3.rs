@@ -33,7 +33,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 
 use crate::agent::{
     ensure_intra_threads, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
@@ -120,12 +123,12 @@ pub struct Td3 {
     intra_threads: i32,
     actor: MlpActor,
     actor_target: MlpActor,
-    actor_opt: nn::Optimizer,
+    actor_opt: Adam,
     critic: EnsembleCritic,
     critic_params: Vec<Tensor>,
     critic_target: EnsembleCritic,
     critic_target_params: Vec<Tensor>,
-    critic_opt: nn::Optimizer,
+    critic_opt: Adam,
     // The var stores own the optimisers' variable lists; kept alive with the agent.
     _actor_vs: nn::VarStore,
     _critic_vs: nn::VarStore,
@@ -191,8 +194,12 @@ impl Td3 {
             &mut init_rng,
         )
         .compute_in(kind);
-        let actor_opt = nn::Adam::default().build(&actor_vs, config.actor_lr)?;
-        let critic_opt = nn::Adam::default().build(&critic_vs, config.critic_lr)?;
+        // sqt's Adam (PyTorch's defaults) rather than tch's: its moments can be checkpointed.
+        let actor_opt = Adam::new(
+            actor.params().iter().map(Tensor::shallow_clone).collect(),
+            config.actor_lr,
+        );
+        let critic_opt = Adam::new(critic.params(), config.critic_lr);
         let actor_target = actor.detached_copy();
         let critic_target = critic.detached_copy();
         let policy_freq = match mode {
@@ -390,6 +397,33 @@ impl Agent for Td3 {
     }
 }
 
+/// Checkpoint state (issue 6): networks, targets, optimiser moments and steps, the target-noise
+/// RNG and the iteration counter.
+impl Checkpointable for Td3 {
+    fn save_state(&self, w: &mut StateWriter, _with_replay: bool) {
+        w.tensors("td3.actor", self.actor.params());
+        w.tensors("td3.actor_target", self.actor_target.params());
+        w.tensors("td3.critic", &self.critic_params);
+        w.tensors("td3.critic_target", &self.critic_target_params);
+        self.actor_opt.save_state(w, "td3.actor_opt");
+        self.critic_opt.save_state(w, "td3.critic_opt");
+        w.rng("td3.noise_rng", &self.noise_rng);
+        w.u64("td3.total_it", self.total_it);
+    }
+
+    fn load_state(&mut self, r: &StateReader) -> Result<(), CheckpointLoadError> {
+        r.tensors_into("td3.actor", self.actor.params())?;
+        r.tensors_into("td3.actor_target", self.actor_target.params())?;
+        r.tensors_into("td3.critic", &self.critic_params)?;
+        r.tensors_into("td3.critic_target", &self.critic_target_params)?;
+        self.actor_opt.load_state(r, "td3.actor_opt")?;
+        self.critic_opt.load_state(r, "td3.critic_opt")?;
+        self.noise_rng = r.rng("td3.noise_rng")?;
+        self.total_it = r.u64("td3.total_it")?;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -582,29 +616,20 @@ mod tests {
         let mut rb = synthetic_replay(3, 1, 200, 5);
         agent.train(&mut rb);
         let weights = snapshot(&agent.critic().params());
-        let grads: Vec<Vec<f32>> = agent
-            .critic()
-            .params()
-            .iter()
-            .map(|p| values(&p.grad()))
-            .collect();
+        let actor_before = snapshot(agent.actor().params());
         let _ = agent.actor_step();
         assert_eq!(snapshot(&agent.critic().params()), weights);
-        let grads_after: Vec<Vec<f32>> = agent
-            .critic()
-            .params()
-            .iter()
-            .map(|p| values(&p.grad()))
-            .collect();
-        assert_eq!(
-            grads_after, grads,
-            "the actor step touched the critic's gradients"
+        assert_ne!(snapshot(agent.actor().params()), actor_before);
+        // sqt's Adam asks autograd for its own parameters' gradients only: nothing is
+        // accumulated into any `.grad`, the critic's included.
+        assert!(
+            agent.critic().params().iter().all(|p| !p.grad().defined()),
+            "the actor step wrote critic gradients"
         );
         assert!(
             agent.critic().params().iter().all(|p| p.requires_grad()),
             "critic left frozen"
         );
-        assert!(agent.actor().params().iter().all(|p| p.grad().defined()));
     }
 
     #[test]

@@ -45,8 +45,8 @@ use rapier3d::prelude::*;
 use rapier3d_mjcf::{MjcfDofKind, MjcfLoaderOptions, MjcfMultibodyOptions, MjcfRobot};
 use sqt_common::EnvSpec;
 
-use crate::physics::{Sets, World};
-use crate::{check_action, Env, Step, StepError};
+use crate::physics::{Sets, ShownBody, World};
+use crate::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 pub use task::{Fluid, Forward, Healthy, Noise, Physics, RewardWeights, TaskFile, TaskFileError};
 
 /// One MuJoCo joint's slot in qpos/qvel.
@@ -127,6 +127,8 @@ pub struct Locomotion {
     driven: Vec<RigidBodyHandle>,
     fluid: Vec<fluid::FluidBody>,
     torso: RigidBodyHandle,
+    /// Every MJCF body with colliders, by name (`body{id}` when unnamed), for recordings.
+    shown: Vec<(String, RigidBodyHandle)>,
     /// The colliders of every MJCF body but the world, in MuJoCo's body order (the rows of
     /// `cfrc_ext[1:]`).
     contact_bodies: Vec<Vec<ColliderHandle>>,
@@ -213,6 +215,15 @@ impl Locomotion {
             .bodies
             .iter()
             .map(|b| (b.is_intermediate, b.mass))
+            .collect();
+        let body_names: Vec<String> = robot
+            .bodies
+            .iter()
+            .map(|b| {
+                b.name
+                    .clone()
+                    .unwrap_or_else(|| format!("body{}", b.mjcf_body_id))
+            })
             .collect();
 
         let mut sets = Sets::new();
@@ -322,6 +333,15 @@ impl Locomotion {
             action_high.push(range[1] as f32);
         }
 
+        let shown: Vec<(String, RigidBodyHandle)> = handles
+            .bodies
+            .iter()
+            .zip(&body_names)
+            .filter_map(|(bh, name)| {
+                let bh = bh.as_ref()?;
+                (!bh.colliders.is_empty()).then(|| (name.clone(), bh.body))
+            })
+            .collect();
         let mut contact_bodies = vec![Vec::new(); n_mjcf_bodies.saturating_sub(1)];
         for (i, bh) in handles.bodies.iter().enumerate() {
             if let (Some(bh), id) = (bh, mjcf_body_ids[i]) {
@@ -462,6 +482,7 @@ impl Locomotion {
             driven,
             fluid,
             torso,
+            shown,
             contact_forces: vec![0.0; 6 * contact_bodies.len()],
             contact_bodies,
             qpos: vec![0.0; nq],
@@ -785,6 +806,20 @@ impl Env for Locomotion {
             })
             .collect();
         self.reset_to(&dq, &v)
+    }
+
+    fn body_poses(&self) -> Vec<BodyPose> {
+        let shown: Vec<ShownBody<'_>> = self
+            .shown
+            .iter()
+            .map(|(name, handle)| ShownBody {
+                name,
+                handle: *handle,
+                // Only for a body whose colliders are all meshes: a marker at its frame.
+                shape: BodyShape::Sphere { radius: 0.02 },
+            })
+            .collect();
+        self.world.body_poses(&shown)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step, StepError> {

@@ -433,3 +433,31 @@ fn joint_limit_softness_lets_a_driven_joint_overshoot() {
     assert!(hard < 0.02, "hard limit overshoot {hard}");
     assert!(soft > hard + 0.05, "soft {soft} vs hard {hard}");
 }
+
+#[test]
+fn body_poses_follow_every_named_body_of_the_model() {
+    let mut env = Locomotion::builtin("hopper").unwrap();
+    env.reset(3);
+    let before = env.body_poses();
+    let names: Vec<&str> = before.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names, ["torso", "thigh", "leg", "foot"]);
+    // The torso capsule stands 1.25 m up, its frame at the capsule's centre.
+    assert!(
+        (before[0].position[2] - 1.25).abs() < 0.05,
+        "{:?}",
+        before[0]
+    );
+    assert!(matches!(before[0].shape, BodyShape::Capsule { .. }));
+    for _ in 0..10 {
+        env.step(&[1.0, -1.0, 1.0]).unwrap();
+    }
+    let after = env.body_poses();
+    assert_eq!(after.len(), before.len());
+    assert!(
+        before
+            .iter()
+            .zip(&after)
+            .any(|(b, a)| b.position != a.position || b.orientation != a.orientation),
+        "the poses do not move with the robot"
+    );
+}
