@@ -78,3 +78,42 @@ pub struct TrainArgs {
     #[command(flatten)]
     pub overrides: RunConfigOverrides,
 }
+
+/// `sqt-learner`: the learner process of a multi-process run.
+#[derive(Debug, Parser)]
+#[command(name = "sqt-learner", version, about, long_about = None)]
+pub struct LearnerArgs {
+    /// Run directory. Its `config.toml` is the run's config; without one, the config is
+    /// resolved from `--config` and the flags and written there.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// TOML file with config fields (only when the run directory has no `config.toml` yet).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Config fields (only when the run directory has no `config.toml` yet).
+    #[command(flatten)]
+    pub overrides: RunConfigOverrides,
+}
+
+/// `sqt-actor`: one actor process of a multi-process run.
+#[derive(Debug, Parser)]
+#[command(name = "sqt-actor", version, about, long_about = None)]
+pub struct ActorArgs {
+    /// Run directory; the actor waits for its `config.toml` (written by `sqt train` or
+    /// `sqt-learner`).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Actor id, from 0 to the config's `actors` − 1; actor 0 also runs the evaluations.
+    #[arg(long)]
+    pub id: u32,
+    /// Restart count (part of every seed the actor derives; `sqt train` counts restarts).
+    #[arg(long, default_value_t = 0)]
+    pub restart: u64,
+    /// Task to step instead of the config's (it must match the learner's, or the actor is
+    /// refused when it receives the first policy).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Seconds to wait for the run's `config.toml` to appear.
+    #[arg(long, default_value_t = 60.0)]
+    pub config_timeout_s: f64,
+}

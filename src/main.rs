@@ -1,11 +1,8 @@
 //! `sqt`: train continuous-control policies with TD3-family ensemble actor-critics on rapier3d
 //! robots. Thin: parse arguments, run the subcommand, map its result to an exit code.
 
-mod bench;
-mod cli;
-mod train;
-
 use clap::Parser;
+use sqt::{bench, cli, train};
 
 fn main() {
     let cli = cli::Cli::parse();

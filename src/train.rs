@@ -1,8 +1,11 @@
-//! `sqt train`: resolve the config, prepare the run directory, run the actor and learner
-//! (single process: two threads joined by the in-process transport), write the summary.
+//! `sqt train`: resolve the config, prepare the run directory, then either supervise a learner
+//! process and `actors` actor processes joined by iceoryx2 ([`crate::supervise`]) or, with
+//! `--single-process`, run the actor and learner as two threads joined by the in-process
+//! transport; the learner writes the summary.
 
 use std::fs;
 use std::io::Write;
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -10,9 +13,9 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sqt_actor::{run_actor, ActorSettings};
 use sqt_common::transport::in_process;
-use sqt_common::{fnv1a, EvaluationReport, RunConfig};
+use sqt_common::{fnv1a, EnvSpec, EvaluationReport, RunConfig};
 use sqt_envs::make_env;
-use sqt_learner::{build_agent, run_learner, LearnerEvent};
+use sqt_learner::{build_agent, run_learner, Agent, LearnerEvent, LearnerOutcome, Progress};
 
 use crate::cli::TrainArgs;
 
@@ -23,18 +26,11 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         None => RunConfig::default(),
     };
     args.overrides.apply(&mut config);
-    config.validate()?;
-    if !config.single_process {
-        bail!("multi-process training needs the iceoryx2 transport, which this build does not have yet; run with --single-process");
-    }
-    let spec = make_env(&config.env)?.spec().clone();
-    let start_steps = config.resolved_start_steps(spec.default_start_steps);
-    config.start_steps = Some(start_steps);
-
+    let spec = resolve(&mut config)?;
     let run_dir = prepare_run_dir(args.run.as_deref(), &config)?;
     fs::write(run_dir.join("config.toml"), config.to_toml()).context("writing config.toml")?;
     println!(
-        "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, run dir {}",
+        "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, {}, run dir {}",
         config.algo,
         spec.name,
         spec.obs_dim,
@@ -42,10 +38,31 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         config.seed,
         config.steps,
         if config.sync { ", step-locked" } else { "" },
+        if config.single_process {
+            "single process".to_owned()
+        } else {
+            format!("{} actor process(es)", config.actors)
+        },
         run_dir.display()
     );
+    if config.single_process {
+        train_in_process(&run_dir, &config, &spec)
+    } else {
+        crate::supervise::supervise(&run_dir, &config)
+    }
+}
 
-    let mut agent = build_agent(&config, spec.obs_dim, spec.act_dim)?;
+/// Validates `config`, resolves its start-up steps from the env, and returns the env's spec.
+pub(crate) fn resolve(config: &mut RunConfig) -> Result<EnvSpec> {
+    config.validate()?;
+    let spec = make_env(&config.env)?.spec().clone();
+    config.start_steps = Some(config.resolved_start_steps(spec.default_start_steps));
+    Ok(spec)
+}
+
+/// The learner's agent, checked to export the policy layout the actors expect.
+pub(crate) fn build_checked_agent(config: &RunConfig, spec: &EnvSpec) -> Result<Box<dyn Agent>> {
+    let agent = build_agent(config, spec.obs_dim, spec.act_dim)?;
     let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
     if agent.policy_layout() != expected {
         bail!(
@@ -54,35 +71,27 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             expected.describe()
         );
     }
-    let settings = ActorSettings::from_config(&config, &spec, 0, 0);
+    Ok(agent)
+}
+
+fn train_in_process(run_dir: &Path, config: &RunConfig, spec: &EnvSpec) -> Result<()> {
+    let mut agent = build_checked_agent(config, spec)?;
+    let start_steps = config.start_steps.unwrap_or(0);
+    let settings = ActorSettings::from_config(config, spec, 0, 0);
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");
 
+    let mut printer = EventPrinter::new(config);
     let started = Instant::now();
-    let mut on_event = |event: &LearnerEvent<'_>| match event {
-        LearnerEvent::Evaluation(e) => println!(
-            "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
-            e.env_steps,
-            started.elapsed().as_secs_f64(),
-            e.mean(),
-            e.min(),
-            e.max(),
-            e.policy_version
-        ),
-        LearnerEvent::Rejected { actor_id, reason } => {
-            eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
-        }
-        LearnerEvent::Episode(_) => {}
-    };
     let (outcome, actor_result) = std::thread::scope(|scope| {
         let actor = scope.spawn(|| run_actor(&mut actor_end, &settings));
         let outcome = run_learner(
             &mut learner_end,
             agent.as_mut(),
-            &config,
+            config,
             start_steps,
             u64::from(spec.max_episode_steps),
-            &mut on_event,
+            &mut |e| printer.show(e),
         );
         (outcome, actor.join())
     });
@@ -93,7 +102,101 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let outcome = outcome?;
     actor_stats?;
+    write_results(run_dir, config, spec, &outcome, wall_s)
+}
 
+/// Prints a run's events: evaluations, rejected batches, actor failures and joins, and a
+/// progress line (rates, measured UTD, policy lag, latest returns) every few seconds.
+pub(crate) struct EventPrinter {
+    started: Instant,
+    batch_size: usize,
+    last: Option<(Instant, Progress)>,
+    latest_returns: VecDeque<f64>,
+}
+
+impl EventPrinter {
+    pub(crate) fn new(config: &RunConfig) -> Self {
+        EventPrinter {
+            started: Instant::now(),
+            batch_size: config.batch_size,
+            last: None,
+            latest_returns: VecDeque::new(),
+        }
+    }
+
+    pub(crate) fn show(&mut self, event: &LearnerEvent<'_>) {
+        let t = self.started.elapsed().as_secs_f64();
+        match event {
+            LearnerEvent::Evaluation(e) => println!(
+                "[{:>8} env steps | {t:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
+                e.env_steps,
+                e.mean(),
+                e.min(),
+                e.max(),
+                e.policy_version
+            ),
+            LearnerEvent::Rejected { actor_id, reason } => {
+                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
+            }
+            LearnerEvent::ActorFailed { actor_id, message } => {
+                eprintln!("warning: actor {actor_id} failed, the run goes on without it until it is back: {message}")
+            }
+            LearnerEvent::Joined { actor_id } => {
+                println!("[{t:>7.1} s] actor {actor_id} joined")
+            }
+            LearnerEvent::Episode(e) => {
+                self.latest_returns.push_back(e.episode_return);
+                if self.latest_returns.len() > 3 {
+                    self.latest_returns.pop_front();
+                }
+            }
+            LearnerEvent::Progress(p) => {
+                let now = Instant::now();
+                let (since, before) = match &self.last {
+                    Some((at, before)) => (*at, before.clone()),
+                    None => (self.started, Progress::default()),
+                };
+                let dt = now.duration_since(since).as_secs_f64().max(1e-9);
+                let steps = p.env_steps - before.env_steps;
+                let updates = p.updates - before.updates;
+                let utd = if steps > 0 {
+                    format!("{:.2}", updates as f64 / steps as f64)
+                } else {
+                    "-".to_owned()
+                };
+                let lag = &p.recent_lag;
+                let returns: Vec<String> = self
+                    .latest_returns
+                    .iter()
+                    .map(|r| format!("{r:.1}"))
+                    .collect();
+                println!(
+                    "[{:>8} env steps | {t:>7.1} s] {:.0} env steps/s, {:.0} updates/s ({:.0} samples/s), UTD {utd}, policy lag min/avg/max {}/{:.1}/{}, latest returns [{}]",
+                    p.env_steps,
+                    steps as f64 / dt,
+                    updates as f64 / dt,
+                    (updates as f64 * self.batch_size as f64) / dt,
+                    lag.min,
+                    lag.mean(),
+                    lag.max,
+                    returns.join(", ")
+                );
+                self.last = Some((now, (*p).clone()));
+            }
+        }
+    }
+}
+
+/// Writes `final_policy.bin` and `summary.json` and prints the closing lines.
+pub(crate) fn write_results(
+    run_dir: &Path,
+    config: &RunConfig,
+    spec: &EnvSpec,
+    outcome: &LearnerOutcome,
+    wall_s: f64,
+) -> Result<()> {
+    let start_steps = config.start_steps.unwrap_or(0);
+    let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
     let policy_bytes: Vec<u8> = outcome
         .final_policy
         .iter()
@@ -127,6 +230,17 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         "stopped_early": outcome.stopped_early,
         "evaluations": outcome.evaluations.iter().map(evaluation_json).collect::<Vec<_>>(),
         "rejected_batches": outcome.rejected_batches,
+        "single_process": config.single_process,
+        "actors": if config.single_process { 1 } else { config.actors },
+        "actor_failures": outcome.actor_failures,
+        "measured_utd": outcome.measured_utd(start_steps),
+        "target_utd": config.samples_per_insert / config.batch_size as f64,
+        "policy_lag": {
+            "min": outcome.policy_lag.min,
+            "mean": outcome.policy_lag.mean(),
+            "max": outcome.policy_lag.max,
+            "batches": outcome.policy_lag.batches,
+        },
         "policy_layout": expected.describe(),
         "policy_weights_fnv1a": format!("{:016x}", fnv1a(&policy_bytes)),
         "wall_s": wall_s,

@@ -175,10 +175,15 @@ run_config! {
     steps: u64 = 20_000;
     /// Run seed: every env, network and sampler seed derives from it (default 0).
     seed: u64 = 0;
-    /// Actor and learner threads in one process joined by channels (the only mode until the
-    /// iceoryx2 transport lands; default true).
+    /// Actor and learner threads in one process joined by channels instead of `actors` actor
+    /// processes and a learner process joined by iceoryx2 shared memory (default false).
     #[arg(num_args = 0..=1, default_missing_value = "true")]
-    single_process: bool = true;
+    single_process: bool = false;
+    /// Actor processes of a multi-process run (default 1; `single_process` runs one actor).
+    #[arg(value_parser = parse_positive_usize)]
+    actors: usize = 1;
+    /// Times `sqt train` restarts a crashed actor process before giving up on it (default 3).
+    max_actor_restarts: u64 = 3;
     /// Step-locked run: exactly one update per env step after start-up and fixed thread counts,
     /// so a seed reproduces the run bit for bit (default false).
     #[arg(num_args = 0..=1, default_missing_value = "true")]
@@ -392,6 +397,13 @@ impl RunConfig {
         }
         let pos = "must be a positive number";
         check(self.steps > 0, "steps", self.steps, "must be at least 1")?;
+        check(self.actors > 0, "actors", self.actors, "must be at least 1")?;
+        check(
+            !self.sync || self.actors == 1,
+            "actors",
+            self.actors,
+            "must be 1 with `sync` (a step-locked run has one actor)",
+        )?;
         check(
             self.batch_size > 0,
             "batch_size",

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 mod config;
+pub mod ipc;
 mod policy;
 mod seed;
 mod spec;

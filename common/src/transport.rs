@@ -1,6 +1,6 @@
 //! The transport between actors and the learner, as two traits the loops are written against,
 //! and their in-process implementation over crossbeam channels (`sqt train --single-process`).
-//! The iceoryx2 implementation for separate processes implements the same traits.
+//! The iceoryx2 implementation for separate processes ([`crate::ipc`]) implements the same traits.
 
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
@@ -37,6 +37,21 @@ pub enum Incoming {
     Transitions(TransitionBatch),
     /// Episode, evaluation or failure report.
     Report(ActorReport),
+    /// An actor (re)started and listens for commands: credits it held before are void.
+    Joined {
+        /// The actor.
+        actor_id: u32,
+    },
+    /// A message that could not be read as a batch (wrong length, another row format); it is
+    /// dropped and counted like a batch that fails validation.
+    Malformed {
+        /// The sender.
+        actor_id: u32,
+        /// Rows it announced (the credits it used).
+        rows: u64,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
 
 /// The actor's end.
@@ -91,6 +106,12 @@ pub trait ActorTransport {
 pub trait LearnerTransport {
     /// Number of actors attached.
     fn num_actors(&self) -> usize;
+
+    /// Whether a failed actor is replaced (a supervisor restarts it, or it is started again by
+    /// hand), so the learner goes on without it instead of stopping.
+    fn actors_restart(&self) -> bool {
+        false
+    }
 
     /// Waits up to `timeout` for the next message from any actor; `Ok(None)` on timeout.
     ///
@@ -157,6 +178,11 @@ pub fn in_process(num_actors: usize) -> (InProcessLearner, Vec<InProcessActor>) 
             }
         })
         .collect();
+    for actor_id in 0..num_actors as u32 {
+        incoming_tx
+            .send(Incoming::Joined { actor_id })
+            .expect("the receiver is alive");
+    }
     // The learner keeps no sender of its own, so `recv` sees when every actor is gone.
     drop(incoming_tx);
     (
@@ -340,6 +366,10 @@ mod tests {
     #[test]
     fn messages_flow_both_ways_in_order() {
         let (mut learner, mut actors) = in_process(1);
+        assert_eq!(
+            learner.try_recv().unwrap(),
+            Some(Incoming::Joined { actor_id: 0 })
+        );
         let header = BatchHeader {
             actor_id: 0,
             sequence: 0,
@@ -388,6 +418,10 @@ mod tests {
         ));
         let (mut learner, actors) = in_process(1);
         drop(actors);
+        assert!(matches!(
+            learner.recv(Duration::from_secs(5)),
+            Ok(Some(Incoming::Joined { .. }))
+        ));
         assert!(matches!(
             learner.recv(Duration::from_secs(5)),
             Err(TransportError::PeerGone { .. })

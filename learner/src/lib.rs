@@ -40,6 +40,8 @@ pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
 pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 
 mod run;
-pub use run::{run_learner, LearnerError, LearnerEvent, LearnerOutcome};
+pub use run::{
+    run_learner, LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, PROGRESS_PERIOD,
+};
 /// Shared by `sqt bench learner` and the criterion benches.
 pub mod bench;

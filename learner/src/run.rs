@@ -47,6 +47,67 @@ pub enum LearnerEvent<'a> {
         /// Why.
         reason: &'a str,
     },
+    /// An actor (re)joined the run.
+    Joined {
+        /// The actor.
+        actor_id: u32,
+    },
+    /// An actor failed; the run goes on because the transport replaces failed actors.
+    ActorFailed {
+        /// The actor.
+        actor_id: u32,
+        /// Its message.
+        message: &'a str,
+    },
+    /// Counters, every [`PROGRESS_PERIOD`].
+    Progress(&'a Progress),
+}
+
+/// How often [`LearnerEvent::Progress`] is emitted.
+pub const PROGRESS_PERIOD: Duration = Duration::from_secs(5);
+
+/// Running counters of a run, for progress lines.
+#[derive(Clone, Debug, Default)]
+pub struct Progress {
+    /// Transitions stored.
+    pub env_steps: u64,
+    /// Training iterations done.
+    pub updates: u64,
+    /// Policy broadcasts.
+    pub policy_version: u64,
+    /// Policy lag of the batches stored since the previous progress event.
+    pub recent_lag: LagStats,
+}
+
+/// Policy lag: the learner's policy version when a batch arrives minus the version that
+/// chose its actions.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LagStats {
+    /// Batches measured.
+    pub batches: u64,
+    /// Smallest lag.
+    pub min: u64,
+    /// Largest lag.
+    pub max: u64,
+    /// Sum of the lags.
+    pub sum: u64,
+}
+
+impl LagStats {
+    fn add(&mut self, lag: u64) {
+        if self.batches == 0 {
+            self.min = lag;
+        }
+        self.batches += 1;
+        self.min = self.min.min(lag);
+        self.max = self.max.max(lag);
+        self.sum += lag;
+    }
+
+    /// Mean lag (0 without batches).
+    pub fn mean(&self) -> f64 {
+        self.sum as f64 / self.batches.max(1) as f64
+    }
 }
 
 /// How the run went.
@@ -70,12 +131,23 @@ pub struct LearnerOutcome {
     pub last_metrics: Option<UpdateMetrics>,
     /// Final actor weights in the exported flat layout.
     pub final_policy: Vec<f32>,
+    /// Policy lag of every stored batch.
+    pub policy_lag: LagStats,
+    /// Actor failures the run went on after.
+    pub actor_failures: u64,
 }
 
 impl LearnerOutcome {
     /// The last evaluation (the final one).
     pub fn final_evaluation(&self) -> Option<&EvaluationReport> {
         self.evaluations.last()
+    }
+
+    /// Measured updates per env step after the random start-up (the rate limiter's target is
+    /// `samples_per_insert / batch_size`); `None` before any step past start-up.
+    pub fn measured_utd(&self, start_steps: u64) -> Option<f64> {
+        let learning_steps = self.env_steps.checked_sub(start_steps)?;
+        (learning_steps > 0).then(|| self.updates as f64 / learning_steps as f64)
     }
 
     /// The best evaluation mean.
@@ -164,6 +236,9 @@ pub fn run_learner<T: LearnerTransport>(
         episodic: agent.trains_at_episode_ends(),
         allow_train: false,
         episode_limit,
+        actors: vec![ActorCredits::default(); transport.num_actors()],
+        recent_lag: LagStats::default(),
+        last_progress: Instant::now(),
         config,
         agent,
     };
@@ -192,7 +267,7 @@ struct Learner<'a> {
     outcome: LearnerOutcome,
     next_request: u64,
     /// The evaluation asked for and not yet reported.
-    pending_eval: Option<u64>,
+    pending_eval: Option<Control>,
     /// The agent trains in bursts at episode ends (TD7 checkpoints), not per step.
     episodic: bool,
     /// Episode-end training has begun: set after the first episode that ends past
@@ -200,6 +275,20 @@ struct Learner<'a> {
     allow_train: bool,
     /// Longest episode of the task: the credits of one episode in episodic mode.
     episode_limit: u64,
+    /// Credit book-keeping per actor.
+    actors: Vec<ActorCredits>,
+    /// Lag since the last progress event.
+    recent_lag: LagStats,
+    last_progress: Instant,
+}
+
+/// What the learner knows about one actor's credits.
+#[derive(Clone, Copy, Debug, Default)]
+struct ActorCredits {
+    /// The actor said it listens (commands sent before are lost).
+    joined: bool,
+    /// Credits granted and not yet used by a batch that arrived.
+    outstanding: u64,
 }
 
 impl Learner<'_> {
@@ -273,16 +362,105 @@ impl Learner<'_> {
     ) -> Result<(), LearnerError> {
         let request = self.next_request;
         self.next_request += 1;
-        self.pending_eval = Some(request);
-        transport.send_control(
-            EVAL_ACTOR,
-            Control::Evaluate {
-                request,
-                min_policy_version: self.outcome.policy_version,
-                env_steps: self.outcome.env_steps,
-            },
-        )?;
+        self.pending_eval = Some(Control::Evaluate {
+            request,
+            min_policy_version: self.outcome.policy_version,
+            env_steps: self.outcome.env_steps,
+        });
+        self.send_pending_evaluation(transport)
+    }
+
+    /// Sends the outstanding evaluation request to the evaluating actor if it listens (it is
+    /// sent again when that actor (re)joins).
+    fn send_pending_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        match self.pending_eval {
+            Some(request) if self.actors[EVAL_ACTOR as usize].joined => {
+                transport.send_control(EVAL_ACTOR, request)?;
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Transport-level messages: joins and unreadable batches. Returns the message back if it
+    /// is a batch or a report.
+    fn transport_message<T: LearnerTransport>(
+        &mut self,
+        m: Incoming,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Incoming>, LearnerError> {
+        match m {
+            Incoming::Joined { actor_id } => {
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits {
+                        joined: true,
+                        outstanding: 0,
+                    };
+                    on_event(&LearnerEvent::Joined { actor_id });
+                    if actor_id == EVAL_ACTOR {
+                        self.send_pending_evaluation(transport)?;
+                    }
+                    if self.episodic && !self.config.sync {
+                        self.grant_episode(transport, actor_id)?;
+                    }
+                }
+                Ok(None)
+            }
+            Incoming::Malformed {
+                actor_id,
+                rows,
+                reason,
+            } => {
+                self.use_credits(actor_id, rows);
+                self.outcome.rejected_batches += 1;
+                on_event(&LearnerEvent::Rejected {
+                    actor_id,
+                    reason: &reason,
+                });
+                Ok(None)
+            }
+            other => Ok(Some(other)),
+        }
+    }
+
+    fn use_credits(&mut self, actor_id: u32, rows: u64) {
+        if let Some(a) = self.actors.get_mut(actor_id as usize) {
+            a.outstanding = a.outstanding.saturating_sub(rows);
+        }
+    }
+
+    /// One episode's credits for `actor_id` (episodic agents in async runs).
+    fn grant_episode<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        actor_id: u32,
+    ) -> Result<(), LearnerError> {
+        let left = self.config.steps.saturating_sub(self.outcome.env_steps);
+        let steps = self.episode_limit.min(left);
+        if steps > 0 {
+            self.actors[actor_id as usize].outstanding += steps;
+            transport.send_control(actor_id, self.credits(steps))?;
+        }
         Ok(())
+    }
+
+    /// Emits a progress event if one is due.
+    fn progress(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        if self.last_progress.elapsed() < PROGRESS_PERIOD {
+            return;
+        }
+        self.last_progress = Instant::now();
+        let progress = Progress {
+            env_steps: self.outcome.env_steps,
+            updates: self.agent.updates(),
+            policy_version: self.outcome.policy_version,
+            recent_lag: std::mem::take(&mut self.recent_lag),
+        };
+        on_event(&LearnerEvent::Progress(&progress));
     }
 
     /// Stores the batch's rows if every row passes validation, otherwise drops it whole;
@@ -294,6 +472,7 @@ impl Learner<'_> {
     ) -> (u64, bool) {
         let h = &batch.header;
         let row_len = self.rows.row_len();
+        self.use_credits(h.actor_id, (batch.rows.len() / row_len) as u64);
         let reason =
             if h.obs_dim as usize != self.rows.obs_dim || h.act_dim as usize != self.rows.act_dim {
                 Some(format!(
@@ -320,6 +499,9 @@ impl Learner<'_> {
             return (0, false);
         }
         self.replay.push_rows(&batch.rows);
+        let lag = self.outcome.policy_version.saturating_sub(h.policy_version);
+        self.outcome.policy_lag.add(lag);
+        self.recent_lag.add(lag);
         let n = (batch.rows.len() / row_len) as u64;
         self.outcome.env_steps += n;
         let ended = batch.rows.chunks_exact(row_len).last().is_some_and(|row| {
@@ -350,11 +532,21 @@ impl Learner<'_> {
                     // TD7.py: training is allowed from the episode after the one that crosses
                     // the start-up steps.
                     self.allow_train |= self.outcome.env_steps >= self.limiter.start_steps;
+                    if !self.config.sync {
+                        // Its episode is over: the credits it had left are void.
+                        self.actors[e.actor_id as usize].outstanding = 0;
+                        if self.outcome.env_steps < self.config.steps {
+                            self.grant_episode(transport, e.actor_id)?;
+                        }
+                    }
                 }
                 Ok(false)
             }
             ActorReport::Evaluation(e) => {
-                let answered = self.pending_eval == Some(e.request);
+                let answered = matches!(
+                    self.pending_eval,
+                    Some(Control::Evaluate { request, .. }) if request == e.request
+                );
                 if answered {
                     self.pending_eval = None;
                 }
@@ -364,6 +556,17 @@ impl Learner<'_> {
                 }
                 self.outcome.evaluations.push(e);
                 Ok(answered)
+            }
+            ActorReport::Failed { actor_id, message } if transport.actors_restart() => {
+                self.outcome.actor_failures += 1;
+                on_event(&LearnerEvent::ActorFailed {
+                    actor_id,
+                    message: &message,
+                });
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits::default();
+                }
+                Ok(false)
             }
             ActorReport::Failed { actor_id, message } => {
                 Err(LearnerError::ActorFailed { actor_id, message })
@@ -378,13 +581,19 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         while self.pending_eval.is_some() {
-            match transport.recv(self.timeout())? {
+            let m = match transport.recv(self.timeout())? {
+                Some(m) => self.transport_message(m, transport, on_event)?,
+                None => None,
+            };
+            self.progress(on_event);
+            match m {
                 Some(Incoming::Report(r)) => {
                     self.report(r, transport, on_event)?;
                 }
                 Some(Incoming::Transitions(b)) => {
                     self.insert(&b, on_event);
                 }
+                Some(_) => {}
                 None => {
                     return Err(TransportError::Timeout {
                         what: "an evaluation report",
@@ -422,7 +631,11 @@ impl Learner<'_> {
             while self.outcome.env_steps == before
                 || (episode_ended && self.outcome.episodes == episodes_before)
             {
-                match transport.recv(self.timeout())? {
+                let m = match transport.recv(self.timeout())? {
+                    Some(m) => self.transport_message(m, transport, on_event)?,
+                    None => None,
+                };
+                match m {
                     Some(Incoming::Transitions(b)) => {
                         let (stored, ended) = self.insert(&b, on_event);
                         episode_ended |= ended;
@@ -434,6 +647,7 @@ impl Learner<'_> {
                     Some(Incoming::Report(r)) => {
                         self.report(r, transport, on_event)?;
                     }
+                    Some(_) => {}
                     None => {
                         return Err(TransportError::Timeout {
                             what: "a transition",
@@ -451,6 +665,7 @@ impl Learner<'_> {
                 self.request_evaluation(transport)?;
                 self.await_evaluation(transport, on_event)?;
             }
+            self.progress(on_event);
         }
         Ok(())
     }
@@ -460,40 +675,13 @@ impl Learner<'_> {
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
-        let actors = transport.num_actors() as u64;
-        let mut granted = 0u64;
-        let mut episodes_granted = 0u64;
         self.request_evaluation(transport)?;
         let mut last_progress = Instant::now();
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
-            if self.episodic {
-                // One episode at a time per actor: each ended episode (after its burst) earns
-                // the next one.
-                let ended = self.outcome.episodes + actors;
-                if ended > episodes_granted {
-                    let left = self.config.steps - self.outcome.env_steps;
-                    for id in 0..actors {
-                        transport
-                            .send_control(id as u32, self.credits(self.episode_limit.min(left)))?;
-                    }
-                    episodes_granted = ended;
-                }
-            } else {
-                // Credits up to what the limiter allows for the updates done, shared out evenly.
-                let allowed = self
-                    .limiter
-                    .allowed_inserts(self.agent.updates())
-                    .min(self.config.steps);
-                if allowed > granted {
-                    let extra = allowed - granted;
-                    for id in 0..actors {
-                        let share = extra / actors + u64::from(id < extra % actors);
-                        if share > 0 {
-                            transport.send_control(id as u32, self.credits(share))?;
-                        }
-                    }
-                    granted = allowed;
-                }
+            // Episodic agents: one episode at a time per actor, granted when it joins and
+            // when its previous episode (and the burst after it) is over.
+            if !self.episodic {
+                self.grant_ratio_credits(transport)?;
             }
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
@@ -501,6 +689,7 @@ impl Learner<'_> {
                 progressed = true;
                 self.take(m, transport, on_event)?;
             }
+            self.progress(on_event);
             if !self.episodic
                 && self
                     .limiter
@@ -533,12 +722,46 @@ impl Learner<'_> {
         Ok(())
     }
 
+    /// Credits up to what the limiter allows for the updates done, shared out evenly among the
+    /// actors that listen; credits of an actor that failed or restarted are re-issued.
+    fn grant_ratio_credits<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        let allowed = self
+            .limiter
+            .allowed_inserts(self.agent.updates())
+            .min(self.config.steps);
+        let outstanding: u64 = self.actors.iter().map(|a| a.outstanding).sum();
+        let extra = allowed.saturating_sub(self.outcome.env_steps + outstanding);
+        let listening: Vec<u32> = (0..self.actors.len() as u32)
+            .filter(|&id| self.actors[id as usize].joined)
+            .collect();
+        if extra == 0 || listening.is_empty() {
+            return Ok(());
+        }
+        let held: Vec<u64> = listening
+            .iter()
+            .map(|&id| self.actors[id as usize].outstanding)
+            .collect();
+        for (id, share) in listening.into_iter().zip(fill_up(&held, extra)) {
+            if share > 0 {
+                self.actors[id as usize].outstanding += share;
+                transport.send_control(id, self.credits(share))?;
+            }
+        }
+        Ok(())
+    }
+
     fn take<T: LearnerTransport>(
         &mut self,
         m: Incoming,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
+        let Some(m) = self.transport_message(m, transport, on_event)? else {
+            return Ok(());
+        };
         match m {
             Incoming::Transitions(b) => {
                 let before = self.outcome.env_steps;
@@ -553,14 +776,60 @@ impl Learner<'_> {
             Incoming::Report(r) => {
                 self.report(r, transport, on_event)?;
             }
+            Incoming::Joined { .. } | Incoming::Malformed { .. } => {}
         }
         Ok(())
     }
 }
 
+/// Shares `extra` credits out so the actors holding the fewest end up level (water filling):
+/// an actor that joined late or restarted gets credits first instead of never.
+fn fill_up(held: &[u64], extra: u64) -> Vec<u64> {
+    let mut order: Vec<usize> = (0..held.len()).collect();
+    order.sort_by_key(|&i| held[i]);
+    let mut shares = vec![0u64; held.len()];
+    let mut left = extra;
+    // Raise the lowest k actors to the level of the (k+1)-th while credits last.
+    let mut k = 0;
+    while left > 0 && k < order.len() {
+        k += 1;
+        let next_level = order.get(k).map_or(u64::MAX, |&i| held[i]);
+        let level = held[order[k - 1]] + shares[order[k - 1]];
+        let room = (next_level.saturating_sub(level)).saturating_mul(k as u64);
+        if room >= left {
+            let each = left / k as u64;
+            let rest = left % k as u64;
+            for (j, &i) in order[..k].iter().enumerate() {
+                shares[i] += each + u64::from((j as u64) < rest);
+            }
+            left = 0;
+        } else {
+            let raise = next_level - level;
+            for &i in &order[..k] {
+                shares[i] += raise;
+            }
+            left -= room;
+        }
+    }
+    shares
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn credits_go_to_the_actors_holding_fewest() {
+        // A late joiner (0 held) is raised to the others' level first.
+        assert_eq!(fill_up(&[1000, 0], 600), vec![0, 600]);
+        assert_eq!(fill_up(&[1000, 0], 1200), vec![100, 1100]);
+        assert_eq!(fill_up(&[5, 5, 5], 4), vec![2, 1, 1]);
+        assert_eq!(fill_up(&[3, 0, 7], 1), vec![0, 1, 0]);
+        assert_eq!(fill_up(&[3, 0, 7], 0), vec![0, 0, 0]);
+        let shares = fill_up(&[10, 2, 4], 20);
+        assert_eq!(shares.iter().sum::<u64>(), 20);
+        assert_eq!(shares, vec![2, 10, 8]);
+    }
 
     #[test]
     fn rate_limiter_keeps_one_update_per_insert() {

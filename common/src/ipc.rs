@@ -1,0 +1,1104 @@
+//! The iceoryx2 shared-memory implementation of the transport traits, for actors and a learner
+//! in separate processes (`sqt train`, `sqt-learner`, `sqt-actor`).
+//!
+//! Services, all under one prefix per run (so runs and tests never see each other):
+//! - `transitions`: `[f32]` rows with a [`WireBatchHeader`], one publisher per actor, the learner
+//!   subscribes. Lossless: no safe overflow, a full learner buffer makes the actor wait (up to
+//!   the peer timeout), never drop. An event service of the same name wakes the learner, which
+//!   sleeps on its listener instead of spinning; actors notify after every batch and report.
+//! - `reports`: episode, evaluation, failure and join reports as bytes with a
+//!   [`WireReportHeader`]. Each report names how many batches its actor sent before it, and the
+//!   learner holds it back until those batches are in, so the two services keep one order.
+//! - `policy`: `[f32]` weights (then the evaluation weights, if any) with a [`WirePolicyHeader`],
+//!   history 1, buffer 1, safe overflow: the learner never blocks on a slow actor and a late or
+//!   restarted actor gets the latest weights at once. An event service of the same name wakes
+//!   actors waiting for a version.
+//! - `control/K`: [`WireControl`] commands for actor K (credits, evaluate, heartbeat, stop), with
+//!   safe overflow so the learner never blocks, and an event service of the same name.
+//!
+//! Liveness: an actor that has seen a policy checks every [`LIVENESS_PERIOD`] that the policy
+//! publisher still exists, after cleaning up dead nodes, so a learner killed with `kill -9` is
+//! noticed within about a second instead of at the peer timeout. A crashed actor needs no
+//! detection: the supervisor restarts it, the restarted actor joins again (a `Joined` report) and
+//! the learner re-issues its credits.
+//!
+//! Signals are left to the application (iceoryx2's handler is disabled): `sqt train` owns
+//! SIGINT/SIGTERM and cleans up its children's shared memory.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::transport::{ActorTransport, Incoming, LearnerTransport, TransportError};
+use crate::{
+    fnv1a, ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage,
+    RowLayout, TransitionBatch,
+};
+
+/// How often a waiting actor checks that the learner still exists.
+pub const LIVENESS_PERIOD: Duration = Duration::from_millis(500);
+
+/// Ports beyond `num_actors` on the shared services: hand-started actors, a restarted actor
+/// whose dead predecessor is not cleaned up yet, test clients.
+const SPARE_PORTS: usize = 8;
+
+/// Batches the learner's transition buffer holds before an actor has to wait.
+const TRANSITION_BUFFER: usize = 1024;
+
+/// Reports the learner's report buffer holds.
+const REPORT_BUFFER: usize = 1024;
+
+/// Commands an actor's control buffer holds (the oldest is replaced beyond that).
+const CONTROL_BUFFER: usize = 1024;
+
+/// How often the learner re-offers the latest policy to subscribers that joined since.
+const POLICY_REOFFER: Duration = Duration::from_millis(50);
+
+/// Header of a transition batch in shared memory.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[type_name("sqt::WireBatchHeader")]
+pub struct WireBatchHeader {
+    /// Sender.
+    pub actor_id: u32,
+    /// Observation width.
+    pub obs_dim: u32,
+    /// Action width.
+    pub act_dim: u32,
+    /// Rows in the payload.
+    pub rows: u32,
+    /// Restart count of the sender.
+    pub incarnation: u64,
+    /// Per-incarnation batch counter, from 0.
+    pub sequence: u64,
+    /// Policy version that chose the actions.
+    pub policy_version: u64,
+    /// Env steps of the sender, this batch included.
+    pub env_steps: u64,
+    /// [`row_layout_hash`] of the rows.
+    pub layout_hash: u64,
+}
+
+/// Header of a report in shared memory; the payload is kind-specific bytes.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[type_name("sqt::WireReportHeader")]
+pub struct WireReportHeader {
+    /// One of the `REPORT_*` kinds.
+    pub kind: u32,
+    /// Sender.
+    pub actor_id: u32,
+    /// Restart count of the sender.
+    pub incarnation: u64,
+    /// Batches the sender had sent before this report.
+    pub after_batches: u64,
+    /// Episode: return; evaluation: unused.
+    pub episode_return: f64,
+    /// Episode: length.
+    pub length: u64,
+    /// Policy version (episode end or evaluated).
+    pub policy_version: u64,
+    /// Env steps (the actor's for an episode, the run's for an evaluation).
+    pub env_steps: u64,
+    /// Evaluation: the request answered.
+    pub request: u64,
+}
+
+const REPORT_JOINED: u32 = 0;
+const REPORT_EPISODE: u32 = 1;
+const REPORT_EVALUATION: u32 = 2;
+const REPORT_FAILED: u32 = 3;
+
+/// Header of a policy broadcast; the payload is the weights, then the evaluation weights.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[type_name("sqt::WirePolicyHeader")]
+pub struct WirePolicyHeader {
+    /// Broadcast counter.
+    pub version: u64,
+    /// Learner updates done.
+    pub learner_step: u64,
+    /// Layout hash of the weights.
+    pub layout_hash: u64,
+    /// Floats of the training policy; the rest of the payload is the evaluation policy.
+    pub weights: u64,
+}
+
+/// A learner-to-actor command in shared memory.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[type_name("sqt::WireControl")]
+pub struct WireControl {
+    /// One of the `CONTROL_*` kinds.
+    pub kind: u32,
+    /// Credits: whether they end with the episode.
+    pub episode_bound: u32,
+    /// Credits: steps; evaluate: request.
+    pub count: u64,
+    /// Minimum policy version.
+    pub min_policy_version: u64,
+    /// Evaluate: the run's env steps.
+    pub env_steps: u64,
+}
+
+const CONTROL_CREDITS: u32 = 0;
+const CONTROL_EVALUATE: u32 = 1;
+const CONTROL_HEARTBEAT: u32 = 2;
+const CONTROL_STOP: u32 = 3;
+
+/// The hash a batch header carries for rows of `layout`: both sides compute it, so a sender
+/// with another row format is refused even when the widths happen to agree.
+pub fn row_layout_hash(layout: RowLayout) -> u64 {
+    let text = format!(
+        "sqt-row-v1 obs {} act {} len {}",
+        layout.obs_dim,
+        layout.act_dim,
+        layout.row_len()
+    );
+    fnv1a(text.as_bytes())
+}
+
+/// Where one run's iceoryx2 resources live: a prefix for the shared-memory files and a private
+/// root directory for node and service files.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct IpcDomain {
+    prefix: String,
+}
+
+impl IpcDomain {
+    /// The domain of the run in `run_dir`: the prefix is derived from the directory's canonical
+    /// path, so every process started on the same run directory (by `sqt train` or by hand)
+    /// meets there, and runs in different directories never see each other.
+    ///
+    /// # Errors
+    /// The directory cannot be resolved (it does not exist).
+    pub fn for_run_dir(run_dir: &std::path::Path) -> std::io::Result<Self> {
+        let path = run_dir.canonicalize()?;
+        let hash = fnv1a(path.to_string_lossy().as_bytes());
+        Ok(IpcDomain {
+            prefix: format!("sqt{:012x}_", hash & 0xffff_ffff_ffff),
+        })
+    }
+
+    /// The shared-memory file prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The root directory of node and service files.
+    pub fn root_dir(&self) -> PathBuf {
+        std::env::temp_dir()
+            .join("sqt-iceoryx2")
+            .join(self.prefix.trim_end_matches('_'))
+    }
+
+    fn config(&self) -> Result<Config, TransportOpenError> {
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(self.prefix.as_bytes())
+            .map_err(|e| TransportOpenError::new("the prefix", e))?;
+        let root = self.root_dir();
+        std::fs::create_dir_all(&root).map_err(|e| TransportOpenError::new("the root dir", e))?;
+        let mut root = root.to_string_lossy().into_owned();
+        root.push('/');
+        config.global.set_root_path(
+            &Path::new(root.as_bytes()).map_err(|e| TransportOpenError::new("the root path", e))?,
+        );
+        Ok(config)
+    }
+
+    /// Removes every shared-memory file and node/service file of this domain. Only for a
+    /// supervisor whose processes have all exited.
+    pub fn remove_all(&self) {
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for entry in entries.flatten() {
+                if entry.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(self.root_dir());
+    }
+
+    /// The shared-memory files of this domain that exist now.
+    pub fn shm_files(&self) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with(&self.prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+}
+
+/// The iceoryx2 transport could not be set up.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot set up the shared-memory transport ({what}): {message}")]
+pub struct TransportOpenError {
+    /// The step that failed.
+    pub what: String,
+    /// iceoryx2's reason.
+    pub message: String,
+}
+
+impl TransportOpenError {
+    fn new(what: impl Into<String>, e: impl std::fmt::Debug) -> Self {
+        TransportOpenError {
+            what: what.into(),
+            message: format!("{e:?}"),
+        }
+    }
+}
+
+/// Creates this process's node, after removing what dead processes of the domain left behind.
+fn open_node(domain: &IpcDomain, name: &str) -> Result<Node<ipc::Service>, TransportOpenError> {
+    let config = domain.config()?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(|e| TransportOpenError::new("the node name", e))?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .config(&config)
+        .create::<ipc::Service>()
+        .map_err(|e| TransportOpenError::new("the node", e))?;
+    remove_dead_nodes(&config);
+    Ok(node)
+}
+
+fn remove_dead_nodes(config: &Config) {
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            let _ = view.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportOpenError> {
+    ServiceName::new(name).map_err(|e| TransportOpenError::new(format!("service name {name}"), e))
+}
+
+/// The service limits both sides request (the first creator's values win; openers must ask for
+/// no more, so both derive them from the same `num_actors`).
+#[derive(Clone, Copy, Debug)]
+struct Limits {
+    ports: usize,
+}
+
+impl Limits {
+    fn new(num_actors: usize) -> Self {
+        Limits {
+            ports: num_actors + SPARE_PORTS,
+        }
+    }
+    fn nodes(self) -> usize {
+        self.ports + 2
+    }
+}
+
+type Pub<H, T = f32> = Publisher<ipc::Service, [T], H>;
+type Sub<H, T = f32> = Subscriber<ipc::Service, [T], H>;
+
+fn transitions_service(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+) -> Result<PubSubFactory<ipc::Service, [f32], WireBatchHeader>, TransportOpenError> {
+    node.service_builder(&service_name("transitions")?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<WireBatchHeader>()
+        .max_publishers(limits.ports)
+        .max_subscribers(2)
+        .max_nodes(limits.nodes())
+        .subscriber_max_buffer_size(TRANSITION_BUFFER)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| TransportOpenError::new("service `transitions`", e))
+}
+
+fn reports_service(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+) -> Result<PubSubFactory<ipc::Service, [u8], WireReportHeader>, TransportOpenError> {
+    node.service_builder(&service_name("reports")?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<WireReportHeader>()
+        .max_publishers(limits.ports)
+        .max_subscribers(2)
+        .max_nodes(limits.nodes())
+        .subscriber_max_buffer_size(REPORT_BUFFER)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| TransportOpenError::new("service `reports`", e))
+}
+
+fn policy_service(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+) -> Result<PubSubFactory<ipc::Service, [f32], WirePolicyHeader>, TransportOpenError> {
+    node.service_builder(&service_name("policy")?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<WirePolicyHeader>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .enable_safe_overflow(true)
+        .max_publishers(1)
+        .max_subscribers(limits.ports)
+        .max_nodes(limits.nodes())
+        .open_or_create()
+        .map_err(|e| TransportOpenError::new("service `policy`", e))
+}
+
+fn control_service(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+    actor_id: u32,
+) -> Result<PubSubFactory<ipc::Service, [WireControl], ()>, TransportOpenError> {
+    node.service_builder(&service_name(&format!("control/{actor_id}"))?)
+        .publish_subscribe::<[WireControl]>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .max_nodes(limits.nodes())
+        .subscriber_max_buffer_size(CONTROL_BUFFER)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| TransportOpenError::new(format!("service `control/{actor_id}`"), e))
+}
+
+fn event_service(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportOpenError>
+{
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(limits.ports)
+        .max_listeners(limits.ports)
+        .max_nodes(limits.nodes())
+        .open_or_create()
+        .map_err(|e| TransportOpenError::new(format!("event service `{name}`"), e))
+}
+
+fn notifier(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+    name: &str,
+) -> Result<Notifier<ipc::Service>, TransportOpenError> {
+    event_service(node, limits, name)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| TransportOpenError::new(format!("a notifier on `{name}`"), e))
+}
+
+fn listener(
+    node: &Node<ipc::Service>,
+    limits: Limits,
+    name: &str,
+) -> Result<Listener<ipc::Service>, TransportOpenError> {
+    event_service(node, limits, name)?
+        .listener_builder()
+        .create()
+        .map_err(|e| TransportOpenError::new(format!("a listener on `{name}`"), e))
+}
+
+/// Sleeps on `listener` until it is notified or `timeout` passes; drains its notifications.
+fn sleep_on(listener: &Listener<ipc::Service>, timeout: Duration) {
+    if listener.timed_wait(|_| {}, timeout).is_err() {
+        // A broken listener must not turn the wait into a spin.
+        std::thread::sleep(timeout.min(Duration::from_millis(10)));
+    }
+}
+
+/// What an actor process needs to join a run.
+#[derive(Clone, Debug)]
+pub struct ActorEndpoint {
+    /// The run's domain.
+    pub domain: IpcDomain,
+    /// Actors the run is configured for (sizes the services).
+    pub num_actors: usize,
+    /// This actor.
+    pub actor_id: u32,
+    /// Its restart count.
+    pub incarnation: u64,
+    /// Its rows.
+    pub rows: RowLayout,
+    /// Rows per batch (sizes the shared-memory chunks).
+    pub transitions_per_batch: usize,
+    /// Longest wait for the learner (a full transition buffer included).
+    pub peer_timeout: Duration,
+}
+
+/// An actor's end of the iceoryx2 transport.
+pub struct IpcActor {
+    node: Node<ipc::Service>,
+    endpoint: ActorEndpoint,
+    layout_hash: u64,
+    transitions: Pub<WireBatchHeader>,
+    reports: Pub<WireReportHeader, u8>,
+    wake_learner: Notifier<ipc::Service>,
+    policy_service: PubSubFactory<ipc::Service, [f32], WirePolicyHeader>,
+    policy: Sub<WirePolicyHeader>,
+    policy_events: Listener<ipc::Service>,
+    control: Sub<(), WireControl>,
+    control_events: Listener<ipc::Service>,
+    latest: Option<PolicyMessage>,
+    joined: bool,
+    sent_batches: u64,
+    last_liveness: Instant,
+}
+
+impl IpcActor {
+    /// Opens (or creates, if the learner is not up yet) the run's services as actor
+    /// `endpoint.actor_id`.
+    ///
+    /// # Errors
+    /// [`TransportOpenError`] if a service cannot be opened, e.g. because another run with
+    /// other limits owns the prefix or all publisher slots are taken.
+    pub fn open(endpoint: ActorEndpoint) -> Result<Self, TransportOpenError> {
+        let id = endpoint.actor_id;
+        let node = open_node(&endpoint.domain, &format!("actor-{id}"))?;
+        let limits = Limits::new(endpoint.num_actors);
+        let timeout = endpoint.peer_timeout;
+        let transitions = transitions_service(&node, limits)?
+            .publisher_builder()
+            .initial_max_slice_len(endpoint.transitions_per_batch * endpoint.rows.row_len())
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info| {
+                if info.elapsed_time > timeout {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| TransportOpenError::new("the transitions publisher", e))?;
+        let reports = reports_service(&node, limits)?
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info| {
+                if info.elapsed_time > timeout {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| TransportOpenError::new("the reports publisher", e))?;
+        let wake_learner = notifier(&node, limits, "transitions")?;
+        let policy_service = policy_service(&node, limits)?;
+        let policy = policy_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| TransportOpenError::new("the policy subscriber", e))?;
+        let policy_events = listener(&node, limits, "policy")?;
+        let control = control_service(&node, limits, id)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| TransportOpenError::new("the control subscriber", e))?;
+        let control_events = listener(&node, limits, &format!("control/{id}"))?;
+        Ok(IpcActor {
+            layout_hash: row_layout_hash(endpoint.rows),
+            node,
+            endpoint,
+            transitions,
+            reports,
+            wake_learner,
+            policy_service,
+            policy,
+            policy_events,
+            control,
+            control_events,
+            latest: None,
+            joined: false,
+            sent_batches: 0,
+            last_liveness: Instant::now(),
+        })
+    }
+
+    fn learner_gone() -> TransportError {
+        TransportError::PeerGone {
+            peer: "learner".to_owned(),
+        }
+    }
+
+    /// Whether the learner's policy publisher still exists, after removing dead nodes (a
+    /// learner killed with `kill -9` keeps counting as a publisher until someone cleans up).
+    fn check_learner(&mut self, force: bool) -> Result<(), TransportError> {
+        if self.latest.is_none() || (!force && self.last_liveness.elapsed() < LIVENESS_PERIOD) {
+            return Ok(());
+        }
+        self.last_liveness = Instant::now();
+        let _ = self.node.try_cleanup_dead_nodes();
+        if self
+            .policy_service
+            .dynamic_config()
+            .number_of_publishers()
+            == 0
+        {
+            return Err(Self::learner_gone());
+        }
+        Ok(())
+    }
+
+    /// Takes the newest policy sample, if one arrived; joins the run on the first.
+    fn poll_policy(&mut self) -> Result<(), TransportError> {
+        let mut newest = None;
+        while let Ok(Some(sample)) = self.policy.receive() {
+            newest = Some(sample);
+        }
+        if let Some(sample) = newest {
+            let h = *sample.user_header();
+            let payload = sample.payload();
+            let n = (h.weights as usize).min(payload.len());
+            let eval = &payload[n..];
+            self.latest = Some(PolicyMessage {
+                version: h.version,
+                learner_step: h.learner_step,
+                layout_hash: h.layout_hash,
+                weights: Arc::new(payload[..n].to_vec()),
+                eval_weights: (!eval.is_empty()).then(|| Arc::new(eval.to_vec())),
+            });
+            self.last_liveness = Instant::now();
+        }
+        if self.latest.is_some() && !self.joined {
+            self.joined = true;
+            self.send_report_bytes(
+                WireReportHeader {
+                    kind: REPORT_JOINED,
+                    ..self.report_header()
+                },
+                &[],
+            )?;
+        }
+        Ok(())
+    }
+
+    fn report_header(&self) -> WireReportHeader {
+        WireReportHeader {
+            actor_id: self.endpoint.actor_id,
+            incarnation: self.endpoint.incarnation,
+            after_batches: self.sent_batches,
+            ..WireReportHeader::default()
+        }
+    }
+
+    /// Sends one report, retrying while the learner's side is not connected yet (a sample sent
+    /// before the connection completes reaches nobody: `Ok(0)`).
+    fn send_report_bytes(
+        &mut self,
+        header: WireReportHeader,
+        bytes: &[u8],
+    ) -> Result<(), TransportError> {
+        let deadline = Instant::now() + self.endpoint.peer_timeout;
+        loop {
+            let mut sample = self
+                .reports
+                .loan_slice_uninit(bytes.len())
+                .map_err(|_| Self::learner_gone())?;
+            *sample.user_header_mut() = header;
+            let reached = sample
+                .write_from_slice(bytes)
+                .send()
+                .map_err(|_| Self::learner_gone())?;
+            if reached > 0 {
+                let _ = self.wake_learner.notify();
+                return Ok(());
+            }
+            self.check_learner(true)?;
+            if Instant::now() >= deadline {
+                return Err(TransportError::Timeout {
+                    what: "a connection to deliver a report",
+                    peer: "learner".into(),
+                    waited: self.endpoint.peer_timeout,
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    fn take_control(&mut self) -> Option<Control> {
+        let sample = self.control.receive().ok().flatten()?;
+        let c = *sample.payload().first()?;
+        Some(match c.kind {
+            CONTROL_CREDITS => Control::Credits {
+                steps: c.count,
+                min_policy_version: c.min_policy_version,
+                episode_bound: c.episode_bound != 0,
+            },
+            CONTROL_EVALUATE => Control::Evaluate {
+                request: c.count,
+                min_policy_version: c.min_policy_version,
+                env_steps: c.env_steps,
+            },
+            CONTROL_HEARTBEAT => Control::Heartbeat,
+            _ => Control::Stop,
+        })
+    }
+}
+
+impl ActorTransport for IpcActor {
+    fn send_transitions(&mut self, batch: TransitionBatch) -> Result<(), TransportError> {
+        let h = batch.header;
+        let row_len = self.endpoint.rows.row_len().max(1);
+        let header = WireBatchHeader {
+            actor_id: h.actor_id,
+            obs_dim: h.obs_dim,
+            act_dim: h.act_dim,
+            rows: (batch.rows.len() / row_len) as u32,
+            incarnation: self.endpoint.incarnation,
+            sequence: self.sent_batches,
+            policy_version: h.policy_version,
+            env_steps: h.env_steps,
+            layout_hash: self.layout_hash,
+        };
+        let deadline = Instant::now() + self.endpoint.peer_timeout;
+        loop {
+            let mut sample = self
+                .transitions
+                .loan_slice_uninit(batch.rows.len())
+                .map_err(|_| Self::learner_gone())?;
+            *sample.user_header_mut() = header;
+            let reached = sample
+                .write_from_slice(&batch.rows)
+                .send()
+                .map_err(|_| TransportError::Timeout {
+                    what: "room in the learner's transition buffer",
+                    peer: "learner".into(),
+                    waited: self.endpoint.peer_timeout,
+                })?;
+            if reached > 0 {
+                break;
+            }
+            self.check_learner(true)?;
+            if Instant::now() >= deadline {
+                return Err(TransportError::Timeout {
+                    what: "a connection to deliver transitions",
+                    peer: "learner".into(),
+                    waited: self.endpoint.peer_timeout,
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.sent_batches += 1;
+        let _ = self.wake_learner.notify();
+        Ok(())
+    }
+
+    fn send_report(&mut self, report: ActorReport) -> Result<(), TransportError> {
+        let base = self.report_header();
+        let (header, bytes) = match report {
+            ActorReport::Episode(e) => (
+                WireReportHeader {
+                    kind: REPORT_EPISODE,
+                    episode_return: e.episode_return,
+                    length: u64::from(e.length),
+                    policy_version: e.policy_version,
+                    env_steps: e.env_steps,
+                    ..base
+                },
+                Vec::new(),
+            ),
+            ActorReport::Evaluation(e) => (
+                WireReportHeader {
+                    kind: REPORT_EVALUATION,
+                    policy_version: e.policy_version,
+                    env_steps: e.env_steps,
+                    request: e.request,
+                    ..base
+                },
+                e.returns.iter().flat_map(|r| r.to_le_bytes()).collect(),
+            ),
+            ActorReport::Failed { message, .. } => (
+                WireReportHeader {
+                    kind: REPORT_FAILED,
+                    ..base
+                },
+                message.into_bytes(),
+            ),
+        };
+        self.send_report_bytes(header, &bytes)
+    }
+
+    fn latest_policy(
+        &mut self,
+        newer_than: Option<u64>,
+    ) -> Result<Option<PolicyMessage>, TransportError> {
+        self.poll_policy()?;
+        self.check_learner(false)?;
+        Ok(self
+            .latest
+            .as_ref()
+            .filter(|p| newer_than.is_none_or(|v| p.version > v))
+            .cloned())
+    }
+
+    fn wait_policy(
+        &mut self,
+        min_version: u64,
+        timeout: Duration,
+    ) -> Result<PolicyMessage, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.poll_policy()?;
+            if let Some(p) = self.latest.as_ref().filter(|p| p.version >= min_version) {
+                return Ok(p.clone());
+            }
+            self.check_learner(false)?;
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(TransportError::Timeout {
+                    what: if self.latest.is_none() {
+                        "the first policy weights"
+                    } else {
+                        "newer policy weights"
+                    },
+                    peer: "learner".into(),
+                    waited: timeout,
+                });
+            }
+            sleep_on(&self.policy_events, (deadline - now).min(LIVENESS_PERIOD));
+        }
+    }
+
+    fn recv_control(&mut self, timeout: Duration) -> Result<Control, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(c) = self.take_control() {
+                return Ok(c);
+            }
+            self.poll_policy()?;
+            self.check_learner(false)?;
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(TransportError::Timeout {
+                    what: "a command",
+                    peer: "learner".into(),
+                    waited: timeout,
+                });
+            }
+            sleep_on(&self.control_events, (deadline - now).min(LIVENESS_PERIOD));
+        }
+    }
+
+    fn try_recv_control(&mut self) -> Result<Option<Control>, TransportError> {
+        if let Some(c) = self.take_control() {
+            return Ok(Some(c));
+        }
+        self.check_learner(false)?;
+        Ok(None)
+    }
+}
+
+/// What the learner process needs to serve a run.
+#[derive(Clone, Debug)]
+pub struct LearnerEndpoint {
+    /// The run's domain.
+    pub domain: IpcDomain,
+    /// Actors the run is configured for.
+    pub num_actors: usize,
+    /// The learner's rows: batches of another layout are refused on arrival.
+    pub rows: RowLayout,
+    /// Floats of one policy (sizes the broadcast chunks, room for the evaluation policy too).
+    pub policy_params: usize,
+}
+
+/// The learner's end of the iceoryx2 transport.
+pub struct IpcLearner {
+    _node: Node<ipc::Service>,
+    endpoint: LearnerEndpoint,
+    layout_hash: u64,
+    transitions: Sub<WireBatchHeader>,
+    reports: Sub<WireReportHeader, u8>,
+    wake: Listener<ipc::Service>,
+    policy: Pub<WirePolicyHeader>,
+    policy_events: Notifier<ipc::Service>,
+    control: Vec<(Pub<(), WireControl>, Notifier<ipc::Service>)>,
+    /// Batches received per (actor, incarnation), to release reports in order.
+    received: HashMap<(u32, u64), u64>,
+    held: Vec<(WireReportHeader, Vec<u8>)>,
+    ready: VecDeque<Incoming>,
+    last_reoffer: Instant,
+}
+
+impl IpcLearner {
+    /// Creates (or opens, if an actor came first) the run's services as its learner.
+    ///
+    /// # Errors
+    /// [`TransportOpenError`] if a service cannot be set up, e.g. because another learner of
+    /// this run is alive.
+    pub fn open(endpoint: LearnerEndpoint) -> Result<Self, TransportOpenError> {
+        let node = open_node(&endpoint.domain, "learner")?;
+        let limits = Limits::new(endpoint.num_actors);
+        let transitions = transitions_service(&node, limits)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| TransportOpenError::new("the transitions subscriber", e))?;
+        let reports = reports_service(&node, limits)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| TransportOpenError::new("the reports subscriber", e))?;
+        let wake = listener(&node, limits, "transitions")?;
+        let policy = policy_service(&node, limits)?
+            .publisher_builder()
+            .initial_max_slice_len(2 * endpoint.policy_params.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| {
+                TransportOpenError::new(
+                    "the policy publisher (is another learner of this run alive?)",
+                    e,
+                )
+            })?;
+        let policy_events = notifier(&node, limits, "policy")?;
+        let control = (0..endpoint.num_actors as u32)
+            .map(|id| {
+                let publisher = control_service(&node, limits, id)?
+                    .publisher_builder()
+                    .create()
+                    .map_err(|e| TransportOpenError::new(format!("the control/{id} publisher"), e))?;
+                Ok((publisher, notifier(&node, limits, &format!("control/{id}"))?))
+            })
+            .collect::<Result<Vec<_>, TransportOpenError>>()?;
+        Ok(IpcLearner {
+            layout_hash: row_layout_hash(endpoint.rows),
+            _node: node,
+            endpoint,
+            transitions,
+            reports,
+            wake,
+            policy,
+            policy_events,
+            control,
+            received: HashMap::new(),
+            held: Vec::new(),
+            ready: VecDeque::new(),
+            last_reoffer: Instant::now(),
+        })
+    }
+
+    /// Moves everything that arrived into `ready`: batches first, then the reports whose
+    /// batches are all in.
+    fn drain(&mut self) {
+        if self.last_reoffer.elapsed() >= POLICY_REOFFER {
+            let _ = self.policy.update_connections();
+            self.last_reoffer = Instant::now();
+        }
+        while let Ok(Some(sample)) = self.transitions.receive() {
+            let h = *sample.user_header();
+            *self.received.entry((h.actor_id, h.incarnation)).or_insert(0) += 1;
+            let incoming = self.batch(h, sample.payload());
+            self.ready.push_back(incoming);
+        }
+        while let Ok(Some(sample)) = self.reports.receive() {
+            self.held.push((*sample.user_header(), sample.payload().to_vec()));
+        }
+        let received = &self.received;
+        let mut i = 0;
+        while i < self.held.len() {
+            let h = self.held[i].0;
+            let done = received
+                .get(&(h.actor_id, h.incarnation))
+                .copied()
+                .unwrap_or(0);
+            if done >= h.after_batches {
+                let (h, bytes) = self.held.remove(i);
+                self.ready.push_back(report(h, &bytes));
+            } else {
+                i += 1;
+            }
+        }
+    }
+
+    /// Checks the wire-level shape of a batch (layout hash, length) and copies it out; rows
+    /// themselves (dims, NaN/Inf, action range) are checked by the learner loop.
+    fn batch(&self, h: WireBatchHeader, rows: &[f32]) -> Incoming {
+        let layout = RowLayout {
+            obs_dim: h.obs_dim as usize,
+            act_dim: h.act_dim as usize,
+        };
+        let own = self.endpoint.rows;
+        if layout == own && h.layout_hash != self.layout_hash {
+            return Incoming::Malformed {
+                actor_id: h.actor_id,
+                rows: u64::from(h.rows),
+                reason: format!(
+                    "row layout hash {:#x} differs from the learner's {:#x} (another sqt version?)",
+                    h.layout_hash, self.layout_hash
+                ),
+            };
+        }
+        if rows.len() != h.rows as usize * layout.row_len() {
+            return Incoming::Malformed {
+                actor_id: h.actor_id,
+                rows: u64::from(h.rows),
+                reason: format!(
+                    "payload of {} floats does not hold the {} rows of {} floats the header announces",
+                    rows.len(),
+                    h.rows,
+                    layout.row_len()
+                ),
+            };
+        }
+        Incoming::Transitions(TransitionBatch {
+            header: BatchHeader {
+                actor_id: h.actor_id,
+                sequence: h.sequence,
+                policy_version: h.policy_version,
+                obs_dim: h.obs_dim,
+                act_dim: h.act_dim,
+                env_steps: h.env_steps,
+            },
+            rows: rows.to_vec(),
+        })
+    }
+}
+
+fn report(h: WireReportHeader, bytes: &[u8]) -> Incoming {
+    let actor_id = h.actor_id;
+    Incoming::Report(match h.kind {
+        REPORT_JOINED => return Incoming::Joined { actor_id },
+        REPORT_EPISODE => ActorReport::Episode(EpisodeSummary {
+            actor_id,
+            episode_return: h.episode_return,
+            length: h.length as u32,
+            policy_version: h.policy_version,
+            env_steps: h.env_steps,
+        }),
+        REPORT_EVALUATION => ActorReport::Evaluation(EvaluationReport {
+            request: h.request,
+            policy_version: h.policy_version,
+            env_steps: h.env_steps,
+            returns: bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect(),
+        }),
+        REPORT_FAILED => ActorReport::Failed {
+            actor_id,
+            message: String::from_utf8_lossy(bytes).into_owned(),
+        },
+        kind => {
+            return Incoming::Malformed {
+                actor_id,
+                rows: 0,
+                reason: format!("unknown report kind {kind}"),
+            }
+        }
+    })
+}
+
+impl LearnerTransport for IpcLearner {
+    fn num_actors(&self) -> usize {
+        self.endpoint.num_actors
+    }
+
+    fn actors_restart(&self) -> bool {
+        true
+    }
+
+    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.drain();
+            if let Some(m) = self.ready.pop_front() {
+                return Ok(Some(m));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            sleep_on(&self.wake, (deadline - now).min(POLICY_REOFFER));
+        }
+    }
+
+    fn try_recv(&mut self) -> Result<Option<Incoming>, TransportError> {
+        if self.ready.is_empty() {
+            self.drain();
+        }
+        Ok(self.ready.pop_front())
+    }
+
+    fn publish_policy(&mut self, policy: PolicyMessage) {
+        let eval = policy.eval_weights.as_deref().map_or(&[][..], Vec::as_slice);
+        let n = policy.weights.len();
+        let Ok(mut sample) = self.policy.loan_slice_uninit(n + eval.len()) else {
+            return;
+        };
+        *sample.user_header_mut() = WirePolicyHeader {
+            version: policy.version,
+            learner_step: policy.learner_step,
+            layout_hash: policy.layout_hash,
+            weights: n as u64,
+        };
+        let sample = sample.write_from_fn(|i| if i < n { policy.weights[i] } else { eval[i - n] });
+        let _ = sample.send();
+        let _ = self.policy_events.notify();
+        self.last_reoffer = Instant::now();
+    }
+
+    fn send_control(&mut self, actor_id: u32, control: Control) -> Result<(), TransportError> {
+        let (publisher, events) =
+            self.control
+                .get(actor_id as usize)
+                .ok_or_else(|| TransportError::PeerGone {
+                    peer: format!("actor {actor_id}"),
+                })?;
+        let wire = match control {
+            Control::Credits {
+                steps,
+                min_policy_version,
+                episode_bound,
+            } => WireControl {
+                kind: CONTROL_CREDITS,
+                episode_bound: u32::from(episode_bound),
+                count: steps,
+                min_policy_version,
+                env_steps: 0,
+            },
+            Control::Evaluate {
+                request,
+                min_policy_version,
+                env_steps,
+            } => WireControl {
+                kind: CONTROL_EVALUATE,
+                episode_bound: 0,
+                count: request,
+                min_policy_version,
+                env_steps,
+            },
+            Control::Heartbeat => WireControl {
+                kind: CONTROL_HEARTBEAT,
+                ..WireControl::default()
+            },
+            Control::Stop => WireControl {
+                kind: CONTROL_STOP,
+                ..WireControl::default()
+            },
+        };
+        // Safe overflow: this never blocks; an actor that is not there simply misses it and
+        // gets fresh credits when it joins.
+        if let Ok(sample) = publisher.loan_slice_uninit(1) {
+            let _ = sample.write_from_slice(&[wire]).send();
+            let _ = events.notify();
+        }
+        if self.last_reoffer.elapsed() >= POLICY_REOFFER {
+            let _ = self.policy.update_connections();
+            self.last_reoffer = Instant::now();
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,96 @@
+//! `sqt-actor`: wait for the run's config, join its iceoryx2 services as actor K, and act
+//! until the learner says stop (or disappears).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use sqt_actor::{run_actor, ActorSettings};
+use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain};
+use sqt_common::{RowLayout, RunConfig};
+use sqt_envs::make_env;
+
+use crate::cli::ActorArgs;
+
+/// Runs one actor process.
+///
+/// # Errors
+/// No config within the deadline, a bad id or env, no learner within the peer timeout, a
+/// learner that went away, or a policy that does not fit this actor's env.
+pub fn run(args: &ActorArgs) -> Result<()> {
+    let mut config = wait_for_config(&args.run, Duration::from_secs_f64(args.config_timeout_s))?;
+    if let Some(env) = &args.env {
+        config.env.clone_from(env);
+    }
+    if args.id as usize >= config.actors {
+        bail!(
+            "actor id {} is out of range: run {} is configured for {} actor(s) (ids 0 to {})",
+            args.id,
+            args.run.display(),
+            config.actors,
+            config.actors - 1
+        );
+    }
+    let spec = make_env(&config.env)?.spec().clone();
+    let settings = ActorSettings::from_config(&config, &spec, args.id, args.restart);
+    let domain = IpcDomain::for_run_dir(&args.run)
+        .with_context(|| format!("resolving run directory {}", args.run.display()))?;
+    let mut transport = IpcActor::open(ActorEndpoint {
+        domain,
+        num_actors: config.actors,
+        actor_id: args.id,
+        incarnation: args.restart,
+        rows: RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        },
+        transitions_per_batch: settings.transitions_per_batch,
+        peer_timeout: settings.peer_timeout,
+    })?;
+    eprintln!(
+        "sqt-actor {}: {} (restart {}), waiting up to {:.0} s for the learner's first policy on run {}",
+        args.id,
+        spec.name,
+        args.restart,
+        settings.peer_timeout.as_secs_f64(),
+        args.run.display()
+    );
+    let stats = run_actor(&mut transport, &settings)?;
+    eprintln!(
+        "sqt-actor {}: stopped by the learner after {} env steps, {} episodes, {} evaluations",
+        args.id, stats.env_steps, stats.episodes, stats.evaluations
+    );
+    // Keep the ports alive a moment so the last batch and report reach the learner.
+    std::thread::sleep(Duration::from_millis(100));
+    Ok(())
+}
+
+/// The run's config, once `sqt train` or `sqt-learner` has written it.
+fn wait_for_config(run: &Path, timeout: Duration) -> Result<RunConfig> {
+    let path = run.join("config.toml");
+    let deadline = Instant::now() + timeout;
+    let mut said = false;
+    loop {
+        if path.exists() {
+            // The writer may be mid-write: retry a partial file until the deadline.
+            match RunConfig::from_toml_file(&path) {
+                Ok(config) => return Ok(config),
+                Err(e) if Instant::now() >= deadline => return Err(e.into()),
+                Err(_) => {}
+            }
+        } else if Instant::now() >= deadline {
+            bail!(
+                "no {} after {:.0} s: start `sqt-learner --run {}` (or `sqt train --run {}`) first",
+                path.display(),
+                timeout.as_secs_f64(),
+                run.display(),
+                run.display()
+            );
+        }
+        if !said {
+            eprintln!("waiting for {} (written by sqt-learner or sqt train)", path.display());
+            said = true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -1,0 +1,12 @@
+//! `sqt-actor --run DIR --id K`: one actor process of a multi-process run (started by
+//! `sqt train`, or by hand). Thin: parse arguments, run, map the result to an exit code.
+
+use clap::Parser;
+
+fn main() {
+    let args = sqt::cli::ActorArgs::parse();
+    if let Err(e) = sqt::actor_process::run(&args) {
+        eprintln!("sqt-actor {}: error: {e:#}", args.id);
+        std::process::exit(2);
+    }
+}

@@ -1,0 +1,86 @@
+//! `sqt-learner`: load or write the run's config, serve the run's iceoryx2 services as its
+//! learner, train, and write the summary like a single-process run.
+
+use std::fs;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use sqt_common::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
+use sqt_common::{RowLayout, RunConfig};
+use sqt_learner::run_learner;
+
+use crate::cli::LearnerArgs;
+use crate::train::{build_checked_agent, resolve, write_results, EventPrinter};
+
+/// Runs the learner process.
+///
+/// # Errors
+/// A bad config, a transport that cannot be set up, or a learner that stopped early.
+pub fn run(args: &LearnerArgs) -> Result<()> {
+    let config_path = args.run.join("config.toml");
+    let mut config = if config_path.exists() {
+        let written = RunConfig::from_toml_file(&config_path)?;
+        let mut config = match &args.config {
+            Some(path) => RunConfig::from_toml_file(path)?,
+            None => written.clone(),
+        };
+        args.overrides.apply(&mut config);
+        if config != written {
+            bail!(
+                "{} already sets this run's config and the flags or --config change it; edit the file or use a new run directory",
+                config_path.display()
+            );
+        }
+        config
+    } else {
+        let mut config = match &args.config {
+            Some(path) => RunConfig::from_toml_file(path)?,
+            None => RunConfig::default(),
+        };
+        args.overrides.apply(&mut config);
+        config
+    };
+    config.single_process = false;
+    let spec = resolve(&mut config)?;
+    if !config_path.exists() {
+        fs::create_dir_all(&args.run)
+            .with_context(|| format!("creating run directory {}", args.run.display()))?;
+        fs::write(&config_path, config.to_toml()).context("writing config.toml")?;
+    }
+    let mut agent = build_checked_agent(&config, &spec)?;
+    let layout = agent.policy_layout();
+    let domain = IpcDomain::for_run_dir(&args.run)
+        .with_context(|| format!("resolving run directory {}", args.run.display()))?;
+    let mut transport = IpcLearner::open(LearnerEndpoint {
+        domain,
+        num_actors: config.actors,
+        rows: RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        },
+        policy_params: layout.num_params(),
+    })?;
+    println!(
+        "sqt-learner: {} on {}, serving {} actor(s) for run {}",
+        config.algo,
+        spec.name,
+        config.actors,
+        args.run.display()
+    );
+    let mut printer = EventPrinter::new(&config);
+    let started = Instant::now();
+    let outcome = run_learner(
+        &mut transport,
+        agent.as_mut(),
+        &config,
+        config.start_steps.unwrap_or(0),
+        u64::from(spec.max_episode_steps),
+        &mut |e| printer.show(e),
+    )?;
+    let wall_s = started.elapsed().as_secs_f64();
+    write_results(&args.run, &config, &spec, &outcome, wall_s)?;
+    // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
+    // exits right after sending can lose the sample).
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    Ok(())
+}

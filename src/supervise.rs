@@ -1,0 +1,221 @@
+//! `sqt train` without `--single-process`: start one `sqt-learner` and `actors` `sqt-actor`
+//! processes on the run directory (its own iceoryx2 prefix), restart crashed actors with a
+//! bounded budget, and stop everything and remove the run's shared memory on Ctrl-C or SIGTERM.
+//!
+//! The supervisor owns SIGINT/SIGTERM: the children run in their own process group (a terminal's
+//! Ctrl-C reaches only the supervisor) with iceoryx2's signal handling off, and the supervisor
+//! stops them.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::sync::atomic::{AtomicI32, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use sqt_common::ipc::IpcDomain;
+use sqt_common::RunConfig;
+
+/// The signal that asked the supervisor to stop (0: none yet).
+static STOP_SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_stop_signal(signal: libc::c_int) {
+    STOP_SIGNAL.store(signal, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    let handler = on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, handler);
+        libc::signal(libc::SIGTERM, handler);
+    }
+}
+
+/// How long actors get to exit after the learner did before they are killed.
+const ACTOR_GRACE: Duration = Duration::from_secs(10);
+
+/// How long a child gets between SIGTERM and SIGKILL.
+const TERM_GRACE: Duration = Duration::from_secs(3);
+
+struct Children {
+    exe_dir: PathBuf,
+    run_dir: PathBuf,
+    learner: Child,
+    actors: Vec<Option<Child>>,
+    restarts: Vec<u64>,
+}
+
+impl Children {
+    fn command(&self, name: &str) -> Command {
+        let mut command = Command::new(self.exe_dir.join(name));
+        command.arg("--run").arg(&self.run_dir);
+        std::os::unix::process::CommandExt::process_group(&mut command, 0);
+        command
+    }
+
+    fn spawn_actor(&mut self, id: usize) -> Result<()> {
+        let child = self
+            .command("sqt-actor")
+            .args(["--id", &id.to_string(), "--restart", &self.restarts[id].to_string()])
+            .spawn()
+            .with_context(|| format!("starting {}", self.exe_dir.join("sqt-actor").display()))?;
+        self.actors[id] = Some(child);
+        Ok(())
+    }
+
+    fn all(&mut self) -> impl Iterator<Item = &mut Child> {
+        std::iter::once(&mut self.learner).chain(self.actors.iter_mut().flatten())
+    }
+
+    /// SIGTERM to every child still running, SIGKILL to those left after the grace period.
+    fn stop_all(&mut self) {
+        for child in self.all() {
+            if matches!(child.try_wait(), Ok(None)) {
+                // SAFETY: plain kill(2) on our own child's pid.
+                unsafe {
+                    libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+                }
+            }
+        }
+        let deadline = Instant::now() + TERM_GRACE;
+        for child in self.all() {
+            while matches!(child.try_wait(), Ok(None)) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+            }
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Runs a multi-process training run on `run_dir` (its `config.toml` already written).
+///
+/// # Errors
+/// A child that cannot start, a learner that fails, every actor failing beyond its restart
+/// budget, or a stop signal.
+pub fn supervise(run_dir: &Path, config: &RunConfig) -> Result<()> {
+    install_signal_handlers();
+    let domain = IpcDomain::for_run_dir(run_dir)?;
+    // The run directory is new, so anything under its prefix is left over from a crash.
+    domain.remove_all();
+    let exe_dir = std::env::current_exe()
+        .context("locating the sqt binary")?
+        .parent()
+        .context("locating the sqt binary's directory")?
+        .to_path_buf();
+    for name in ["sqt-learner", "sqt-actor"] {
+        if !exe_dir.join(name).exists() {
+            bail!(
+                "{} is missing: build all binaries (`cargo build --release --bins` or `make build`), or run with --single-process",
+                exe_dir.join(name).display()
+            );
+        }
+    }
+    let mut learner_command = Command::new(exe_dir.join("sqt-learner"));
+    learner_command.arg("--run").arg(run_dir);
+    std::os::unix::process::CommandExt::process_group(&mut learner_command, 0);
+    let learner = learner_command.spawn().context("starting sqt-learner")?;
+    let mut children = Children {
+        exe_dir,
+        run_dir: run_dir.to_path_buf(),
+        learner,
+        actors: (0..config.actors).map(|_| None).collect(),
+        restarts: vec![0; config.actors],
+    };
+    let result = watch(&mut children, config);
+    if result.is_err() {
+        children.stop_all();
+    }
+    domain.remove_all();
+    let status = result?;
+    if !status.success() {
+        bail!("the learner exited with {status}; see its error above");
+    }
+    record_restarts(run_dir, &children.restarts)
+}
+
+/// Starts the actors and watches every child until the learner exits; returns its status once
+/// the actors are gone too.
+fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
+    for id in 0..config.actors {
+        children.spawn_actor(id)?;
+    }
+    let status = loop {
+        let signal = STOP_SIGNAL.load(Ordering::SeqCst);
+        if signal != 0 {
+            bail!(
+                "stopped by signal {signal}: stopped the learner and the actors and removed the run's shared memory; the run directory has no summary"
+            );
+        }
+        if let Some(status) = children.learner.try_wait()? {
+            break status;
+        }
+        let mut running = 0;
+        for id in 0..config.actors {
+            let Some(child) = children.actors[id].as_mut() else {
+                continue;
+            };
+            let Some(status) = child.try_wait()? else {
+                running += 1;
+                continue;
+            };
+            children.actors[id] = None;
+            if status.success() {
+                // Stopped by the learner: the run is ending.
+                continue;
+            }
+            if children.restarts[id] < config.max_actor_restarts {
+                children.restarts[id] += 1;
+                eprintln!(
+                    "sqt train: actor {id} exited with {status}; restarting it (restart {} of at most {})",
+                    children.restarts[id], config.max_actor_restarts
+                );
+                children.spawn_actor(id)?;
+                running += 1;
+            } else {
+                eprintln!(
+                    "sqt train: actor {id} exited with {status} and has used its {} restarts (max_actor_restarts); the run goes on without it",
+                    config.max_actor_restarts
+                );
+            }
+        }
+        if running == 0 && children.actors.iter().all(Option::is_none) {
+            if let Some(status) = children.learner.try_wait()? {
+                break status;
+            }
+            // Give the learner a moment: actors exit right after a normal Stop.
+            std::thread::sleep(Duration::from_millis(500));
+            if let Some(status) = children.learner.try_wait()? {
+                break status;
+            }
+            bail!("every actor has stopped and none can be restarted (see their errors above); stopping the learner");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let deadline = Instant::now() + ACTOR_GRACE;
+    for child in children.actors.iter_mut().flatten() {
+        while matches!(child.try_wait(), Ok(None)) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if matches!(child.try_wait(), Ok(None)) {
+            let _ = child.kill();
+        }
+        let _ = child.wait();
+    }
+    Ok(status)
+}
+
+/// Adds the restart counts to the learner's summary.json.
+fn record_restarts(run_dir: &Path, restarts: &[u64]) -> Result<()> {
+    let path = run_dir.join("summary.json");
+    let text = fs::read_to_string(&path).context("reading the learner's summary.json")?;
+    let mut summary: serde_json::Value =
+        serde_json::from_str(&text).context("parsing the learner's summary.json")?;
+    summary["actor_restarts"] = serde_json::json!(restarts);
+    fs::write(&path, format!("{}\n", serde_json::to_string_pretty(&summary)?))
+        .context("writing summary.json")?;
+    Ok(())
+}
