@@ -1102,3 +1102,258 @@ impl LearnerTransport for IpcLearner {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ROWS: RowLayout = RowLayout {
+        obs_dim: 2,
+        act_dim: 1,
+    };
+
+    /// A fresh domain per test (its own run directory, so its own prefix).
+    struct TestDomain {
+        dir: PathBuf,
+        domain: IpcDomain,
+    }
+
+    impl TestDomain {
+        fn new(name: &str) -> Self {
+            let dir = std::env::temp_dir().join(format!(
+                "sqt-ipc-test-{name}-{}-{:?}",
+                std::process::id(),
+                Instant::now()
+            ));
+            std::fs::create_dir_all(&dir).unwrap();
+            let domain = IpcDomain::for_run_dir(&dir).unwrap();
+            TestDomain { dir, domain }
+        }
+
+        fn learner(&self) -> IpcLearner {
+            IpcLearner::open(LearnerEndpoint {
+                domain: self.domain.clone(),
+                num_actors: 2,
+                rows: ROWS,
+                policy_params: 3,
+            })
+            .unwrap()
+        }
+
+        fn actor(&self, actor_id: u32, incarnation: u64) -> IpcActor {
+            IpcActor::open(ActorEndpoint {
+                domain: self.domain.clone(),
+                num_actors: 2,
+                actor_id,
+                incarnation,
+                rows: ROWS,
+                transitions_per_batch: 4,
+                peer_timeout: Duration::from_secs(5),
+            })
+            .unwrap()
+        }
+    }
+
+    impl Drop for TestDomain {
+        fn drop(&mut self) {
+            self.domain.remove_all();
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+
+    fn policy(version: u64, eval: bool) -> PolicyMessage {
+        PolicyMessage {
+            version,
+            learner_step: 10 * version,
+            layout_hash: 77,
+            weights: Arc::new(vec![version as f32; 3]),
+            eval_weights: eval.then(|| Arc::new(vec![-1.0; 3])),
+        }
+    }
+
+    fn batch(actor_id: u32, rows: Vec<f32>) -> TransitionBatch {
+        TransitionBatch {
+            header: BatchHeader {
+                actor_id,
+                sequence: 0,
+                policy_version: 1,
+                obs_dim: 2,
+                act_dim: 1,
+                env_steps: 1,
+            },
+            rows,
+        }
+    }
+
+    /// One turn of the learner's loop after an actor started: it re-offers the latest policy
+    /// to subscribers that joined since (in a real run the loop does this all the time).
+    fn tick(learner: &mut IpcLearner) {
+        std::thread::sleep(POLICY_REOFFER + Duration::from_millis(10));
+        assert_eq!(learner.try_recv().unwrap(), None);
+    }
+
+    fn recv(learner: &mut IpcLearner) -> Incoming {
+        learner
+            .recv(Duration::from_secs(5))
+            .unwrap()
+            .expect("a message within 5 s")
+    }
+
+    #[test]
+    fn policy_is_latest_only_and_reaches_late_actors() {
+        let t = TestDomain::new("policy");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(1, false));
+        learner.publish_policy(policy(2, true));
+        // Started after both broadcasts: it gets the latest at once, with its eval weights.
+        let mut actor = t.actor(0, 0);
+        tick(&mut learner);
+        let p = actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(p.version, 2);
+        assert_eq!(p.learner_step, 20);
+        assert_eq!(*p.weights, vec![2.0; 3]);
+        assert_eq!(p.eval_weights.as_deref(), Some(&vec![-1.0; 3]));
+        assert_eq!(actor.latest_policy(Some(2)).unwrap(), None);
+        let err = actor
+            .wait_policy(3, Duration::from_millis(50))
+            .unwrap_err();
+        assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
+        // The first policy makes the actor join.
+        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+    }
+
+    #[test]
+    fn batches_reports_and_commands_flow_in_order() {
+        let t = TestDomain::new("flow");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(0, false));
+        let mut actor = t.actor(1, 0);
+        tick(&mut learner);
+        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 1 });
+
+        learner
+            .send_control(
+                1,
+                Control::Credits {
+                    steps: 8,
+                    min_policy_version: 3,
+                    episode_bound: true,
+                },
+            )
+            .unwrap();
+        learner.send_control(1, Control::Heartbeat).unwrap();
+        assert_eq!(
+            actor.recv_control(Duration::from_secs(5)).unwrap(),
+            Control::Credits {
+                steps: 8,
+                min_policy_version: 3,
+                episode_bound: true
+            }
+        );
+        assert_eq!(actor.try_recv_control().unwrap(), Some(Control::Heartbeat));
+        assert_eq!(actor.try_recv_control().unwrap(), None);
+
+        let rows = vec![0.1, 0.2, 0.5, -1.0, 0.3, 0.4, 0.0, 1.0];
+        for _ in 0..3 {
+            actor.send_transitions(batch(1, rows.clone())).unwrap();
+        }
+        let summary = EpisodeSummary {
+            actor_id: 1,
+            episode_return: -12.5,
+            length: 3,
+            policy_version: 1,
+            env_steps: 3,
+        };
+        actor.send_report(ActorReport::Episode(summary)).unwrap();
+        // The report was sent after three batches and arrives after them.
+        for _ in 0..3 {
+            match recv(&mut learner) {
+                Incoming::Transitions(b) => {
+                    assert_eq!(b.rows, rows);
+                    assert_eq!(b.header.actor_id, 1);
+                }
+                other => panic!("expected a batch, got {other:?}"),
+            }
+        }
+        assert_eq!(
+            recv(&mut learner),
+            Incoming::Report(ActorReport::Episode(summary))
+        );
+        let eval = EvaluationReport {
+            request: 4,
+            policy_version: 9,
+            env_steps: 100,
+            returns: vec![1.5, -2.25],
+        };
+        actor
+            .send_report(ActorReport::Evaluation(eval.clone()))
+            .unwrap();
+        assert_eq!(
+            recv(&mut learner),
+            Incoming::Report(ActorReport::Evaluation(eval))
+        );
+        assert!(learner.send_control(2, Control::Stop).is_err());
+    }
+
+    #[test]
+    fn values_pass_through_for_validation_but_bad_shapes_are_malformed() {
+        let t = TestDomain::new("shapes");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(0, false));
+        let mut actor = t.actor(0, 0);
+        tick(&mut learner);
+        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+        // NaN rows are delivered as they are: the learner loop rejects and counts them.
+        let mut rows = vec![0.0; 8];
+        rows[0] = f32::NAN;
+        actor.send_transitions(batch(0, rows)).unwrap();
+        match recv(&mut learner) {
+            Incoming::Transitions(b) => assert!(b.rows[0].is_nan()),
+            other => panic!("expected a batch, got {other:?}"),
+        }
+        // A payload that is not a whole number of rows is refused by the transport.
+        actor.send_transitions(batch(0, vec![0.0; 5])).unwrap();
+        match recv(&mut learner) {
+            Incoming::Malformed { actor_id, reason, .. } => {
+                assert_eq!(actor_id, 0);
+                assert!(reason.contains("does not hold"), "{reason}");
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_actor_notices_a_vanished_learner() {
+        let t = TestDomain::new("gone");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(0, false));
+        let mut actor = t.actor(0, 0);
+        tick(&mut learner);
+        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        drop(learner);
+        let started = Instant::now();
+        let err = actor.recv_control(Duration::from_secs(30)).unwrap_err();
+        assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
+        assert!(started.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn domains_of_different_runs_do_not_meet() {
+        let a = TestDomain::new("iso-a");
+        let b = TestDomain::new("iso-b");
+        assert_ne!(a.domain.prefix(), b.domain.prefix());
+        let mut learner_a = a.learner();
+        learner_a.publish_policy(policy(5, false));
+        let mut actor_b = b.actor(0, 0);
+        tick(&mut learner_a);
+        assert!(actor_b
+            .wait_policy(0, Duration::from_millis(200))
+            .is_err());
+        drop(actor_b);
+        drop(learner_a);
+        a.domain.remove_all();
+        assert!(a.domain.shm_files().is_empty());
+    }
+}

@@ -581,28 +581,24 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         while self.pending_eval.is_some() {
-            let m = match transport.recv(self.timeout())? {
-                Some(m) => self.transport_message(m, transport, on_event)?,
-                None => None,
+            let Some(m) = transport.recv(self.timeout())? else {
+                return Err(TransportError::Timeout {
+                    what: "an evaluation report",
+                    peer: format!("actor {EVAL_ACTOR}"),
+                    waited: self.timeout(),
+                }
+                .into());
             };
-            self.progress(on_event);
-            match m {
+            match self.transport_message(m, transport, on_event)? {
                 Some(Incoming::Report(r)) => {
                     self.report(r, transport, on_event)?;
                 }
                 Some(Incoming::Transitions(b)) => {
                     self.insert(&b, on_event);
                 }
-                Some(_) => {}
-                None => {
-                    return Err(TransportError::Timeout {
-                        what: "an evaluation report",
-                        peer: format!("actor {EVAL_ACTOR}"),
-                        waited: self.timeout(),
-                    }
-                    .into())
-                }
+                _ => {}
             }
+            self.progress(on_event);
         }
         Ok(())
     }
@@ -631,11 +627,16 @@ impl Learner<'_> {
             while self.outcome.env_steps == before
                 || (episode_ended && self.outcome.episodes == episodes_before)
             {
-                let m = match transport.recv(self.timeout())? {
-                    Some(m) => self.transport_message(m, transport, on_event)?,
-                    None => None,
+                let Some(m) = transport.recv(self.timeout())? else {
+                    return Err(TransportError::Timeout {
+                        what: "a transition",
+                        peer: "actor 0".into(),
+                        waited: self.timeout(),
+                    }
+                    .into());
                 };
-                match m {
+                let unreadable = matches!(m, Incoming::Malformed { .. });
+                match self.transport_message(m, transport, on_event)? {
                     Some(Incoming::Transitions(b)) => {
                         let (stored, ended) = self.insert(&b, on_event);
                         episode_ended |= ended;
@@ -647,15 +648,8 @@ impl Learner<'_> {
                     Some(Incoming::Report(r)) => {
                         self.report(r, transport, on_event)?;
                     }
-                    Some(_) => {}
-                    None => {
-                        return Err(TransportError::Timeout {
-                            what: "a transition",
-                            peer: "actor 0".into(),
-                            waited: self.timeout(),
-                        }
-                        .into())
-                    }
+                    _ if unreadable => transport.send_control(0, self.credits(1))?,
+                    _ => {}
                 }
             }
             if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
