@@ -144,6 +144,9 @@ impl EventPrinter {
             LearnerEvent::Joined { actor_id } => {
                 println!("[{t:>7.1} s] actor {actor_id} joined")
             }
+            LearnerEvent::Left { actor_id } => {
+                eprintln!("warning: actor {actor_id}'s process is gone; the run goes on without it until it is back")
+            }
             LearnerEvent::Episode(e) => {
                 self.latest_returns.push_back(e.episode_return);
                 if self.latest_returns.len() > 3 {

@@ -25,7 +25,7 @@
 //! Signals are left to the application (iceoryx2's handler is disabled): `sqt train` owns
 //! SIGINT/SIGTERM and cleans up its children's shared memory.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -35,6 +35,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -60,6 +61,9 @@ const REPORT_BUFFER: usize = 1024;
 
 /// Commands an actor's control buffer holds (the oldest is replaced beyond that).
 const CONTROL_BUFFER: usize = 1024;
+
+/// How often the learner looks for actors whose process is gone.
+const CENSUS_PERIOD: Duration = Duration::from_secs(1);
 
 /// How often the learner re-offers the latest policy to subscribers that joined since.
 const POLICY_REOFFER: Duration = Duration::from_millis(50);
@@ -832,6 +836,10 @@ pub struct IpcLearner {
     held: Vec<(WireReportHeader, Vec<u8>)>,
     ready: VecDeque<Incoming>,
     last_reoffer: Instant,
+    config: Config,
+    /// Actors that joined and whose process was alive at the last census.
+    joined: HashSet<u32>,
+    last_census: Instant,
 }
 
 impl IpcLearner {
@@ -842,6 +850,7 @@ impl IpcLearner {
     /// this run is alive.
     pub fn open(endpoint: LearnerEndpoint) -> Result<Self, TransportOpenError> {
         let node = open_node(&endpoint.domain, "learner")?;
+        let config = node.config().clone();
         let limits = Limits::new(endpoint.num_actors);
         let transitions = transitions_service(&node, limits)?
             .subscriber_builder()
@@ -887,7 +896,44 @@ impl IpcLearner {
             held: Vec::new(),
             ready: VecDeque::new(),
             last_reoffer: Instant::now(),
+            config,
+            joined: HashSet::new(),
+            last_census: Instant::now(),
         })
+    }
+
+    /// Reports joined actors whose process is gone as [`Incoming::Left`], and removes what dead
+    /// processes left behind (which also frees their publisher slots for restarts).
+    fn census(&mut self) {
+        if self.joined.is_empty() || self.last_census.elapsed() < CENSUS_PERIOD {
+            return;
+        }
+        self.last_census = Instant::now();
+        let mut alive = HashSet::new();
+        let _ = Node::<ipc::Service>::list(&self.config, |state| {
+            match state {
+                NodeState::Alive(view) => {
+                    if let Some(details) = view.details() {
+                        alive.insert(details.name().as_str().to_owned());
+                    }
+                }
+                NodeState::Dead(view) => {
+                    let _ = view.try_remove_stale_resources();
+                }
+                _ => {}
+            }
+            CallbackProgression::Continue
+        });
+        let gone: Vec<u32> = self
+            .joined
+            .iter()
+            .copied()
+            .filter(|id| !alive.contains(&format!("actor-{id}")))
+            .collect();
+        for actor_id in gone {
+            self.joined.remove(&actor_id);
+            self.ready.push_back(Incoming::Left { actor_id });
+        }
     }
 
     /// Moves everything that arrived into `ready`: batches first, then the reports whose
@@ -906,6 +952,7 @@ impl IpcLearner {
         while let Ok(Some(sample)) = self.reports.receive() {
             self.held.push((*sample.user_header(), sample.payload().to_vec()));
         }
+        self.census();
         let received = &self.received;
         let mut i = 0;
         while i < self.held.len() {
@@ -916,7 +963,11 @@ impl IpcLearner {
                 .unwrap_or(0);
             if done >= h.after_batches {
                 let (h, bytes) = self.held.remove(i);
-                self.ready.push_back(report(h, &bytes));
+                let incoming = report(h, &bytes);
+                if let Incoming::Joined { actor_id } = incoming {
+                    self.joined.insert(actor_id);
+                }
+                self.ready.push_back(incoming);
             } else {
                 i += 1;
             }
@@ -1337,6 +1388,19 @@ mod tests {
         let err = actor.recv_control(Duration::from_secs(30)).unwrap_err();
         assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
         assert!(started.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn the_learner_hears_when_an_actor_process_is_gone() {
+        let t = TestDomain::new("left");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(0, false));
+        let mut actor = t.actor(1, 0);
+        tick(&mut learner);
+        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 1 });
+        drop(actor);
+        assert_eq!(recv(&mut learner), Incoming::Left { actor_id: 1 });
     }
 
     #[test]

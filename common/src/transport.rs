@@ -42,6 +42,11 @@ pub enum Incoming {
         /// The actor.
         actor_id: u32,
     },
+    /// An actor's process is gone (crashed or killed): credits it held are void.
+    Left {
+        /// The actor.
+        actor_id: u32,
+    },
     /// A message that could not be read as a batch (wrong length, another row format); it is
     /// dropped and counted like a batch that fails validation.
     Malformed {

@@ -52,6 +52,11 @@ pub enum LearnerEvent<'a> {
         /// The actor.
         actor_id: u32,
     },
+    /// An actor's process is gone; the run goes on without it until it joins again.
+    Left {
+        /// The actor.
+        actor_id: u32,
+    },
     /// An actor failed; the run goes on because the transport replaces failed actors.
     ActorFailed {
         /// The actor.
@@ -407,6 +412,13 @@ impl Learner<'_> {
                     if self.episodic && !self.config.sync {
                         self.grant_episode(transport, actor_id)?;
                     }
+                }
+                Ok(None)
+            }
+            Incoming::Left { actor_id } => {
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits::default();
+                    on_event(&LearnerEvent::Left { actor_id });
                 }
                 Ok(None)
             }
@@ -770,7 +782,7 @@ impl Learner<'_> {
             Incoming::Report(r) => {
                 self.report(r, transport, on_event)?;
             }
-            Incoming::Joined { .. } | Incoming::Malformed { .. } => {}
+            Incoming::Joined { .. } | Incoming::Left { .. } | Incoming::Malformed { .. } => {}
         }
         Ok(())
     }
