@@ -88,7 +88,10 @@ fn wait_for_config(run: &Path, timeout: Duration) -> Result<RunConfig> {
             );
         }
         if !said {
-            eprintln!("waiting for {} (written by sqt-learner or sqt train)", path.display());
+            eprintln!(
+                "waiting for {} (written by sqt-learner or sqt train)",
+                path.display()
+            );
             said = true;
         }
         std::thread::sleep(Duration::from_millis(100));

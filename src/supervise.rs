@@ -57,7 +57,12 @@ impl Children {
     fn spawn_actor(&mut self, id: usize) -> Result<()> {
         let child = self
             .command("sqt-actor")
-            .args(["--id", &id.to_string(), "--restart", &self.restarts[id].to_string()])
+            .args([
+                "--id",
+                &id.to_string(),
+                "--restart",
+                &self.restarts[id].to_string(),
+            ])
             .spawn()
             .with_context(|| format!("starting {}", self.exe_dir.join("sqt-actor").display()))?;
         self.actors[id] = Some(child);
@@ -215,7 +220,10 @@ fn record_restarts(run_dir: &Path, restarts: &[u64]) -> Result<()> {
     let mut summary: serde_json::Value =
         serde_json::from_str(&text).context("parsing the learner's summary.json")?;
     summary["actor_restarts"] = serde_json::json!(restarts);
-    fs::write(&path, format!("{}\n", serde_json::to_string_pretty(&summary)?))
-        .context("writing summary.json")?;
+    fs::write(
+        &path,
+        format!("{}\n", serde_json::to_string_pretty(&summary)?),
+    )
+    .context("writing summary.json")?;
     Ok(())
 }

@@ -3,9 +3,9 @@
 //! `--single-process`, run the actor and learner as two threads joined by the in-process
 //! transport; the learner writes the summary.
 
+use std::collections::VecDeque;
 use std::fs;
 use std::io::Write;
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

@@ -30,12 +30,12 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -225,7 +225,11 @@ impl IpcDomain {
     pub fn remove_all(&self) {
         if let Ok(entries) = std::fs::read_dir("/dev/shm") {
             for entry in entries.flatten() {
-                if entry.file_name().to_string_lossy().starts_with(&self.prefix) {
+                if entry
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with(&self.prefix)
+                {
                     let _ = std::fs::remove_file(entry.path());
                 }
             }
@@ -383,8 +387,7 @@ fn event_service(
     node: &Node<ipc::Service>,
     limits: Limits,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportOpenError>
-{
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TransportOpenError> {
     node.service_builder(&service_name(name)?)
         .event()
         .max_notifiers(limits.ports)
@@ -547,12 +550,7 @@ impl IpcActor {
         }
         self.last_liveness = Instant::now();
         let _ = self.node.try_cleanup_dead_nodes();
-        if self
-            .policy_service
-            .dynamic_config()
-            .number_of_publishers()
-            == 0
-        {
+        if self.policy_service.dynamic_config().number_of_publishers() == 0 {
             return Err(Self::learner_gone());
         }
         Ok(())
@@ -676,14 +674,13 @@ impl ActorTransport for IpcActor {
                 .loan_slice_uninit(batch.rows.len())
                 .map_err(|_| Self::learner_gone())?;
             *sample.user_header_mut() = header;
-            let reached = sample
-                .write_from_slice(&batch.rows)
-                .send()
-                .map_err(|_| TransportError::Timeout {
+            let reached = sample.write_from_slice(&batch.rows).send().map_err(|_| {
+                TransportError::Timeout {
                     what: "room in the learner's transition buffer",
                     peer: "learner".into(),
                     waited: self.endpoint.peer_timeout,
-                })?;
+                }
+            })?;
             if reached > 0 {
                 break;
             }
@@ -878,8 +875,13 @@ impl IpcLearner {
                 let publisher = control_service(&node, limits, id)?
                     .publisher_builder()
                     .create()
-                    .map_err(|e| TransportOpenError::new(format!("the control/{id} publisher"), e))?;
-                Ok((publisher, notifier(&node, limits, &format!("control/{id}"))?))
+                    .map_err(|e| {
+                        TransportOpenError::new(format!("the control/{id} publisher"), e)
+                    })?;
+                Ok((
+                    publisher,
+                    notifier(&node, limits, &format!("control/{id}"))?,
+                ))
             })
             .collect::<Result<Vec<_>, TransportOpenError>>()?;
         Ok(IpcLearner {
@@ -945,12 +947,16 @@ impl IpcLearner {
         }
         while let Ok(Some(sample)) = self.transitions.receive() {
             let h = *sample.user_header();
-            *self.received.entry((h.actor_id, h.incarnation)).or_insert(0) += 1;
+            *self
+                .received
+                .entry((h.actor_id, h.incarnation))
+                .or_insert(0) += 1;
             let incoming = self.batch(h, sample.payload());
             self.ready.push_back(incoming);
         }
         while let Ok(Some(sample)) = self.reports.receive() {
-            self.held.push((*sample.user_header(), sample.payload().to_vec()));
+            self.held
+                .push((*sample.user_header(), sample.payload().to_vec()));
         }
         self.census();
         let received = &self.received;
@@ -1084,7 +1090,10 @@ impl LearnerTransport for IpcLearner {
     }
 
     fn publish_policy(&mut self, policy: PolicyMessage) {
-        let eval = policy.eval_weights.as_deref().map_or(&[][..], Vec::as_slice);
+        let eval = policy
+            .eval_weights
+            .as_deref()
+            .map_or(&[][..], Vec::as_slice);
         let n = policy.weights.len();
         let Ok(mut sample) = self.policy.loan_slice_uninit(n + eval.len()) else {
             return;
@@ -1095,7 +1104,13 @@ impl LearnerTransport for IpcLearner {
             layout_hash: policy.layout_hash,
             weights: n as u64,
         };
-        let sample = sample.write_from_fn(|i| if i < n { policy.weights[i] } else { eval[i - n] });
+        let sample = sample.write_from_fn(|i| {
+            if i < n {
+                policy.weights[i]
+            } else {
+                eval[i - n]
+            }
+        });
         let _ = sample.send();
         let _ = self.policy_events.notify();
         self.last_reoffer = Instant::now();
@@ -1265,9 +1280,7 @@ mod tests {
         assert_eq!(*p.weights, vec![2.0; 3]);
         assert_eq!(p.eval_weights.as_deref(), Some(&vec![-1.0; 3]));
         assert_eq!(actor.latest_policy(Some(2)).unwrap(), None);
-        let err = actor
-            .wait_policy(3, Duration::from_millis(50))
-            .unwrap_err();
+        let err = actor.wait_policy(3, Duration::from_millis(50)).unwrap_err();
         assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
         // The first policy makes the actor join.
         assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
@@ -1367,7 +1380,9 @@ mod tests {
         // A payload that is not a whole number of rows is refused by the transport.
         actor.send_transitions(batch(0, vec![0.0; 5])).unwrap();
         match recv(&mut learner) {
-            Incoming::Malformed { actor_id, reason, .. } => {
+            Incoming::Malformed {
+                actor_id, reason, ..
+            } => {
                 assert_eq!(actor_id, 0);
                 assert!(reason.contains("does not hold"), "{reason}");
             }
@@ -1412,9 +1427,7 @@ mod tests {
         learner_a.publish_policy(policy(5, false));
         let mut actor_b = b.actor(0, 0);
         tick(&mut learner_a);
-        assert!(actor_b
-            .wait_policy(0, Duration::from_millis(200))
-            .is_err());
+        assert!(actor_b.wait_policy(0, Duration::from_millis(200)).is_err());
         drop(actor_b);
         drop(learner_a);
         a.domain.remove_all();
