@@ -355,7 +355,11 @@ impl Learner<'_> {
     /// One training iteration, and a broadcast every `policy_every` of them.
     fn train<T: LearnerTransport>(&mut self, transport: &mut T) {
         self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
-        if self.agent.updates() % self.config.policy_every == 0 {
+        if self
+            .agent
+            .updates()
+            .is_multiple_of(self.config.policy_every)
+        {
             self.outcome.policy_version += 1;
             self.publish(transport);
         }
@@ -491,7 +495,7 @@ impl Learner<'_> {
                     "dimension mismatch: batch has {} obs / {} act, the learner's env has {} / {}",
                     h.obs_dim, h.act_dim, self.rows.obs_dim, self.rows.act_dim
                 ))
-            } else if batch.rows.len() % row_len != 0 {
+            } else if !batch.rows.len().is_multiple_of(row_len) {
                 Some(format!(
                     "{} floats is not a whole number of {row_len}-float rows",
                     batch.rows.len()

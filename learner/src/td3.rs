@@ -341,7 +341,7 @@ impl Agent for Td3 {
         replay.sample(&mut self.batch);
         let (critic_loss, mean_q, mean_penalty, mean_std) = self.critic_step(self.total_it);
         self.total_it += 1;
-        let actor_loss = if self.total_it % self.policy_freq == 0 {
+        let actor_loss = if self.total_it.is_multiple_of(self.policy_freq) {
             let loss = self.actor_step();
             self.update_targets();
             Some(loss)

@@ -470,8 +470,10 @@ impl Agent for Td7 {
         let td_max = td.detach().amax(1, false);
 
         // ---- Actor ----
-        let actor_loss =
-            (self.training_steps % self.policy_freq == 0).then(|| self.actor_step(&fixed_zs));
+        let actor_loss = self
+            .training_steps
+            .is_multiple_of(self.policy_freq)
+            .then(|| self.actor_step(&fixed_zs));
 
         // ---- One host copy of everything the host needs ----
         let at_loss = host.add(&critic_loss).start;
@@ -491,7 +493,7 @@ impl Agent for Td7 {
         self.value_clip.observe(value(at_y), value(at_y + 1));
 
         // ---- Targets ----
-        if self.training_steps % self.target_interval == 0 {
+        if self.training_steps.is_multiple_of(self.target_interval) {
             self.copy_targets();
             self.lap.reset_max_priority();
             self.value_clip.refresh();
