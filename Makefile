@@ -40,9 +40,10 @@ test: $(TORCH_STAMP)
 
 test-learning: $(TORCH_STAMP)
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1
+	$(CARGO) test --release --test multiprocess -- --ignored --test-threads 1
 
 bench: $(TORCH_STAMP)
-	$(CARGO) bench --bench envs --bench learner
+	$(CARGO) bench --bench envs --bench learner --bench transport
 
 fmt:
 	$(CARGO) fmt --all

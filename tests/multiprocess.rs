@@ -400,6 +400,9 @@ fn a_mismatched_actor_is_refused_and_a_nan_batch_is_counted_while_the_learner_go
     assert_eq!(s["rejected_batches"], 1);
     assert_eq!(s["env_steps"], 1500);
     assert!(wait_exit(&mut actor0, Duration::from_secs(10), "actor 0").success());
+    // Processes started by hand leave iceoryx2's 16-byte per-prefix management file.
+    IpcDomain::for_run_dir(&run).unwrap().remove_all();
+    no_shm_left(&run);
 }
 
 #[test]

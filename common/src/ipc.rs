@@ -493,7 +493,7 @@ impl IpcActor {
             .map_err(|e| TransportOpenError::new("the transitions publisher", e))?;
         let reports = reports_service(&node, limits)?
             .publisher_builder()
-            .initial_max_slice_len(4096)
+            .initial_max_slice_len(512)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info| {
