@@ -57,7 +57,12 @@ const SPARE_PORTS: usize = 8;
 const TRANSITION_BUFFER: usize = 1024;
 
 /// Reports the learner's report buffer holds.
-const REPORT_BUFFER: usize = 1024;
+const REPORT_BUFFER: usize = 256;
+
+/// Bytes of a report chunk: a failure message is cut to fit, because an actor that fails exits
+/// right after reporting, and a grown (reallocated) segment dies with its publisher before
+/// the learner maps it.
+const REPORT_BYTES: usize = 4096;
 
 /// Commands an actor's control buffer holds (the oldest is replaced beyond that).
 const CONTROL_BUFFER: usize = 1024;
@@ -325,7 +330,7 @@ fn transitions_service(
         .publish_subscribe::<[f32]>()
         .user_header::<WireBatchHeader>()
         .max_publishers(limits.ports)
-        .max_subscribers(2)
+        .max_subscribers(1)
         .max_nodes(limits.nodes())
         .subscriber_max_buffer_size(TRANSITION_BUFFER)
         .enable_safe_overflow(false)
@@ -341,7 +346,7 @@ fn reports_service(
         .publish_subscribe::<[u8]>()
         .user_header::<WireReportHeader>()
         .max_publishers(limits.ports)
-        .max_subscribers(2)
+        .max_subscribers(1)
         .max_nodes(limits.nodes())
         .subscriber_max_buffer_size(REPORT_BUFFER)
         .enable_safe_overflow(false)
@@ -493,7 +498,7 @@ impl IpcActor {
             .map_err(|e| TransportOpenError::new("the transitions publisher", e))?;
         let reports = reports_service(&node, limits)?
             .publisher_builder()
-            .initial_max_slice_len(512)
+            .initial_max_slice_len(REPORT_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info| {
@@ -728,7 +733,11 @@ impl ActorTransport for IpcActor {
                     kind: REPORT_FAILED,
                     ..base
                 },
-                message.into_bytes(),
+                {
+                    let mut bytes = message.into_bytes();
+                    bytes.truncate(REPORT_BYTES);
+                    bytes
+                },
             ),
         };
         self.send_report_bytes(header, &bytes)
