@@ -19,8 +19,11 @@ fn learns(env: &str, algo: &str, steps: u64, threshold: f64, seeds: &[u64], need
             break;
         }
         let run = dir.join(format!("seed{seed}"));
+        // Threads, as these thresholds and CI times were set; tests/multiprocess.rs has the
+        // same TD3 threshold with two actor processes.
         sqt_ok(&[
             "train",
+            "--single-process",
             "--run",
             run.to_str().unwrap(),
             "--env",
