@@ -55,13 +55,15 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         settings.peer_timeout.as_secs_f64(),
         args.run.display()
     );
-    let stats = run_actor(&mut transport, &settings)?;
+    let result = run_actor(&mut transport, &settings);
+    // Keep the ports alive a moment so the last batch and report (a failure report too) reach
+    // the learner: a publisher that exits right after sending can lose the sample.
+    std::thread::sleep(Duration::from_millis(300));
+    let stats = result?;
     eprintln!(
         "sqt-actor {}: stopped by the learner after {} env steps, {} episodes, {} evaluations",
         args.id, stats.env_steps, stats.episodes, stats.evaluations
     );
-    // Keep the ports alive a moment so the last batch and report reach the learner.
-    std::thread::sleep(Duration::from_millis(100));
     Ok(())
 }
 

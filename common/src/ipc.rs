@@ -978,7 +978,11 @@ impl IpcLearner {
                 .unwrap_or(0);
             if done >= h.after_batches {
                 let (h, bytes) = self.held.remove(i);
-                let incoming = report(h, &bytes);
+                let incoming = if (h.actor_id as usize) < self.endpoint.num_actors {
+                    report(h, &bytes)
+                } else {
+                    self.outside_range(h.actor_id, 0)
+                };
                 if let Incoming::Joined { actor_id } = incoming {
                     self.joined.insert(actor_id);
                 }
@@ -986,6 +990,17 @@ impl IpcLearner {
             } else {
                 i += 1;
             }
+        }
+    }
+
+    fn outside_range(&self, actor_id: u32, rows: u64) -> Incoming {
+        Incoming::Malformed {
+            actor_id,
+            rows,
+            reason: format!(
+                "actor id {actor_id} is outside this run's 0..{}",
+                self.endpoint.num_actors
+            ),
         }
     }
 
@@ -997,6 +1012,9 @@ impl IpcLearner {
             act_dim: h.act_dim as usize,
         };
         let own = self.endpoint.rows;
+        if h.actor_id as usize >= self.endpoint.num_actors {
+            return self.outside_range(h.actor_id, u64::from(h.rows));
+        }
         if layout == own && h.layout_hash != self.layout_hash {
             return Incoming::Malformed {
                 actor_id: h.actor_id,

@@ -457,8 +457,8 @@ impl Learner<'_> {
     ) -> Result<(), LearnerError> {
         let left = self.config.steps.saturating_sub(self.outcome.env_steps);
         let steps = self.episode_limit.min(left);
-        if steps > 0 {
-            self.actors[actor_id as usize].outstanding += steps;
+        if let Some(a) = self.actors.get_mut(actor_id as usize).filter(|_| steps > 0) {
+            a.outstanding += steps;
             transport.send_control(actor_id, self.credits(steps))?;
         }
         Ok(())
@@ -548,12 +548,12 @@ impl Learner<'_> {
                     // TD7.py: training is allowed from the episode after the one that crosses
                     // the start-up steps.
                     self.allow_train |= self.outcome.env_steps >= self.limiter.start_steps;
-                    if !self.config.sync {
+                    if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
                         // Its episode is over: the credits it had left are void.
-                        self.actors[e.actor_id as usize].outstanding = 0;
-                        if self.outcome.env_steps < self.config.steps {
-                            self.grant_episode(transport, e.actor_id)?;
-                        }
+                        a.outstanding = 0;
+                    }
+                    if !self.config.sync && self.outcome.env_steps < self.config.steps {
+                        self.grant_episode(transport, e.actor_id)?;
                     }
                 }
                 Ok(false)
