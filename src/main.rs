@@ -1,18 +1,8 @@
 //! `sqt`: train continuous-control policies with TD3-family ensemble actor-critics on rapier3d
 //! robots. Thin: parse arguments, run the subcommand, map its result to an exit code.
 
-mod bench;
-mod cli;
-mod env_check;
-mod eval;
-mod export;
-mod plot;
-mod progress;
-mod record;
-mod run_dir;
-mod train;
-
 use clap::Parser;
+use sqt::{bench, cli, env_check, eval, export, plot, train};
 
 fn main() {
     let cli = cli::Cli::parse();

@@ -12,7 +12,7 @@ use sqt_learner::LearnerEvent;
 pub const LOG_EVERY: Duration = Duration::from_secs(10);
 
 /// Shows a run's progress.
-pub struct Progress {
+pub struct ProgressDisplay {
     bar: Option<ProgressBar>,
     total: u64,
     first_env_steps: u64,
@@ -24,7 +24,7 @@ pub struct Progress {
     last_line: Instant,
 }
 
-impl Progress {
+impl ProgressDisplay {
     /// Progress towards `total` env steps, starting at `env_steps` (a resumed run).
     pub fn new(total: u64, env_steps: u64) -> Self {
         let bar = std::io::stdout().is_terminal().then(|| {
@@ -37,7 +37,7 @@ impl Progress {
             bar.reset_eta();
             bar
         });
-        Progress {
+        ProgressDisplay {
             bar,
             total,
             first_env_steps: env_steps,

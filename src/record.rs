@@ -524,7 +524,12 @@ impl RunRecorder {
             LearnerEvent::Episode(e) => self.recorder.episode(e),
             LearnerEvent::Evaluation(e) => self.recorder.evaluation(e),
             LearnerEvent::EvaluatedPolicy { weights, .. } => self.rollout(weights),
-            LearnerEvent::Rejected { .. } | LearnerEvent::Checkpoint { .. } => Ok(()),
+            LearnerEvent::Rejected { .. }
+            | LearnerEvent::Checkpoint { .. }
+            | LearnerEvent::Joined { .. }
+            | LearnerEvent::Left { .. }
+            | LearnerEvent::ActorFailed { .. }
+            | LearnerEvent::Progress(_) => Ok(()),
         };
         if let Err(e) = result {
             self.error = Some(e);

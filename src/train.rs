@@ -1,20 +1,26 @@
-//! `sqt train`: resolve the config, prepare the run directory, run the actor and learner
-//! (single process: two threads joined by the in-process transport), write the summary.
+//! `sqt train`: resolve the config, prepare the run directory, then either supervise a learner
+//! process and `actors` actor processes joined by iceoryx2 ([`crate::supervise`]) or, with
+//! `--single-process`, run the actor and learner as two threads joined by the in-process
+//! transport; the learner writes the summary.
 
+use std::collections::VecDeque;
 use std::fs;
 use std::io::Write;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sqt_actor::{run_actor, ActorSettings};
 use sqt_common::transport::in_process;
-use sqt_common::{fnv1a, EvaluationReport};
+use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
-use sqt_learner::{build_agent, run_learner_from, LearnerEvent, ResumePoint};
+use sqt_learner::{
+    build_agent, run_learner_from, Agent, LearnerEvent, LearnerOutcome, Progress, ResumePoint,
+};
 
 use crate::cli::TrainArgs;
-use crate::progress::Progress;
+use crate::progress::ProgressDisplay;
 use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest};
 
@@ -26,24 +32,16 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         overrides: &args.overrides,
         force: args.force,
     };
-    let (config, run) = RunDir::open_for_training(&request, |config| {
-        config.validate()?;
-        if !config.single_process {
-            bail!("multi-process training needs the iceoryx2 transport, which this build does not have yet; run with --single-process");
-        }
-        let spec = make_env(&config.env)?.spec().clone();
-        config.start_steps = Some(config.resolved_start_steps(spec.default_start_steps));
-        Ok(())
-    })?;
+    let (config, run) = RunDir::open_for_training(&request, |config| resolve(config).map(drop))?;
     let spec = make_env(&config.env)?.spec().clone();
-    let start_steps = config.resolved_start_steps(spec.default_start_steps);
-    let run_dir = run.path.clone();
-    let resume_point = match &run.resume {
-        Some(c) => ResumePoint::of(c)?,
-        None => ResumePoint::default(),
-    };
+    if run.resume.is_some() && !config.single_process {
+        bail!(
+            "{} holds a checkpoint, and resuming is single-process only for now: add --single-process (multi-process runs do not write checkpoints yet)",
+            run.path.display()
+        );
+    }
     println!(
-        "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, run dir {}",
+        "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, {}, run dir {}",
         config.algo,
         spec.name,
         spec.obs_dim,
@@ -51,16 +49,31 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         config.seed,
         config.steps,
         if config.sync { ", step-locked" } else { "" },
-        run_dir.display()
+        if config.single_process {
+            "single process".to_owned()
+        } else {
+            format!("{} actor process(es)", config.actors)
+        },
+        run.path.display()
     );
-    if run.resume.is_some() {
-        println!(
-            "resuming from the checkpoint at {} env steps ({} episodes)",
-            resume_point.env_steps, resume_point.episodes
-        );
+    if config.single_process {
+        train_in_process(&run, &config, &spec)
+    } else {
+        crate::supervise::supervise(&run.path, &config)
     }
+}
 
-    let mut agent = build_agent(&config, spec.obs_dim, spec.act_dim)?;
+/// Validates `config`, resolves its start-up steps from the env, and returns the env's spec.
+pub(crate) fn resolve(config: &mut RunConfig) -> Result<EnvSpec> {
+    config.validate()?;
+    let spec = make_env(&config.env)?.spec().clone();
+    config.start_steps = Some(config.resolved_start_steps(spec.default_start_steps));
+    Ok(spec)
+}
+
+/// The learner's agent, checked to export the policy layout the actors expect.
+pub(crate) fn build_checked_agent(config: &RunConfig, spec: &EnvSpec) -> Result<Box<dyn Agent>> {
+    let agent = build_agent(config, spec.obs_dim, spec.act_dim)?;
     let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
     if agent.policy_layout() != expected {
         bail!(
@@ -69,52 +82,55 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             expected.describe()
         );
     }
+    Ok(agent)
+}
+
+/// The threaded mode: one actor thread and the learner, joined by the in-process transport;
+/// resumes from the run's checkpoint, writes checkpoints, records run.mcap and shows progress.
+fn train_in_process(run: &RunDir, config: &RunConfig, spec: &EnvSpec) -> Result<()> {
+    let resume_point = match &run.resume {
+        Some(c) => ResumePoint::of(c)?,
+        None => ResumePoint::default(),
+    };
+    if run.resume.is_some() {
+        println!(
+            "resuming from the checkpoint at {} env steps ({} episodes)",
+            resume_point.env_steps, resume_point.episodes
+        );
+    }
+    let mut agent = build_checked_agent(config, spec)?;
+    let start_steps = config.start_steps.unwrap_or(0);
     let settings = ActorSettings {
         first_episode: resume_point.episodes,
         first_env_step: resume_point.env_steps,
-        ..ActorSettings::from_config(&config, &spec, 0, 0)
+        ..ActorSettings::from_config(config, spec, 0, 0)
     };
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");
 
-    let mut recorder = if config.record {
-        Some(RunRecorder::create(
-            &next_recording_path(&run_dir),
-            &config,
-            expected.clone(),
-        )?)
-    } else {
-        None
-    };
-    let mut progress = Progress::new(config.steps, resume_point.env_steps);
+    let mut outputs = RunOutputs::new(run, config, agent.policy_layout())?;
+    let mut progress = ProgressDisplay::new(config.steps, resume_point.env_steps);
     let started = Instant::now();
-    let mut checkpoint_error = None;
     let mut on_event = |event: &LearnerEvent<'_>| {
-        if let Some(r) = recorder.as_mut() {
-            r.on_event(event);
-        }
+        outputs.on_event(event);
         progress.on_event(event);
         match event {
             LearnerEvent::Evaluation(e) => progress.println(&format!(
-            "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
-            e.env_steps,
-            started.elapsed().as_secs_f64(),
-            e.mean(),
-            e.min(),
-            e.max(),
-            e.policy_version
-        )),
+                "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
+                e.env_steps,
+                started.elapsed().as_secs_f64(),
+                e.mean(),
+                e.min(),
+                e.max(),
+                e.policy_version
+            )),
             LearnerEvent::Rejected { actor_id, reason } => {
                 eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
-            LearnerEvent::Checkpoint { payload, .. } => {
-                if let Err(e) = run.save_checkpoint(payload) {
-                    checkpoint_error.get_or_insert(e);
-                }
+            LearnerEvent::ActorFailed { actor_id, message } => {
+                eprintln!("warning: actor {actor_id} failed: {message}")
             }
-            LearnerEvent::Episode(_)
-            | LearnerEvent::Metrics { .. }
-            | LearnerEvent::EvaluatedPolicy { .. } => {}
+            _ => {}
         }
     };
     let (outcome, actor_result) = std::thread::scope(|scope| {
@@ -122,7 +138,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         let outcome = run_learner_from(
             &mut learner_end,
             agent.as_mut(),
-            &config,
+            config,
             start_steps,
             u64::from(spec.max_episode_steps),
             run.resume.as_ref(),
@@ -138,13 +154,157 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let outcome = outcome?;
     actor_stats?;
-    if let Some(r) = recorder {
-        r.finish().context("recording run.mcap")?;
-    }
-    if let Some(e) = checkpoint_error {
-        return Err(e.context("the run finished, but a checkpoint could not be written"));
+    outputs.finish()?;
+    write_results(&run.path, config, spec, &outcome, wall_s)
+}
+
+/// What a run's learner keeps besides the summary, in either mode: the run.mcap recording
+/// (with `record`) and its checkpoints.
+pub(crate) struct RunOutputs<'r> {
+    run: &'r RunDir,
+    recorder: Option<RunRecorder>,
+    checkpoint_error: Option<anyhow::Error>,
+}
+
+impl<'r> RunOutputs<'r> {
+    pub(crate) fn new(run: &'r RunDir, config: &RunConfig, layout: PolicyLayout) -> Result<Self> {
+        let recorder = if config.record {
+            Some(RunRecorder::create(
+                &next_recording_path(&run.path),
+                config,
+                layout,
+            )?)
+        } else {
+            None
+        };
+        Ok(RunOutputs {
+            run,
+            recorder,
+            checkpoint_error: None,
+        })
     }
 
+    pub(crate) fn on_event(&mut self, event: &LearnerEvent<'_>) {
+        if let Some(r) = self.recorder.as_mut() {
+            r.on_event(event);
+        }
+        if let LearnerEvent::Checkpoint { payload, .. } = event {
+            if let Err(e) = self.run.save_checkpoint(payload) {
+                self.checkpoint_error.get_or_insert(e);
+            }
+        }
+    }
+
+    /// Closes the recording; reports the first recording or checkpoint error.
+    pub(crate) fn finish(self) -> Result<()> {
+        if let Some(r) = self.recorder {
+            r.finish().context("recording run.mcap")?;
+        }
+        if let Some(e) = self.checkpoint_error {
+            return Err(e.context("the run finished, but a checkpoint could not be written"));
+        }
+        Ok(())
+    }
+}
+
+/// Prints a run's events: evaluations, rejected batches, actor failures and joins, and a
+/// progress line (rates, measured UTD, policy lag, latest returns) every few seconds.
+pub(crate) struct EventPrinter {
+    started: Instant,
+    batch_size: usize,
+    last: Option<(Instant, Progress)>,
+    latest_returns: VecDeque<f64>,
+}
+
+impl EventPrinter {
+    pub(crate) fn new(config: &RunConfig) -> Self {
+        EventPrinter {
+            started: Instant::now(),
+            batch_size: config.batch_size,
+            last: None,
+            latest_returns: VecDeque::new(),
+        }
+    }
+
+    pub(crate) fn show(&mut self, event: &LearnerEvent<'_>) {
+        let t = self.started.elapsed().as_secs_f64();
+        match event {
+            LearnerEvent::Evaluation(e) => println!(
+                "[{:>8} env steps | {t:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
+                e.env_steps,
+                e.mean(),
+                e.min(),
+                e.max(),
+                e.policy_version
+            ),
+            LearnerEvent::Rejected { actor_id, reason } => {
+                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
+            }
+            LearnerEvent::ActorFailed { actor_id, message } => {
+                eprintln!("warning: actor {actor_id} failed, the run goes on without it until it is back: {message}")
+            }
+            LearnerEvent::Joined { actor_id } => {
+                println!("[{t:>7.1} s] actor {actor_id} joined")
+            }
+            LearnerEvent::Left { actor_id } => {
+                eprintln!("warning: actor {actor_id}'s process is gone; the run goes on without it until it is back")
+            }
+            LearnerEvent::Episode(e) => {
+                self.latest_returns.push_back(e.episode_return);
+                if self.latest_returns.len() > 3 {
+                    self.latest_returns.pop_front();
+                }
+            }
+            LearnerEvent::Metrics { .. }
+            | LearnerEvent::EvaluatedPolicy { .. }
+            | LearnerEvent::Checkpoint { .. } => {}
+            LearnerEvent::Progress(p) => {
+                let now = Instant::now();
+                let (since, before) = match &self.last {
+                    Some((at, before)) => (*at, before.clone()),
+                    None => (self.started, Progress::default()),
+                };
+                let dt = now.duration_since(since).as_secs_f64().max(1e-9);
+                let steps = p.env_steps - before.env_steps;
+                let updates = p.updates - before.updates;
+                let utd = if steps > 0 {
+                    format!("{:.2}", updates as f64 / steps as f64)
+                } else {
+                    "-".to_owned()
+                };
+                let lag = &p.recent_lag;
+                let returns: Vec<String> = self
+                    .latest_returns
+                    .iter()
+                    .map(|r| format!("{r:.1}"))
+                    .collect();
+                println!(
+                    "[{:>8} env steps | {t:>7.1} s] {:.0} env steps/s, {:.0} updates/s ({:.0} samples/s), UTD {utd}, policy lag min/avg/max {}/{:.1}/{}, latest returns [{}]",
+                    p.env_steps,
+                    steps as f64 / dt,
+                    updates as f64 / dt,
+                    (updates as f64 * self.batch_size as f64) / dt,
+                    lag.min,
+                    lag.mean(),
+                    lag.max,
+                    returns.join(", ")
+                );
+                self.last = Some((now, (*p).clone()));
+            }
+        }
+    }
+}
+
+/// Writes `final_policy.bin` and `summary.json` and prints the closing lines.
+pub(crate) fn write_results(
+    run_dir: &Path,
+    config: &RunConfig,
+    spec: &EnvSpec,
+    outcome: &LearnerOutcome,
+    wall_s: f64,
+) -> Result<()> {
+    let start_steps = config.start_steps.unwrap_or(0);
+    let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
     let policy_bytes: Vec<u8> = outcome
         .final_policy
         .iter()
@@ -178,6 +338,17 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         "stopped_early": outcome.stopped_early,
         "evaluations": outcome.evaluations.iter().map(evaluation_json).collect::<Vec<_>>(),
         "rejected_batches": outcome.rejected_batches,
+        "single_process": config.single_process,
+        "actors": if config.single_process { 1 } else { config.actors },
+        "actor_failures": outcome.actor_failures,
+        "measured_utd": outcome.measured_utd(start_steps),
+        "target_utd": config.samples_per_insert / config.batch_size as f64,
+        "policy_lag": {
+            "min": outcome.policy_lag.min,
+            "mean": outcome.policy_lag.mean(),
+            "max": outcome.policy_lag.max,
+            "batches": outcome.policy_lag.batches,
+        },
         "policy_layout": expected.describe(),
         "policy_weights_fnv1a": format!("{:016x}", fnv1a(&policy_bytes)),
         "wall_s": wall_s,

@@ -35,8 +35,11 @@ fn learns_with(
         let seed_arg = seed.to_string();
         let steps_arg = steps.to_string();
         let threshold_arg = threshold.to_string();
+        // Threads, as these thresholds and CI times were set; tests/multiprocess.rs has the
+        // same TD3 threshold with two actor processes.
         let mut args = vec![
             "train",
+            "--single-process",
             "--run",
             run.to_str().unwrap(),
             "--env",

@@ -5,6 +5,7 @@
 
 mod config;
 mod config_diff;
+pub mod ipc;
 mod policy;
 mod seed;
 mod spec;

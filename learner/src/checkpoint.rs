@@ -629,7 +629,7 @@ mod tests {
     use crate::test_util::synthetic_replay;
     use crate::{build_agent, ReplayBuffer};
     use rand::Rng;
-    use sqt_common::{Algo, RunConfig};
+    use sqt_common::{Algo, Precision, RunConfig};
 
     fn scratch(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("sqt-ckpt-{name}-{}", std::process::id()));
@@ -689,7 +689,16 @@ mod tests {
     /// An agent and replay restored from a checkpoint train exactly like the originals.
     #[test]
     fn restored_agents_continue_bit_for_bit() {
-        for algo in [Algo::Td3, Algo::SqtTd3, Algo::Td7, Algo::SqtTd7] {
+        let algos = [Algo::Td3, Algo::SqtTd3, Algo::Td7, Algo::SqtTd7];
+        // bf16 too: frozen copies cache bf16 weights that must follow the loaded values.
+        for (algo, precision) in algos
+            .iter()
+            .flat_map(|&a| [(a, Precision::F32), (a, Precision::Bf16)])
+        {
+            let small = |algo, seed| RunConfig {
+                precision,
+                ..small(algo, seed)
+            };
             let config = small(algo, 1);
             let mut agent = build_agent(&config, 4, 2).unwrap();
             let mut replay = synthetic_replay(4, 2, 64, 3);

@@ -352,7 +352,7 @@ impl Agent for Td3 {
         replay.sample(&mut self.batch);
         let (critic_loss, mean_q, mean_penalty, mean_std) = self.critic_step(self.total_it);
         self.total_it += 1;
-        let actor_loss = if self.total_it % self.policy_freq == 0 {
+        let actor_loss = if self.total_it.is_multiple_of(self.policy_freq) {
             let loss = self.actor_step();
             self.update_targets();
             Some(loss)
@@ -420,6 +420,8 @@ impl Checkpointable for Td3 {
         self.critic_opt.load_state(r, "td3.critic_opt")?;
         self.noise_rng = r.rng("td3.noise_rng")?;
         self.total_it = r.u64("td3.total_it")?;
+        // bf16: the target critic's cached compute weights must follow the loaded values.
+        self.critic_target.refresh_compute_copies();
         Ok(())
     }
 }

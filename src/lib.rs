@@ -1,0 +1,18 @@
+//! The `sqt`, `sqt-learner` and `sqt-actor` commands as a library: argument types, training
+//! (single- or multi-process), process supervision, the learner and actor processes, run
+//! directories, recording, evaluation, plots and env checks. The binaries only parse arguments
+//! and map results to exit codes.
+
+pub mod actor_process;
+pub mod bench;
+pub mod cli;
+pub mod env_check;
+pub mod eval;
+pub mod export;
+pub mod learner_process;
+pub mod plot;
+pub mod progress;
+pub mod record;
+pub mod run_dir;
+pub mod supervise;
+pub mod train;
