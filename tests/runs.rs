@@ -198,7 +198,7 @@ fn a_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable() {
     assert_eq!(path, run.join(CHECKPOINT_FILE));
     let point = ResumePoint::of(&checkpoint).unwrap();
     assert!(
-        point.env_steps >= 200 && point.env_steps % 200 == 0,
+        point.env_steps >= 200 && point.env_steps.is_multiple_of(200),
         "{point:?}"
     );
     // Resume it to one more episode.

@@ -555,7 +555,10 @@ impl Learner<'_> {
     /// One training iteration, and a broadcast every `policy_every` of them.
     fn report_metrics(&self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
         let updates = self.agent.updates();
-        if let (Some(metrics), true) = (&self.outcome.last_metrics, updates % METRICS_EVERY == 0) {
+        if let (Some(metrics), true) = (
+            &self.outcome.last_metrics,
+            updates.is_multiple_of(METRICS_EVERY),
+        ) {
             on_event(&LearnerEvent::Metrics {
                 env_steps: self.outcome.env_steps,
                 updates,
