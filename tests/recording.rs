@@ -151,6 +151,8 @@ fn a_killed_runs_mcap_reads_up_to_its_last_chunk() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_sqt"))
         .args([
             "train",
+            // One process, so that the kill stops the writer itself.
+            "--single-process",
             "--run",
             run.to_str().unwrap(),
             "--steps",

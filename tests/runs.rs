@@ -15,6 +15,8 @@ use util::{fresh_dir, sqt_err, sqt_ok, summary};
 fn sync_args<'a>(algo: &'a str, run: &'a str, steps: &'a str) -> Vec<&'a str> {
     vec![
         "train",
+        // The threaded mode: it resumes, and a kill of `sqt` kills the whole run.
+        "--single-process",
         "--run",
         run,
         "--algo",
@@ -156,6 +158,7 @@ fn a_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable() {
         let mut child = Command::new(env!("CARGO_BIN_EXE_sqt"))
             .args([
                 "train",
+                "--single-process",
                 "--run",
                 run_s,
                 "--steps",

@@ -411,6 +411,12 @@ impl Learner<'_> {
         w.u64("learner.policy_version", o.policy_version);
         w.u64("learner.episodes", o.episodes);
         w.u64("learner.rejected_batches", o.rejected_batches);
+        w.u64("learner.actor_failures", o.actor_failures);
+        let lag = &o.policy_lag;
+        w.u64("learner.policy_lag.batches", lag.batches);
+        w.u64("learner.policy_lag.min", lag.min);
+        w.u64("learner.policy_lag.max", lag.max);
+        w.u64("learner.policy_lag.sum", lag.sum);
         w.u64("learner.next_request", self.next_request);
         w.bool("learner.allow_train", self.allow_train);
         w.u64("learner.evaluations", o.evaluations.len() as u64);
@@ -446,6 +452,13 @@ impl Learner<'_> {
         o.policy_version = r.u64("learner.policy_version")?;
         o.episodes = r.u64("learner.episodes")?;
         o.rejected_batches = r.u64("learner.rejected_batches")?;
+        o.actor_failures = r.u64("learner.actor_failures")?;
+        o.policy_lag = LagStats {
+            batches: r.u64("learner.policy_lag.batches")?,
+            min: r.u64("learner.policy_lag.min")?,
+            max: r.u64("learner.policy_lag.max")?,
+            sum: r.u64("learner.policy_lag.sum")?,
+        };
         self.next_request = r.u64("learner.next_request")?;
         self.allow_train = r.bool("learner.allow_train")?;
         o.evaluations.clear();
