@@ -10,7 +10,7 @@ use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
     PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig, TransitionBatch,
 };
-use sqt_envs::{make_env, Env, MakeEnvError, StepError};
+use sqt_envs::{make_env, Env, MakeEnvError, StepError, VecEnv, VecEnvError};
 
 use crate::evaluation::evaluate_policy;
 
@@ -26,6 +26,8 @@ pub struct ActorSettings {
     pub restart: u64,
     /// Task name.
     pub env: String,
+    /// Envs stepped together, each with its own seed stream (`envs_per_actor`, default 1).
+    pub envs_per_actor: usize,
     /// Run seed.
     pub seed: u64,
     /// Env steps of uniform random actions before the policy acts.
@@ -63,6 +65,7 @@ impl ActorSettings {
             actor_id,
             restart,
             env: config.env.clone(),
+            envs_per_actor: config.envs_per_actor,
             seed: config.seed,
             exploration_noise: config.exploration_noise,
             eval_episodes: config.eval_episodes,
@@ -84,6 +87,9 @@ pub enum ActorError {
     /// The task name is not registered, or its task file cannot be used.
     #[error(transparent)]
     MakeEnv(#[from] MakeEnvError),
+    /// The training envs cannot be built (or zero were asked for).
+    #[error(transparent)]
+    VecEnv(#[from] VecEnvError),
     /// The learner stopped answering or went away.
     #[error("actor {actor_id}: {source}")]
     Transport {
@@ -159,7 +165,10 @@ pub fn run_actor<T: ActorTransport>(
 struct Actor<'t, T> {
     transport: &'t mut T,
     settings: &'t ActorSettings,
-    env: Box<dyn Env>,
+    /// The training envs, stepped together.
+    envs: VecEnv,
+    /// Per training env: its episode and exploration noise.
+    slots: Vec<EnvSlot>,
     eval_env: Box<dyn Env>,
     spec: EnvSpec,
     rows: RowLayout,
@@ -167,7 +176,6 @@ struct Actor<'t, T> {
     /// The policy evaluations use when the learner sends one apart (TD7's checkpoint).
     eval_policy: Option<PolicyNet>,
     policy_version: u64,
-    noise_rng: ChaCha8Rng,
     noise: Normal<f64>,
     stats: ActorStats,
     pending: Vec<f32>,
@@ -179,9 +187,9 @@ struct Actor<'t, T> {
 
 impl<'t, T: ActorTransport> Actor<'t, T> {
     fn new(transport: &'t mut T, settings: &'t ActorSettings) -> Result<Self, ActorError> {
-        let env = make_env(&settings.env)?;
+        let envs = VecEnv::new(&settings.env, settings.envs_per_actor)?;
         let eval_env = make_env(&settings.env)?;
-        let spec = env.spec().clone();
+        let spec = envs.spec().clone();
         let id = settings.actor_id;
         let first = transport
             .wait_policy(0, settings.peer_timeout)
@@ -209,7 +217,14 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             act_dim: spec.act_dim,
         };
         Ok(Actor {
-            noise_rng: episode_noise_rng(settings, settings.first_episode),
+            slots: (0..envs.len())
+                .map(|i| EnvSlot {
+                    episode: settings.first_episode,
+                    episode_return: 0.0,
+                    episode_len: 0,
+                    noise_rng: episode_noise_rng(settings, i, settings.first_episode),
+                })
+                .collect(),
             noise: Normal::new(0.0, settings.exploration_noise)
                 .expect("exploration noise is finite and ≥ 0"),
             policy_version: first.version,
@@ -224,7 +239,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             },
             transport,
             settings,
-            env,
+            envs,
             eval_env,
             spec,
             rows,
@@ -241,18 +256,17 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
     }
 
     fn run(&mut self) -> Result<ActorStats, ActorError> {
-        let id = u64::from(self.settings.actor_id);
-        let mut episode = self.settings.first_episode;
-        let mut obs = self.env.reset(derive_seed(
-            self.settings.seed,
-            &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
-        ));
-        let (mut episode_return, mut episode_len) = (0.0f64, 0u32);
+        for i in 0..self.envs.len() {
+            let seed = self.episode_seed(i);
+            self.envs.reset(i, seed);
+        }
         let mut credits = 0u64;
         let mut credits_end_with_episode = false;
         let mut required_version = 0u64;
-        let mut normalized = vec![0.0f32; self.spec.act_dim];
-        let mut env_action = vec![0.0f32; self.spec.act_dim];
+        let (n, d, a) = (self.envs.len(), self.spec.obs_dim, self.spec.act_dim);
+        let mut obs = vec![0.0f32; n * d];
+        let mut normalized = vec![0.0f32; n * a];
+        let mut env_action = vec![0.0f32; n * a];
         loop {
             // Commands first: block when out of credits, otherwise just look.
             let control = if credits == 0 {
@@ -300,78 +314,109 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             }
 
             self.refresh_policy(required_version)?;
-            if !self.settings.random_until_episode_end {
-                self.random_phase = self.stats.env_steps < self.settings.start_steps;
-            }
-            if self.random_phase {
-                normalized
-                    .iter_mut()
-                    .for_each(|a| *a = self.noise_rng.random_range(-1.0..=1.0));
-            } else {
-                self.policy.act(&obs, &mut normalized);
-                for a in &mut normalized {
-                    *a = (f64::from(*a) + self.noise.sample(&mut self.noise_rng)).clamp(-1.0, 1.0)
-                        as f32;
+            // Each credit is one transition: with fewer credits than envs only the first
+            // `stepped` envs move, so the actor never takes more steps than it was granted.
+            let stepped = credits.min(n as u64) as usize;
+            obs[..stepped * d].copy_from_slice(&self.envs.observations()[..stepped * d]);
+            for i in 0..stepped {
+                if !self.settings.random_until_episode_end {
+                    self.random_phase =
+                        self.stats.env_steps + (i as u64) < self.settings.start_steps;
                 }
+                let action = &mut normalized[i * a..(i + 1) * a];
+                let rng = &mut self.slots[i].noise_rng;
+                if self.random_phase {
+                    action
+                        .iter_mut()
+                        .for_each(|x| *x = rng.random_range(-1.0..=1.0));
+                } else {
+                    self.policy.act(&obs[i * d..(i + 1) * d], action);
+                    for x in action.iter_mut() {
+                        *x = (f64::from(*x) + self.noise.sample(rng)).clamp(-1.0, 1.0) as f32;
+                    }
+                }
+                self.spec
+                    .action_from_normalized(action, &mut env_action[i * a..(i + 1) * a]);
             }
-            self.spec
-                .action_from_normalized(&normalized, &mut env_action);
-            let step = self
-                .env
-                .step(&env_action)
+            let steps = self
+                .envs
+                .step_first(stepped, &env_action[..stepped * a])
                 .map_err(|source| ActorError::Step {
                     actor_id: self.settings.actor_id,
                     source,
                 })?;
-            self.rows.push(
-                &mut self.pending,
-                &obs,
-                &normalized,
-                step.reward,
-                &step.obs,
-                step.terminated,
-                step.truncated,
-            );
-            self.pending_rows += 1;
-            self.stats.env_steps += 1;
-            credits -= 1;
-            episode_return += f64::from(step.reward);
-            episode_len += 1;
-            if step.terminated || step.truncated {
-                // TD7.py: `if t >= timesteps_before_training: allow_train = True` at an
-                // episode end, t the 0-based index of the step just taken.
-                if self.stats.env_steps > self.settings.start_steps {
-                    self.random_phase = false;
+            for (i, step) in steps.into_iter().enumerate() {
+                self.rows.push(
+                    &mut self.pending,
+                    &obs[i * d..(i + 1) * d],
+                    &normalized[i * a..(i + 1) * a],
+                    step.reward,
+                    &step.obs,
+                    step.terminated,
+                    step.truncated,
+                );
+                self.pending_rows += 1;
+                self.stats.env_steps += 1;
+                // Saturating: an episode-bound grant may have been dropped by an earlier env's
+                // episode end in this same round (one env per actor in that mode, see
+                // `RunConfig::validate`).
+                credits = credits.saturating_sub(1);
+                let slot = &mut self.slots[i];
+                slot.episode_return += f64::from(step.reward);
+                slot.episode_len += 1;
+                if step.terminated || step.truncated {
+                    self.end_episode(i)?;
+                    if credits_end_with_episode {
+                        credits = 0;
+                    }
                 }
-                self.flush()?;
-                let summary = EpisodeSummary {
-                    actor_id: self.settings.actor_id,
-                    episode_return,
-                    length: episode_len,
-                    policy_version: self.policy_version,
-                    env_steps: self.stats.env_steps,
-                };
-                self.transport
-                    .send_report(ActorReport::Episode(summary))
-                    .map_err(|e| self.transport_err(e))?;
-                self.stats.episodes += 1;
-                episode += 1;
-                if credits_end_with_episode {
-                    credits = 0;
+                if self.pending_rows >= self.settings.transitions_per_batch || credits == 0 {
+                    self.flush()?;
                 }
-                (episode_return, episode_len) = (0.0, 0);
-                self.noise_rng = episode_noise_rng(self.settings, episode);
-                obs = self.env.reset(derive_seed(
-                    self.settings.seed,
-                    &[EPISODE_SEED_STREAM, id, 0, self.settings.restart, episode],
-                ));
-            } else {
-                obs = step.obs;
-            }
-            if self.pending_rows >= self.settings.transitions_per_batch || credits == 0 {
-                self.flush()?;
             }
         }
+    }
+
+    /// The reset seed of env `i`'s current episode.
+    fn episode_seed(&self, i: usize) -> u64 {
+        derive_seed(
+            self.settings.seed,
+            &[
+                EPISODE_SEED_STREAM,
+                u64::from(self.settings.actor_id),
+                i as u64,
+                self.settings.restart,
+                self.slots[i].episode,
+            ],
+        )
+    }
+
+    /// Env `i`'s episode just ended: report it (after its transitions) and start the next.
+    fn end_episode(&mut self, i: usize) -> Result<(), ActorError> {
+        // TD7.py: `if t >= timesteps_before_training: allow_train = True` at an
+        // episode end, t the 0-based index of the step just taken.
+        if self.stats.env_steps > self.settings.start_steps {
+            self.random_phase = false;
+        }
+        self.flush()?;
+        let slot = &mut self.slots[i];
+        let summary = EpisodeSummary {
+            actor_id: self.settings.actor_id,
+            episode_return: slot.episode_return,
+            length: slot.episode_len,
+            policy_version: self.policy_version,
+            env_steps: self.stats.env_steps,
+        };
+        slot.episode += 1;
+        (slot.episode_return, slot.episode_len) = (0.0, 0);
+        slot.noise_rng = episode_noise_rng(self.settings, i, slot.episode);
+        self.transport
+            .send_report(ActorReport::Episode(summary))
+            .map_err(|e| self.transport_err(e))?;
+        self.stats.episodes += 1;
+        let seed = self.episode_seed(i);
+        self.envs.reset(i, seed);
+        Ok(())
     }
 
     /// Takes the newest published weights, waiting for `min_version` if the current ones are
@@ -451,18 +496,30 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
     }
 }
 
-/// The exploration RNG of training episode `episode`: one stream per episode, so an actor
-/// resumed at an episode boundary draws exactly what it would have drawn without the stop.
-fn episode_noise_rng(settings: &ActorSettings, episode: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(derive_seed(
-        settings.seed,
-        &[
-            NOISE_SEED_STREAM,
-            u64::from(settings.actor_id),
-            settings.restart,
-            episode,
-        ],
-    ))
+/// The exploration RNG of env `env_index`'s training episode `episode`: one stream per
+/// episode, so an actor resumed at an episode boundary draws exactly what it would have drawn
+/// without the stop. Env 0 keeps the path of a one-env actor (runs and checkpoints from before
+/// `envs_per_actor` replay unchanged); env `i > 0` appends its index.
+fn episode_noise_rng(settings: &ActorSettings, env_index: usize, episode: u64) -> ChaCha8Rng {
+    let path = [
+        NOISE_SEED_STREAM,
+        u64::from(settings.actor_id),
+        settings.restart,
+        episode,
+        env_index as u64,
+    ];
+    let path = if env_index == 0 { &path[..4] } else { &path[..] };
+    ChaCha8Rng::seed_from_u64(derive_seed(settings.seed, path))
+}
+
+/// One training env's episode in progress.
+struct EnvSlot {
+    /// Training episodes this env has started (its seeds derive from it).
+    episode: u64,
+    episode_return: f64,
+    episode_len: u32,
+    /// Exploration noise and random actions of this episode.
+    noise_rng: ChaCha8Rng,
 }
 
 /// Loads broadcast weights into `policy` (and the evaluation weights, if sent apart, into
@@ -593,5 +650,102 @@ mod tests {
         assert!(a[..200].iter().all(|&x| x != 0.0) && a[200..].iter().all(|&x| x == 0.0));
         let a = actions(Algo::Td7, 200, 600);
         assert!(a[..400].iter().all(|&x| x != 0.0) && a[400..].iter().all(|&x| x == 0.0));
+    }
+
+    /// Three envs on `pendulum` (200-step episodes) with grants of 7, 5 and 591 credits: a
+    /// grant that is not a multiple of 3 steps only the first envs of its last round, so the
+    /// rows run env 0, 1, 2, 0, 1, 2, 0 | 0, 1, 2, 0, 1 | 0, 1, 2, … and each env's rows chain
+    /// (a row's observation is its env's previous next-observation, or the reset of its next
+    /// episode from that env's own seed).
+    #[test]
+    fn several_envs_step_with_their_own_seeds_and_never_past_the_credits() {
+        let config = RunConfig {
+            envs_per_actor: 3,
+            hidden_dim: 8,
+            ..RunConfig::default()
+        };
+        let spec = make_env("pendulum").unwrap().spec().clone();
+        let settings = ActorSettings::from_config(&config, &spec, 0, 0);
+        let (mut learner, mut actors) = in_process(1);
+        let layout = settings.policy_layout.clone();
+        learner.publish_policy(PolicyMessage {
+            version: 0,
+            learner_step: 0,
+            layout_hash: layout.layout_hash(),
+            weights: Arc::new(vec![0.0; layout.num_params()]),
+            eval_weights: None,
+        });
+        let mut actor_end = actors.pop().unwrap();
+        let actor_settings = settings.clone();
+        let actor = std::thread::spawn(move || run_actor(&mut actor_end, &actor_settings));
+        let rows = RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        };
+        let reset_obs = |env: u64, episode: u64| {
+            make_env("pendulum")
+                .unwrap()
+                .reset(derive_seed(0, &[EPISODE_SEED_STREAM, 0, env, 0, episode]))
+        };
+        let mut next_obs: Vec<Vec<f32>> = (0..3).map(|i| reset_obs(i, 0)).collect();
+        assert!(next_obs[0] != next_obs[1] && next_obs[1] != next_obs[2]);
+        let mut episodes_started = [0u64; 3];
+        let mut summaries = Vec::new();
+        let mut received = 0u64;
+        for grant in [7u64, 5, 591] {
+            learner
+                .send_control(
+                    0,
+                    Control::Credits {
+                        steps: grant,
+                        min_policy_version: 0,
+                        episode_bound: false,
+                    },
+                )
+                .unwrap();
+            let mut in_grant = 0u64;
+            while in_grant < grant {
+                match learner.recv(Duration::from_secs(30)).unwrap() {
+                    Some(Incoming::Transitions(b)) => {
+                        for row in b.rows.chunks_exact(rows.row_len()) {
+                            let env = (in_grant % 3) as usize;
+                            assert_eq!(
+                                row[..spec.obs_dim],
+                                next_obs[env][..],
+                                "row {received}, env {env}"
+                            );
+                            next_obs[env] = row[rows.next_obs()..rows.terminated()].to_vec();
+                            if row[rows.truncated()] == 1.0 || row[rows.terminated()] == 1.0 {
+                                episodes_started[env] += 1;
+                                next_obs[env] = reset_obs(env as u64, episodes_started[env]);
+                            }
+                            in_grant += 1;
+                            received += 1;
+                        }
+                    }
+                    Some(Incoming::Report(ActorReport::Episode(e))) => summaries.push(e),
+                    _ => {}
+                }
+            }
+            assert_eq!(in_grant, grant, "an actor must not step past its credits");
+        }
+        // Let the last reports arrive, and check no transition beyond the credits does.
+        while let Some(m) = learner.recv(Duration::from_millis(200)).unwrap() {
+            match m {
+                Incoming::Report(ActorReport::Episode(e)) => summaries.push(e),
+                Incoming::Transitions(b) => panic!("{} rows past the credits", b.rows.len()),
+                _ => {}
+            }
+        }
+        learner.send_control(0, Control::Stop).unwrap();
+        let stats = actor.join().unwrap().unwrap();
+        assert_eq!(stats.env_steps, 603);
+        // Env 0 and 1 took 202 and 201 steps, env 2 exactly 200: one episode each.
+        assert_eq!(episodes_started, [1, 1, 1]);
+        assert_eq!(stats.episodes, 3);
+        assert_eq!(summaries.len(), 3);
+        assert!(summaries.iter().all(|e| e.length == 200), "{summaries:?}");
+        let returns: Vec<f64> = summaries.iter().map(|e| e.episode_return).collect();
+        assert!(returns[0] != returns[1] && returns[1] != returns[2], "{returns:?}");
     }
 }

@@ -225,6 +225,10 @@ run_config! {
     /// Actor processes of a multi-process run (default 1; `single_process` runs one actor).
     #[arg(value_parser = parse_positive_usize)]
     actors: usize = 1;
+    /// Envs each actor steps together, each with its own seed, episodes and exploration noise
+    /// (default 1). Not with `sync`, nor with TD7's episodic training (`use_checkpoints`).
+    #[arg(value_parser = parse_positive_usize)]
+    envs_per_actor: usize = 1;
     /// Times `sqt train` restarts a crashed actor process before giving up on it (default 3).
     max_actor_restarts: u64 = 3;
     /// Step-locked run: exactly one update per env step after start-up and fixed thread counts,
@@ -467,6 +471,25 @@ impl RunConfig {
             "actors",
             self.actors,
             "must be 1 with `sync` (a step-locked run has one actor)",
+        )?;
+        check(
+            self.envs_per_actor > 0,
+            "envs_per_actor",
+            self.envs_per_actor,
+            "must be at least 1",
+        )?;
+        check(
+            !self.sync || self.envs_per_actor == 1,
+            "envs_per_actor",
+            self.envs_per_actor,
+            "must be 1 with `sync` (a step-locked run steps one env); drop `--sync` or the flag",
+        )?;
+        check(
+            !(self.algo.is_td7() && self.use_checkpoints) || self.envs_per_actor == 1,
+            "envs_per_actor",
+            self.envs_per_actor,
+            "must be 1 for TD7 with `use_checkpoints` (it trains on one episode's credits at a \
+             time); set `--use-checkpoints false` or use 1 env per actor",
         )?;
         check(
             self.batch_size > 0,
@@ -758,6 +781,44 @@ mod tests {
         assert!(err.contains("sac"), "{err}");
         let err = RunConfig::from_toml_str("steps = = 3").unwrap_err();
         assert!(err.contains("line 1"), "{err}");
+    }
+
+    #[test]
+    fn several_envs_per_actor_are_refused_where_credits_cannot_follow_them() {
+        let several = RunConfig {
+            envs_per_actor: 3,
+            ..RunConfig::default()
+        };
+        several.validate().unwrap();
+        for (c, needle) in [
+            (
+                RunConfig {
+                    sync: true,
+                    ..several.clone()
+                },
+                "--sync",
+            ),
+            (
+                RunConfig {
+                    algo: Algo::Td7,
+                    ..several.clone()
+                },
+                "use-checkpoints",
+            ),
+        ] {
+            let err = c.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("envs_per_actor") && err.contains(needle),
+                "{err}"
+            );
+        }
+        RunConfig {
+            algo: Algo::SqtTd7,
+            use_checkpoints: false,
+            ..several
+        }
+        .validate()
+        .unwrap();
     }
 
     #[test]

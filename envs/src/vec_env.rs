@@ -89,25 +89,35 @@ impl VecEnv {
     /// [`StepError`] (naming the task) if `actions` has the wrong length, holds a NaN or
     /// infinite value, or an env has no live episode; then no env is stepped.
     pub fn step(&mut self, actions: &[f32]) -> Result<Vec<Step>, StepError> {
+        self.step_first(self.envs.len(), actions)
+    }
+
+    /// Steps envs `0..k` only, env `i` with `actions[i·act_dim..]` (`actions` holds `k`
+    /// actions); the others keep their state. An actor with fewer credits than envs steps
+    /// this way, so it never takes more env steps than it was granted.
+    ///
+    /// # Errors
+    /// As [`VecEnv::step`], for the first `k` envs; also if `k > len()`.
+    pub fn step_first(&mut self, k: usize, actions: &[f32]) -> Result<Vec<Step>, StepError> {
         let (n, a) = (self.envs.len(), self.spec.act_dim);
-        if actions.len() != n * a {
+        if k > n || actions.len() != k * a {
             return Err(StepError::WrongActionDim {
                 env: format!("{} ×{n}", self.spec.name),
-                expected: n * a,
+                expected: k.min(n) * a,
                 got: actions.len(),
             });
         }
         for chunk in actions.chunks(a) {
             check_action(&self.spec, chunk)?;
         }
-        if self.live.iter().any(|l| !l) {
+        if self.live[..k].iter().any(|l| !l) {
             return Err(StepError::NeedsReset {
                 env: self.spec.name.clone(),
             });
         }
         let d = self.spec.obs_dim;
-        let mut steps = Vec::with_capacity(n);
-        for (i, env) in self.envs.iter_mut().enumerate() {
+        let mut steps = Vec::with_capacity(k);
+        for (i, env) in self.envs[..k].iter_mut().enumerate() {
             let s = env.step(&actions[i * a..(i + 1) * a])?;
             self.obs[i * d..(i + 1) * d].copy_from_slice(&s.obs);
             self.live[i] = !(s.terminated || s.truncated);
@@ -166,5 +176,11 @@ mod tests {
         assert_eq!(v.observations(), &before[..]);
         assert_eq!(v.step(&[0.5, -0.5]).unwrap().len(), 2);
         assert_ne!(v.observations(), &before[..]);
+        // Only the first env moves; one action for two envs is refused by `step` alone.
+        let before = v.observations().to_vec();
+        assert_eq!(v.step_first(1, &[0.5]).unwrap().len(), 1);
+        assert_ne!(v.observations()[..3], before[..3]);
+        assert_eq!(v.observations()[3..], before[3..]);
+        assert!(v.step_first(3, &[0.0; 3]).is_err());
     }
 }
