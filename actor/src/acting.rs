@@ -267,6 +267,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         let mut obs = vec![0.0f32; n * d];
         let mut normalized = vec![0.0f32; n * a];
         let mut env_action = vec![0.0f32; n * a];
+        let mut next_env = 0usize;
         loop {
             // Commands first: block when out of credits, otherwise just look.
             let control = if credits == 0 {
@@ -314,42 +315,48 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             }
 
             self.refresh_policy(required_version)?;
-            // Each credit is one transition: with fewer credits than envs only the first
-            // `stepped` envs move, so the actor never takes more steps than it was granted.
+            // Each credit is one transition: with fewer credits than envs only `stepped` envs
+            // move, from `next_env` on (round robin), so the actor never takes more steps than
+            // it was granted and every env gets its turn however the credits come.
             let stepped = credits.min(n as u64) as usize;
-            obs[..stepped * d].copy_from_slice(&self.envs.observations()[..stepped * d]);
-            for i in 0..stepped {
+            let order: Vec<usize> = (0..stepped).map(|j| (next_env + j) % n).collect();
+            for (j, &i) in order.iter().enumerate() {
+                obs[j * d..(j + 1) * d]
+                    .copy_from_slice(&self.envs.observations()[i * d..(i + 1) * d]);
+            }
+            for (j, &i) in order.iter().enumerate() {
                 if !self.settings.random_until_episode_end {
                     self.random_phase =
-                        self.stats.env_steps + (i as u64) < self.settings.start_steps;
+                        self.stats.env_steps + (j as u64) < self.settings.start_steps;
                 }
-                let action = &mut normalized[i * a..(i + 1) * a];
+                let action = &mut normalized[j * a..(j + 1) * a];
                 let rng = &mut self.slots[i].noise_rng;
                 if self.random_phase {
                     action
                         .iter_mut()
                         .for_each(|x| *x = rng.random_range(-1.0..=1.0));
                 } else {
-                    self.policy.act(&obs[i * d..(i + 1) * d], action);
+                    self.policy.act(&obs[j * d..(j + 1) * d], action);
                     for x in action.iter_mut() {
                         *x = (f64::from(*x) + self.noise.sample(rng)).clamp(-1.0, 1.0) as f32;
                     }
                 }
                 self.spec
-                    .action_from_normalized(action, &mut env_action[i * a..(i + 1) * a]);
+                    .action_from_normalized(action, &mut env_action[j * a..(j + 1) * a]);
             }
             let steps = self
                 .envs
-                .step_first(stepped, &env_action[..stepped * a])
+                .step_from(next_env, stepped, &env_action[..stepped * a])
                 .map_err(|source| ActorError::Step {
                     actor_id: self.settings.actor_id,
                     source,
                 })?;
-            for (i, step) in steps.into_iter().enumerate() {
+            next_env = (next_env + stepped) % n;
+            for ((j, step), &i) in steps.into_iter().enumerate().zip(&order) {
                 self.rows.push(
                     &mut self.pending,
-                    &obs[i * d..(i + 1) * d],
-                    &normalized[i * a..(i + 1) * a],
+                    &obs[j * d..(j + 1) * d],
+                    &normalized[j * a..(j + 1) * a],
                     step.reward,
                     &step.obs,
                     step.terminated,
@@ -508,7 +515,11 @@ fn episode_noise_rng(settings: &ActorSettings, env_index: usize, episode: u64) -
         episode,
         env_index as u64,
     ];
-    let path = if env_index == 0 { &path[..4] } else { &path[..] };
+    let path = if env_index == 0 {
+        &path[..4]
+    } else {
+        &path[..]
+    };
     ChaCha8Rng::seed_from_u64(derive_seed(settings.seed, path))
 }
 
@@ -653,8 +664,9 @@ mod tests {
     }
 
     /// Three envs on `pendulum` (200-step episodes) with grants of 7, 5 and 591 credits: a
-    /// grant that is not a multiple of 3 steps only the first envs of its last round, so the
-    /// rows run env 0, 1, 2, 0, 1, 2, 0 | 0, 1, 2, 0, 1 | 0, 1, 2, … and each env's rows chain
+    /// grant that is not a multiple of 3 ends in a short round and the next one continues
+    /// where it stopped, so the rows run env 0, 1, 2, 0, 1, 2, … throughout and each env's rows
+    /// chain
     /// (a row's observation is its env's previous next-observation, or the reset of its next
     /// episode from that env's own seed).
     #[test]
@@ -708,7 +720,7 @@ mod tests {
                 match learner.recv(Duration::from_secs(30)).unwrap() {
                     Some(Incoming::Transitions(b)) => {
                         for row in b.rows.chunks_exact(rows.row_len()) {
-                            let env = (in_grant % 3) as usize;
+                            let env = (received % 3) as usize;
                             assert_eq!(
                                 row[..spec.obs_dim],
                                 next_obs[env][..],
@@ -740,12 +752,15 @@ mod tests {
         learner.send_control(0, Control::Stop).unwrap();
         let stats = actor.join().unwrap().unwrap();
         assert_eq!(stats.env_steps, 603);
-        // Env 0 and 1 took 202 and 201 steps, env 2 exactly 200: one episode each.
+        // Each env took 201 steps: one episode each.
         assert_eq!(episodes_started, [1, 1, 1]);
         assert_eq!(stats.episodes, 3);
         assert_eq!(summaries.len(), 3);
         assert!(summaries.iter().all(|e| e.length == 200), "{summaries:?}");
         let returns: Vec<f64> = summaries.iter().map(|e| e.episode_return).collect();
-        assert!(returns[0] != returns[1] && returns[1] != returns[2], "{returns:?}");
+        assert!(
+            returns[0] != returns[1] && returns[1] != returns[2],
+            "{returns:?}"
+        );
     }
 }

@@ -89,20 +89,27 @@ impl VecEnv {
     /// [`StepError`] (naming the task) if `actions` has the wrong length, holds a NaN or
     /// infinite value, or an env has no live episode; then no env is stepped.
     pub fn step(&mut self, actions: &[f32]) -> Result<Vec<Step>, StepError> {
-        self.step_first(self.envs.len(), actions)
+        self.step_from(0, self.envs.len(), actions)
     }
 
-    /// Steps envs `0..k` only, env `i` with `actions[i·act_dim..]` (`actions` holds `k`
-    /// actions); the others keep their state. An actor with fewer credits than envs steps
-    /// this way, so it never takes more env steps than it was granted.
+    /// Steps `k` envs from env `start` on, wrapping round (`start`, `start + 1`, … mod
+    /// `len()`), the `j`-th of them with `actions[j·act_dim..]`; returns their steps in that
+    /// order, and the other envs keep their state. An actor with fewer credits than envs steps
+    /// this way, continuing where its last short round stopped, so it never takes more steps
+    /// than it was granted and every env gets its turn.
     ///
     /// # Errors
-    /// As [`VecEnv::step`], for the first `k` envs; also if `k > len()`.
-    pub fn step_first(&mut self, k: usize, actions: &[f32]) -> Result<Vec<Step>, StepError> {
+    /// As [`VecEnv::step`], for the envs stepped; also if `k > len()` or `start >= len()`.
+    pub fn step_from(
+        &mut self,
+        start: usize,
+        k: usize,
+        actions: &[f32],
+    ) -> Result<Vec<Step>, StepError> {
         let (n, a) = (self.envs.len(), self.spec.act_dim);
-        if k > n || actions.len() != k * a {
+        if k > n || start >= n || actions.len() != k * a {
             return Err(StepError::WrongActionDim {
-                env: format!("{} ×{n}", self.spec.name),
+                env: format!("{} ×{n} (from env {start})", self.spec.name),
                 expected: k.min(n) * a,
                 got: actions.len(),
             });
@@ -110,15 +117,16 @@ impl VecEnv {
         for chunk in actions.chunks(a) {
             check_action(&self.spec, chunk)?;
         }
-        if self.live[..k].iter().any(|l| !l) {
+        let order = (0..k).map(|j| (start + j) % n);
+        if order.clone().any(|i| !self.live[i]) {
             return Err(StepError::NeedsReset {
                 env: self.spec.name.clone(),
             });
         }
         let d = self.spec.obs_dim;
         let mut steps = Vec::with_capacity(k);
-        for (i, env) in self.envs[..k].iter_mut().enumerate() {
-            let s = env.step(&actions[i * a..(i + 1) * a])?;
+        for (j, i) in order.enumerate() {
+            let s = self.envs[i].step(&actions[j * a..(j + 1) * a])?;
             self.obs[i * d..(i + 1) * d].copy_from_slice(&s.obs);
             self.live[i] = !(s.terminated || s.truncated);
             steps.push(s);
@@ -176,11 +184,12 @@ mod tests {
         assert_eq!(v.observations(), &before[..]);
         assert_eq!(v.step(&[0.5, -0.5]).unwrap().len(), 2);
         assert_ne!(v.observations(), &before[..]);
-        // Only the first env moves; one action for two envs is refused by `step` alone.
+        // A round from env 1 moves only env 1; out-of-range rounds are refused.
         let before = v.observations().to_vec();
-        assert_eq!(v.step_first(1, &[0.5]).unwrap().len(), 1);
-        assert_ne!(v.observations()[..3], before[..3]);
-        assert_eq!(v.observations()[3..], before[3..]);
-        assert!(v.step_first(3, &[0.0; 3]).is_err());
+        assert_eq!(v.step_from(1, 1, &[0.5]).unwrap().len(), 1);
+        assert_eq!(v.observations()[..3], before[..3]);
+        assert_ne!(v.observations()[3..], before[3..]);
+        assert!(v.step_from(0, 3, &[0.0; 3]).is_err());
+        assert!(v.step_from(2, 1, &[0.0]).is_err());
     }
 }
