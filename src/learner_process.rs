@@ -7,11 +7,14 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use sqt_common::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::{RowLayout, RunConfig};
-use sqt_learner::run_learner;
+use sqt_learner::{run_learner_from, LearnerStart};
 
 use crate::cli::LearnerArgs;
 use crate::run_dir::RunDir;
-use crate::train::{build_checked_agent, resolve, write_results, EventPrinter, RunOutputs};
+use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
+use crate::train::{
+    build_checked_agent, resolve, stopped_by_signal_error, write_results, EventPrinter, RunOutputs,
+};
 
 /// Runs the learner process.
 ///
@@ -74,13 +77,20 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     };
     let mut outputs = RunOutputs::new(&run, &config, layout.clone())?;
     let mut printer = EventPrinter::new(&config);
+    // The supervisor's SIGTERM (or a Ctrl-C of a learner started by hand) stops the run at the
+    // next safe point with a final checkpoint and summary.
+    stop_signal::install(SecondSignal::Exit);
     let started = Instant::now();
-    let outcome = run_learner(
+    let outcome = run_learner_from(
         &mut transport,
         agent.as_mut(),
         &config,
         config.start_steps.unwrap_or(0),
         u64::from(spec.max_episode_steps),
+        LearnerStart {
+            checkpoint: None,
+            stop: Some(&STOP_REQUESTED),
+        },
         &mut |e| {
             outputs.on_event(e);
             printer.show(e);
@@ -92,5 +102,5 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
     // exits right after sending can lose the sample).
     std::thread::sleep(std::time::Duration::from_millis(200));
-    Ok(())
+    stopped_by_signal_error(&args.run, &outcome)
 }

@@ -14,5 +14,6 @@ pub mod plot;
 pub mod progress;
 pub mod record;
 pub mod run_dir;
+pub mod stop_signal;
 pub mod supervise;
 pub mod train;

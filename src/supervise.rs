@@ -3,34 +3,21 @@
 //! bounded budget, and stop everything and remove the run's shared memory on Ctrl-C or SIGTERM.
 //!
 //! The supervisor owns SIGINT/SIGTERM: the children run in their own process group (a terminal's
-//! Ctrl-C reaches only the supervisor) with iceoryx2's signal handling off, and the supervisor
-//! stops them.
+//! Ctrl-C reaches only the supervisor) with iceoryx2's signal handling off. On the first signal
+//! the supervisor sends SIGTERM to the learner, which stops at its next safe point, writes its
+//! final checkpoint and summary and tells the actors to stop; a second signal (or a learner that
+//! does not exit within the peer timeout) kills every child at once.
 
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
-use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use sqt_common::ipc::IpcDomain;
 use sqt_common::RunConfig;
 
-/// The signal that asked the supervisor to stop (0: none yet).
-static STOP_SIGNAL: AtomicI32 = AtomicI32::new(0);
-
-extern "C" fn on_stop_signal(signal: libc::c_int) {
-    STOP_SIGNAL.store(signal, Ordering::SeqCst);
-}
-
-fn install_signal_handlers() {
-    let handler = on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, handler);
-        libc::signal(libc::SIGTERM, handler);
-    }
-}
+use crate::stop_signal::{self, SecondSignal};
 
 /// How long actors get to exit after the learner did before they are killed.
 const ACTOR_GRACE: Duration = Duration::from_secs(10);
@@ -102,7 +89,7 @@ impl Children {
 /// A child that cannot start, a learner that fails, every actor failing beyond its restart
 /// budget, or a stop signal.
 pub fn supervise(run_dir: &Path, config: &RunConfig) -> Result<()> {
-    install_signal_handlers();
+    stop_signal::install(SecondSignal::Flag);
     let domain = IpcDomain::for_run_dir(run_dir)?;
     // The run directory is new, so anything under its prefix is left over from a crash.
     domain.remove_all();
@@ -136,6 +123,16 @@ pub fn supervise(run_dir: &Path, config: &RunConfig) -> Result<()> {
     }
     domain.remove_all();
     let status = result?;
+    if let Some(signal) = stop_signal::first_signal() {
+        if run_dir.join("summary.json").exists() {
+            record_restarts(run_dir, &children.restarts)?;
+        }
+        bail!(
+            "stopped by {}: the learner wrote its final checkpoint and summary.json (stopped_by_signal: true) in {}, the actors are stopped and the run's shared memory is removed",
+            stop_signal::signal_name(signal),
+            run_dir.display()
+        );
+    }
     if !status.success() {
         bail!("the learner exited with {status}; see its error above");
     }
@@ -148,15 +145,30 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
     for id in 0..config.actors {
         children.spawn_actor(id)?;
     }
+    // When the learner must have exited after it was asked to stop.
+    let mut stop_deadline: Option<Instant> = None;
     let status = loop {
-        let signal = STOP_SIGNAL.load(Ordering::SeqCst);
-        if signal != 0 {
-            bail!(
-                "stopped by signal {signal}: stopped the learner and the actors and removed the run's shared memory; the run directory has no summary"
-            );
+        if stop_signal::second_signal() {
+            bail!("stopped by a second signal: killed the learner and the actors at once and removed the run's shared memory; the latest periodic checkpoint is kept");
         }
         if let Some(status) = children.learner.try_wait()? {
             break status;
+        }
+        if let Some(deadline) = stop_deadline {
+            if Instant::now() >= deadline {
+                bail!("the learner did not stop within {:.0} s of SIGTERM; killed it and the actors (the latest periodic checkpoint is kept)", config.peer_timeout_s + TERM_GRACE.as_secs_f64());
+            }
+        } else if let Some(signal) = stop_signal::first_signal() {
+            eprintln!(
+                "sqt train: {}: stopping at the next safe point with a final checkpoint (press Ctrl-C again to kill at once)",
+                stop_signal::signal_name(signal)
+            );
+            // SAFETY: plain kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(children.learner.id() as libc::pid_t, libc::SIGTERM);
+            }
+            stop_deadline =
+                Some(Instant::now() + Duration::from_secs_f64(config.peer_timeout_s) + TERM_GRACE);
         }
         let mut running = 0;
         for id in 0..config.actors {
@@ -170,6 +182,10 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
             children.actors[id] = None;
             if status.success() {
                 // Stopped by the learner: the run is ending.
+                continue;
+            }
+            if stop_deadline.is_some() {
+                // Stopping: a failing actor is not restarted.
                 continue;
             }
             if children.restarts[id] < config.max_actor_restarts {
@@ -187,7 +203,8 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
                 );
             }
         }
-        if running == 0 && children.actors.iter().all(Option::is_none) {
+        // While stopping, the actors leave on the learner's Stop before the learner is done.
+        if running == 0 && children.actors.iter().all(Option::is_none) && stop_deadline.is_none() {
             if let Some(status) = children.learner.try_wait()? {
                 break status;
             }

@@ -16,13 +16,15 @@ use sqt_common::transport::in_process;
 use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_learner::{
-    build_agent, run_learner_from, Agent, LearnerEvent, LearnerOutcome, Progress, ResumePoint,
+    build_agent, run_learner_from, Agent, LearnerEvent, LearnerOutcome, LearnerStart, Progress,
+    ResumePoint,
 };
 
 use crate::cli::TrainArgs;
 use crate::progress::ProgressDisplay;
 use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest};
+use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
 
 /// Runs `sqt train`.
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -99,6 +101,7 @@ fn train_in_process(run: &RunDir, config: &RunConfig, spec: &EnvSpec) -> Result<
         );
     }
     let mut agent = build_checked_agent(config, spec)?;
+    stop_signal::install(SecondSignal::Exit);
     let start_steps = config.start_steps.unwrap_or(0);
     let settings = ActorSettings {
         first_episode: resume_point.episodes,
@@ -141,7 +144,10 @@ fn train_in_process(run: &RunDir, config: &RunConfig, spec: &EnvSpec) -> Result<
             config,
             start_steps,
             u64::from(spec.max_episode_steps),
-            run.resume.as_ref(),
+            LearnerStart {
+                checkpoint: run.resume.as_ref(),
+                stop: Some(&STOP_REQUESTED),
+            },
             &mut on_event,
         );
         (outcome, actor.join())
@@ -155,7 +161,24 @@ fn train_in_process(run: &RunDir, config: &RunConfig, spec: &EnvSpec) -> Result<
     let outcome = outcome?;
     actor_stats?;
     outputs.finish()?;
-    write_results(&run.path, config, spec, &outcome, wall_s)
+    write_results(&run.path, config, spec, &outcome, wall_s)?;
+    stopped_by_signal_error(&run.path, &outcome)
+}
+
+/// The error a run stopped by a signal ends with (after its checkpoint and summary are written).
+pub(crate) fn stopped_by_signal_error(run_dir: &Path, outcome: &LearnerOutcome) -> Result<()> {
+    if outcome.stopped_by_signal {
+        let signal =
+            stop_signal::first_signal().map_or("a signal".to_owned(), stop_signal::signal_name);
+        bail!(
+            "stopped by {signal} at {} env steps ({} updates): the checkpoint and summary.json (stopped_by_signal: true) are in {}; run `sqt train --run {}` again to resume",
+            outcome.env_steps,
+            outcome.updates,
+            run_dir.display(),
+            run_dir.display()
+        );
+    }
+    Ok(())
 }
 
 /// What a run's learner keeps besides the summary, in either mode: the run.mcap recording
@@ -312,9 +335,12 @@ pub(crate) fn write_results(
         .collect();
     fs::write(run_dir.join("final_policy.bin"), &policy_bytes)
         .context("writing final_policy.bin")?;
-    let final_eval = outcome
-        .final_evaluation()
-        .context("the run ended without an evaluation")?;
+    // A run stopped by a signal may stop before its first evaluation is in.
+    let final_eval = match outcome.final_evaluation() {
+        Some(e) => Some(e),
+        None if outcome.stopped_by_signal => None,
+        None => bail!("the run ended without an evaluation"),
+    };
     let summary = json!({
         "env": config.env,
         "algo": config.algo.name(),
@@ -331,11 +357,12 @@ pub(crate) fn write_results(
         "env_steps": outcome.env_steps,
         "updates": outcome.updates,
         "episodes": outcome.episodes,
-        "final_eval_return": final_eval.mean(),
-        "final_eval_min": final_eval.min(),
-        "final_eval_max": final_eval.max(),
+        "final_eval_return": final_eval.map(EvaluationReport::mean),
+        "final_eval_min": final_eval.map(EvaluationReport::min),
+        "final_eval_max": final_eval.map(EvaluationReport::max),
         "best_eval_return": outcome.best_eval_return(),
         "stopped_early": outcome.stopped_early,
+        "stopped_by_signal": outcome.stopped_by_signal,
         "evaluations": outcome.evaluations.iter().map(evaluation_json).collect::<Vec<_>>(),
         "rejected_batches": outcome.rejected_batches,
         "single_process": config.single_process,
@@ -359,7 +386,12 @@ pub(crate) fn write_results(
         fs::File::create(run_dir.join("summary.json")).context("writing summary.json")?;
     writeln!(file, "{}", serde_json::to_string_pretty(&summary)?)?;
     println!(
-        "done: {} env steps, {} updates in {:.1} s ({:.0} updates/s){}",
+        "{}: {} env steps, {} updates in {:.1} s ({:.0} updates/s){}",
+        if outcome.stopped_by_signal {
+            "stopped"
+        } else {
+            "done"
+        },
         outcome.env_steps,
         outcome.updates,
         wall_s,
@@ -370,7 +402,14 @@ pub(crate) fn write_results(
             ""
         }
     );
-    println!("final evaluation return: {:.2}", final_eval.mean());
+    if let Some(e) = final_eval {
+        let which = if outcome.stopped_by_signal {
+            "latest"
+        } else {
+            "final"
+        };
+        println!("{which} evaluation return: {:.2}", e.mean());
+    }
     Ok(())
 }
 

@@ -2,6 +2,7 @@
 //! limiter allows, broadcast weights, and run the evaluation schedule. It knows the actors only
 //! through [`LearnerTransport`], so the same loop serves threads and processes.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
@@ -202,6 +203,8 @@ pub struct LearnerOutcome {
     pub policy_lag: LagStats,
     /// Actor failures the run went on after.
     pub actor_failures: u64,
+    /// Whether [`LearnerStart::stop`] ended the run before `config.steps`.
+    pub stopped_by_signal: bool,
 }
 
 impl LearnerOutcome {
@@ -288,12 +291,23 @@ pub fn run_learner<T: LearnerTransport>(
         config,
         start_steps,
         episode_limit,
-        None,
+        LearnerStart::default(),
         on_event,
     )
 }
 
-/// [`run_learner`], resuming from `checkpoint` if one is given: agent, counters, evaluations so
+/// Where [`run_learner_from`] starts and what may end it early.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LearnerStart<'a> {
+    /// The checkpoint to resume from.
+    pub checkpoint: Option<&'a StateReader>,
+    /// Set (by a signal handler) to stop at the next safe point: between updates, before the
+    /// next credit. The run then ends with its final checkpoint and no final evaluation, and
+    /// [`LearnerOutcome::stopped_by_signal`] is set.
+    pub stop: Option<&'a AtomicBool>,
+}
+
+/// [`run_learner`], resuming from `start.checkpoint` if one is given: agent, counters, evaluations so
 /// far and (if it holds one) the replay come back as they were; the step-0 evaluation is not
 /// repeated. The actors must start at [`ResumePoint::of`] the same checkpoint. A `--sync` run
 /// resumed from a checkpoint with its replay continues exactly as if it had not stopped
@@ -308,7 +322,7 @@ pub fn run_learner_from<T: LearnerTransport>(
     config: &RunConfig,
     start_steps: u64,
     episode_limit: u64,
-    checkpoint: Option<&StateReader>,
+    start: LearnerStart<'_>,
     on_event: &mut dyn FnMut(&LearnerEvent<'_>),
 ) -> Result<LearnerOutcome, LearnerError> {
     let layout = agent.policy_layout();
@@ -338,10 +352,11 @@ pub fn run_learner_from<T: LearnerTransport>(
         actors: vec![ActorCredits::default(); transport.num_actors()],
         recent_lag: LagStats::default(),
         last_progress: Instant::now(),
+        stop: start.stop,
         config,
         agent,
     };
-    if let Some(c) = checkpoint {
+    if let Some(c) = start.checkpoint {
         learner.load_state(c)?;
     }
     learner.publish(transport);
@@ -389,6 +404,8 @@ struct Learner<'a> {
     /// Lag since the last progress event.
     recent_lag: LagStats,
     last_progress: Instant,
+    /// Set when the run must stop at the next safe point.
+    stop: Option<&'a AtomicBool>,
 }
 
 /// What the learner knows about one actor's credits.
@@ -508,6 +525,14 @@ impl Learner<'_> {
 }
 
 impl Learner<'_> {
+    /// Whether the stop flag is set; records it in the outcome.
+    fn stop_requested(&mut self) -> bool {
+        if self.stop.is_some_and(|s| s.load(Ordering::SeqCst)) {
+            self.outcome.stopped_by_signal = true;
+        }
+        self.outcome.stopped_by_signal
+    }
+
     fn timeout(&self) -> Duration {
         Duration::from_secs_f64(self.config.peer_timeout_s)
     }
@@ -881,7 +906,10 @@ impl Learner<'_> {
             self.request_evaluation(transport)?;
             self.await_evaluation(transport, on_event)?;
         }
-        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+        while self.outcome.env_steps < self.config.steps
+            && !self.outcome.stopped_early
+            && !self.stop_requested()
+        {
             transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
             let episodes_before = self.outcome.episodes;
@@ -941,7 +969,10 @@ impl Learner<'_> {
             self.request_evaluation(transport)?;
         }
         let mut last_progress = Instant::now();
-        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+        while self.outcome.env_steps < self.config.steps
+            && !self.outcome.stopped_early
+            && !self.stop_requested()
+        {
             // Episodic agents: one episode at a time per actor, granted when it joins and
             // when its previous episode (and the burst after it) is over.
             if !self.episodic {
@@ -981,7 +1012,7 @@ impl Learner<'_> {
                 last_progress = Instant::now();
             }
         }
-        if !self.outcome.stopped_early {
+        if !self.outcome.stopped_early && !self.outcome.stopped_by_signal {
             self.await_evaluation(transport, on_event)?;
             if !self.outcome.stopped_early {
                 self.request_evaluation(transport)?;

@@ -1,0 +1,71 @@
+//! SIGINT/SIGTERM as a stop request: the first signal sets a flag that the learner loop (or the
+//! supervisor) checks at its next safe point, so the run ends with a final checkpoint and a
+//! summary; a second signal means "now".
+
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
+
+/// Set by the first SIGINT or SIGTERM.
+pub static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+/// The first stop signal's number (0: none yet).
+static FIRST_SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+/// Whether a second signal was caught (only when [`SecondSignal::Flag`] was installed).
+static SECOND_SIGNAL: AtomicBool = AtomicBool::new(false);
+
+/// Whether a second signal exits the process from the handler.
+static EXIT_ON_SECOND: AtomicBool = AtomicBool::new(true);
+
+/// What a second SIGINT/SIGTERM does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SecondSignal {
+    /// `_exit(128 + signal)` at once: nothing else to clean up.
+    Exit,
+    /// Set [`second_signal`]'s flag: the caller kills its children and cleans up itself.
+    Flag,
+}
+
+extern "C" fn on_stop_signal(signal: libc::c_int) {
+    if FIRST_SIGNAL
+        .compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst)
+        .is_ok()
+    {
+        STOP_REQUESTED.store(true, Ordering::SeqCst);
+    } else if EXIT_ON_SECOND.load(Ordering::SeqCst) {
+        // SAFETY: _exit is async-signal-safe.
+        unsafe { libc::_exit(128 + signal) }
+    } else {
+        SECOND_SIGNAL.store(true, Ordering::SeqCst);
+    }
+}
+
+/// Catches SIGINT and SIGTERM into [`STOP_REQUESTED`].
+pub fn install(second: SecondSignal) {
+    EXIT_ON_SECOND.store(second == SecondSignal::Exit, Ordering::SeqCst);
+    let handler = on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only touches atomics and calls _exit, both async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, handler);
+        libc::signal(libc::SIGTERM, handler);
+    }
+}
+
+/// The first stop signal caught, if any.
+pub fn first_signal() -> Option<i32> {
+    let s = FIRST_SIGNAL.load(Ordering::SeqCst);
+    (s != 0).then_some(s)
+}
+
+/// Whether a second stop signal was caught.
+pub fn second_signal() -> bool {
+    SECOND_SIGNAL.load(Ordering::SeqCst)
+}
+
+/// A signal's name for messages.
+pub fn signal_name(signal: i32) -> String {
+    match signal {
+        libc::SIGINT => "SIGINT".to_owned(),
+        libc::SIGTERM => "SIGTERM".to_owned(),
+        other => format!("signal {other}"),
+    }
+}

@@ -1,0 +1,183 @@
+//! Graceful stop (issues 4 and 6): a real SIGINT or SIGTERM ends a run at its next safe point
+//! with a final checkpoint and a summary that says so, in both modes, and the run resumes.
+
+mod util;
+
+use std::fs::File;
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use sqt_common::ipc::IpcDomain;
+use sqt_learner::{latest_checkpoint, ResumePoint};
+use util::{fresh_dir, sqt_ok, summary};
+
+/// Small free-running runs that would take minutes to finish: the signal ends them.
+fn long_run_args(run: &str) -> Vec<&str> {
+    vec![
+        "train",
+        "--run",
+        run,
+        "--steps",
+        "100000",
+        "--seed",
+        "3",
+        "--start-steps",
+        "300",
+        "--eval-every",
+        "400",
+        "--eval-episodes",
+        "2",
+        "--hidden-dim",
+        "32",
+        "--batch-size",
+        "32",
+        "--torch-threads",
+        "1",
+        "--peer-timeout-s",
+        "20",
+    ]
+}
+
+/// Starts `sqt` with its output going to `log`.
+fn spawn_logged(args: &[&str], log: &Path) -> Child {
+    let out = File::create(log).unwrap();
+    let err = out.try_clone().unwrap();
+    Command::new(env!("CARGO_BIN_EXE_sqt"))
+        .args(args)
+        .stdout(Stdio::from(out))
+        .stderr(Stdio::from(err))
+        .spawn()
+        .expect("sqt starts")
+}
+
+/// Waits until `log` has a line for an evaluation after step 0 (training is under way).
+fn wait_for_training(log: &Path, child: &mut Child) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if text
+            .lines()
+            .any(|l| l.contains("eval return") && !l.contains("[       0 env steps"))
+        {
+            return;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("sqt exited early with {status}:\n{text}");
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("no evaluation past step 0 within 120 s:\n{text}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn send(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+}
+
+fn wait_exit(child: &mut Child, timeout: Duration) -> ExitStatus {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("sqt still running {timeout:?} after the signal");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Live processes whose command line names `run` (the learner and actors of that run).
+fn processes_of_run(run: &Path) -> Vec<String> {
+    let needle = run.to_str().unwrap();
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        if entry.file_name().to_string_lossy().parse::<u32>().is_err() {
+            continue;
+        }
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        let state = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+        let zombie = state
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'));
+        if cmdline.contains(needle) && !zombie {
+            found.push(cmdline);
+        }
+    }
+    found
+}
+
+/// The checkpoint is the one taken at the stop: the summary's counters are its resume point.
+fn assert_stopped_with_checkpoint(run: &Path, log: &str) -> u64 {
+    let s = summary(run);
+    assert_eq!(s["stopped_by_signal"], true, "{s}\n{log}");
+    let env_steps = s["env_steps"].as_u64().unwrap();
+    assert!(env_steps > 0 && env_steps < 100_000, "{s}");
+    let (_, checkpoint, _) = latest_checkpoint(run).expect("a checkpoint at the stop");
+    let point = ResumePoint::of(&checkpoint).unwrap();
+    assert_eq!(point.env_steps, env_steps, "{log}");
+    assert_eq!(point.episodes, s["episodes"].as_u64().unwrap());
+    env_steps
+}
+
+#[test]
+fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
+    let dir = fresh_dir("sigint-single");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run_s);
+    args.push("--single-process");
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGINT);
+    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("stopped by SIGINT at"), "{log}");
+    let stopped_at = assert_stopped_with_checkpoint(&run, &log);
+
+    // The same command with a reachable length resumes from the stop and finishes.
+    let target = (stopped_at + 400).to_string();
+    let mut resumed = long_run_args(run_s);
+    resumed.push("--single-process");
+    resumed[4] = &target;
+    let out = sqt_ok(&resumed);
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400);
+}
+
+#[test]
+fn sigterm_stops_a_multi_process_run_and_leaves_no_process_or_shared_memory() {
+    let dir = fresh_dir("sigterm-multi");
+    let run = dir.join("run");
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run.to_str().unwrap());
+    args.extend(["--actors", "1"]);
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGTERM);
+    let status = wait_exit(&mut train, Duration::from_secs(40));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("stopped by SIGTERM"), "{log}");
+    // The actor left on the learner's Stop, not by a kill.
+    assert!(log.contains("sqt-actor 0: stopped by the learner"), "{log}");
+    assert_eq!(processes_of_run(&run), Vec::<String>::new(), "{log}");
+    let domain = IpcDomain::for_run_dir(&run).unwrap();
+    assert_eq!(domain.shm_files(), Vec::<String>::new(), "{log}");
+    assert_stopped_with_checkpoint(&run, &log);
+}
