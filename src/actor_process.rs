@@ -32,7 +32,11 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         );
     }
     let spec = make_env(&config.env)?.spec().clone();
-    let settings = ActorSettings::from_config(&config, &spec, args.id, args.restart);
+    let settings = ActorSettings {
+        first_episode: args.first_episode,
+        first_env_step: args.first_env_step,
+        ..ActorSettings::from_config(&config, &spec, args.id, args.restart)
+    };
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;
     let mut transport = IpcActor::open(ActorEndpoint {

@@ -201,4 +201,10 @@ pub struct ActorArgs {
     /// Seconds to wait for the run's `config.toml` to appear.
     #[arg(long, default_value_t = 60.0)]
     pub config_timeout_s: f64,
+    /// Number of this actor's first episode (a resumed run's episodes so far).
+    #[arg(long, default_value_t = 0)]
+    pub first_episode: u64,
+    /// Env steps the run had taken before this actor's first step (a resumed run's).
+    #[arg(long, default_value_t = 0)]
+    pub first_env_step: u64,
 }

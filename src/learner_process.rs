@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use sqt_common::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::{RowLayout, RunConfig};
-use sqt_learner::{run_learner_from, LearnerStart};
+use sqt_learner::{latest_checkpoint, run_learner_from, CheckpointLoadError, LearnerStart};
 
 use crate::cli::LearnerArgs;
 use crate::run_dir::RunDir;
@@ -71,9 +71,32 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         config.actors,
         args.run.display()
     );
+    // A run directory with a checkpoint resumes from it (`sqt train` passes the actors the
+    // same checkpoint's resume point).
+    let resume = match latest_checkpoint(&args.run) {
+        Ok((file, reader, passed_over)) => {
+            if let Some(e) = passed_over {
+                eprintln!(
+                    "sqt-learner: warning: {e}; resuming from {}",
+                    file.display()
+                );
+            }
+            println!("sqt-learner: resuming from {}", file.display());
+            Some(reader)
+        }
+        Err(CheckpointLoadError::NoCheckpoint(_)) => None,
+        Err(e) => {
+            return Err(e).with_context(|| {
+                format!(
+                    "no checkpoint of {} can be read; start the run over in a new directory",
+                    args.run.display()
+                )
+            })
+        }
+    };
     let run = RunDir {
         path: args.run.clone(),
-        resume: None,
+        resume,
     };
     let mut outputs = RunOutputs::new(&run, &config, layout.clone())?;
     let mut printer = EventPrinter::new(&config);
@@ -88,7 +111,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         config.start_steps.unwrap_or(0),
         u64::from(spec.max_episode_steps),
         LearnerStart {
-            checkpoint: None,
+            checkpoint: run.resume.as_ref(),
             stop: Some(&STOP_REQUESTED),
         },
         &mut |e| {

@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use sqt_common::ipc::IpcDomain;
 use sqt_common::RunConfig;
+use sqt_learner::ResumePoint;
 
 use crate::stop_signal::{self, SecondSignal};
 
@@ -31,6 +32,8 @@ struct Children {
     learner: Child,
     actors: Vec<Option<Child>>,
     restarts: Vec<u64>,
+    /// Where a resumed run's actors start.
+    resume_point: ResumePoint,
 }
 
 impl Children {
@@ -49,6 +52,10 @@ impl Children {
                 &id.to_string(),
                 "--restart",
                 &self.restarts[id].to_string(),
+                "--first-episode",
+                &self.resume_point.episodes.to_string(),
+                "--first-env-step",
+                &self.resume_point.env_steps.to_string(),
             ])
             .spawn()
             .with_context(|| format!("starting {}", self.exe_dir.join("sqt-actor").display()))?;
@@ -83,15 +90,17 @@ impl Children {
     }
 }
 
-/// Runs a multi-process training run on `run_dir` (its `config.toml` already written).
+/// Runs a multi-process training run on `run_dir` (its `config.toml` already written), from
+/// `resume_point` (the default for a fresh run; the learner loads the matching checkpoint).
 ///
 /// # Errors
 /// A child that cannot start, a learner that fails, every actor failing beyond its restart
 /// budget, or a stop signal.
-pub fn supervise(run_dir: &Path, config: &RunConfig) -> Result<()> {
+pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) -> Result<()> {
     stop_signal::install(SecondSignal::Flag);
     let domain = IpcDomain::for_run_dir(run_dir)?;
-    // The run directory is new, so anything under its prefix is left over from a crash.
+    // No process of this run is running yet, so anything under its prefix is left over from a
+    // crash.
     domain.remove_all();
     let exe_dir = std::env::current_exe()
         .context("locating the sqt binary")?
@@ -116,6 +125,7 @@ pub fn supervise(run_dir: &Path, config: &RunConfig) -> Result<()> {
         learner,
         actors: (0..config.actors).map(|_| None).collect(),
         restarts: vec![0; config.actors],
+        resume_point,
     };
     let result = watch(&mut children, config);
     if result.is_err() {

@@ -36,12 +36,6 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let (config, run) = RunDir::open_for_training(&request, |config| resolve(config).map(drop))?;
     let spec = make_env(&config.env)?.spec().clone();
-    if run.resume.is_some() && !config.single_process {
-        bail!(
-            "{} holds a checkpoint, and resuming is single-process only for now: add --single-process (multi-process runs do not write checkpoints yet)",
-            run.path.display()
-        );
-    }
     println!(
         "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, {}, run dir {}",
         config.algo,
@@ -58,10 +52,22 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         },
         run.path.display()
     );
+    let resume_point = match &run.resume {
+        Some(c) => {
+            let point = ResumePoint::of(c)?;
+            println!(
+                "resuming from the checkpoint at {} env steps ({} episodes)",
+                point.env_steps, point.episodes
+            );
+            point
+        }
+        None => ResumePoint::default(),
+    };
     if config.single_process {
-        train_in_process(&run, &config, &spec)
+        train_in_process(&run, &config, &spec, resume_point)
     } else {
-        crate::supervise::supervise(&run.path, &config)
+        // The learner process loads the same checkpoint from the run directory.
+        crate::supervise::supervise(&run.path, &config, resume_point)
     }
 }
 
@@ -89,17 +95,12 @@ pub(crate) fn build_checked_agent(config: &RunConfig, spec: &EnvSpec) -> Result<
 
 /// The threaded mode: one actor thread and the learner, joined by the in-process transport;
 /// resumes from the run's checkpoint, writes checkpoints, records run.mcap and shows progress.
-fn train_in_process(run: &RunDir, config: &RunConfig, spec: &EnvSpec) -> Result<()> {
-    let resume_point = match &run.resume {
-        Some(c) => ResumePoint::of(c)?,
-        None => ResumePoint::default(),
-    };
-    if run.resume.is_some() {
-        println!(
-            "resuming from the checkpoint at {} env steps ({} episodes)",
-            resume_point.env_steps, resume_point.episodes
-        );
-    }
+fn train_in_process(
+    run: &RunDir,
+    config: &RunConfig,
+    spec: &EnvSpec,
+    resume_point: ResumePoint,
+) -> Result<()> {
     let mut agent = build_checked_agent(config, spec)?;
     stop_signal::install(SecondSignal::Exit);
     let start_steps = config.start_steps.unwrap_or(0);

@@ -1,5 +1,6 @@
 //! Graceful stop (issues 4 and 6): a real SIGINT or SIGTERM ends a run at its next safe point
-//! with a final checkpoint and a summary that says so, in both modes, and the run resumes.
+//! with a final checkpoint and a summary that says so, in both modes, and the run resumes from
+//! it in either mode.
 
 mod util;
 
@@ -161,11 +162,12 @@ fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
 }
 
 #[test]
-fn sigterm_stops_a_multi_process_run_and_leaves_no_process_or_shared_memory() {
+fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
     let dir = fresh_dir("sigterm-multi");
     let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
     let log_path = dir.join("log");
-    let mut args = long_run_args(run.to_str().unwrap());
+    let mut args = long_run_args(run_s);
     args.extend(["--actors", "1"]);
     let mut train = spawn_logged(&args, &log_path);
     wait_for_training(&log_path, &mut train);
@@ -179,5 +181,23 @@ fn sigterm_stops_a_multi_process_run_and_leaves_no_process_or_shared_memory() {
     assert_eq!(processes_of_run(&run), Vec::<String>::new(), "{log}");
     let domain = IpcDomain::for_run_dir(&run).unwrap();
     assert_eq!(domain.shm_files(), Vec::<String>::new(), "{log}");
-    assert_stopped_with_checkpoint(&run, &log);
+    let stopped_at = assert_stopped_with_checkpoint(&run, &log);
+
+    // Resumed with actor processes: the learner loads the checkpoint, the actor continues from
+    // its resume point, and the run ends at its new length.
+    let target = (stopped_at + 400).to_string();
+    let mut resumed = long_run_args(run_s);
+    resumed[4] = &target;
+    resumed.extend(["--actors", "1"]);
+    let out = sqt_ok(&resumed);
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400, "{s}");
+    assert_eq!(domain.shm_files(), Vec::<String>::new());
 }

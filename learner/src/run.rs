@@ -1028,10 +1028,13 @@ impl Learner<'_> {
         &mut self,
         transport: &mut T,
     ) -> Result<(), LearnerError> {
-        let allowed = self
-            .limiter
-            .allowed_inserts(self.agent.updates())
-            .min(self.config.steps);
+        let mut allowed = self.limiter.allowed_inserts(self.agent.updates());
+        if self.replay.is_empty() {
+            // Resumed without the replay: the updates so far may have paid for every insert,
+            // and the learner cannot train on nothing, so let one message's worth of rows in.
+            allowed = allowed.max(self.outcome.env_steps + self.limiter.slack_inserts);
+        }
+        let allowed = allowed.min(self.config.steps);
         let outstanding: u64 = self.actors.iter().map(|a| a.outstanding).sum();
         let extra = allowed.saturating_sub(self.outcome.env_steps + outstanding);
         let listening: Vec<u32> = (0..self.actors.len() as u32)
