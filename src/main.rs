@@ -16,6 +16,6 @@ fn main() {
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
-        std::process::exit(2);
+        std::process::exit(sqt::stop_signal::exit_code(&e));
     }
 }

@@ -69,3 +69,21 @@ pub fn signal_name(signal: i32) -> String {
         other => format!("signal {other}"),
     }
 }
+
+/// A run ended by a stop signal, after writing its final checkpoint and summary. The binaries
+/// exit with 128 + the signal's number, as a shell reports a process a signal ended.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct StoppedBySignal {
+    /// The signal.
+    pub signal: i32,
+    /// What was kept and how to resume.
+    pub message: String,
+}
+
+/// The exit code for `error`: 128 + the signal for a run a signal stopped, else 2.
+pub fn exit_code(error: &anyhow::Error) -> i32 {
+    error
+        .downcast_ref::<StoppedBySignal>()
+        .map_or(2, |s| 128 + s.signal)
+}

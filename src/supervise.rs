@@ -137,11 +137,16 @@ pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) 
         if run_dir.join("summary.json").exists() {
             record_restarts(run_dir, &children.restarts)?;
         }
-        bail!(
-            "stopped by {}: the learner wrote its final checkpoint and summary.json (stopped_by_signal: true) in {}, the actors are stopped and the run's shared memory is removed",
-            stop_signal::signal_name(signal),
-            run_dir.display()
-        );
+        return Err(stop_signal::StoppedBySignal {
+            signal,
+            message: format!(
+                "stopped by {}: the learner wrote its final checkpoint and summary.json (stopped_by_signal: true) in {}, the actors are stopped and the run's shared memory is removed; run `sqt train --run {}` again to resume",
+                stop_signal::signal_name(signal),
+                run_dir.display(),
+                run_dir.display()
+            ),
+        }
+        .into());
     }
     if !status.success() {
         bail!("the learner exited with {status}; see its error above");

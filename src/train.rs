@@ -169,15 +169,19 @@ fn train_in_process(
 /// The error a run stopped by a signal ends with (after its checkpoint and summary are written).
 pub(crate) fn stopped_by_signal_error(run_dir: &Path, outcome: &LearnerOutcome) -> Result<()> {
     if outcome.stopped_by_signal {
-        let signal =
-            stop_signal::first_signal().map_or("a signal".to_owned(), stop_signal::signal_name);
-        bail!(
-            "stopped by {signal} at {} env steps ({} updates): the checkpoint and summary.json (stopped_by_signal: true) are in {}; run `sqt train --run {}` again to resume",
-            outcome.env_steps,
-            outcome.updates,
-            run_dir.display(),
-            run_dir.display()
-        );
+        let signal = stop_signal::first_signal().unwrap_or(libc::SIGTERM);
+        return Err(stop_signal::StoppedBySignal {
+            signal,
+            message: format!(
+                "stopped by {} at {} env steps ({} updates): the checkpoint and summary.json (stopped_by_signal: true) are in {}; run `sqt train --run {}` again to resume",
+                stop_signal::signal_name(signal),
+                outcome.env_steps,
+                outcome.updates,
+                run_dir.display(),
+                run_dir.display()
+            ),
+        }
+        .into());
     }
     Ok(())
 }

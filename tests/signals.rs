@@ -140,7 +140,7 @@ fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
     send(&train, libc::SIGINT);
     let status = wait_exit(&mut train, Duration::from_secs(30));
     let log = std::fs::read_to_string(&log_path).unwrap();
-    assert!(!status.success(), "{log}");
+    assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
     assert!(log.contains("stopped by SIGINT at"), "{log}");
     let stopped_at = assert_stopped_with_checkpoint(&run, &log);
 
@@ -174,7 +174,7 @@ fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
     send(&train, libc::SIGTERM);
     let status = wait_exit(&mut train, Duration::from_secs(40));
     let log = std::fs::read_to_string(&log_path).unwrap();
-    assert!(!status.success(), "{log}");
+    assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{log}");
     assert!(log.contains("stopped by SIGTERM"), "{log}");
     // The actor left on the learner's Stop, not by a kill.
     assert!(log.contains("sqt-actor 0: stopped by the learner"), "{log}");

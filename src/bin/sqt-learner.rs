@@ -7,6 +7,6 @@ fn main() {
     let args = sqt::cli::LearnerArgs::parse();
     if let Err(e) = sqt::learner_process::run(&args) {
         eprintln!("sqt-learner: error: {e:#}");
-        std::process::exit(2);
+        std::process::exit(sqt::stop_signal::exit_code(&e));
     }
 }
