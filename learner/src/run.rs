@@ -302,7 +302,7 @@ pub struct LearnerStart<'a> {
     /// The checkpoint to resume from.
     pub checkpoint: Option<&'a StateReader>,
     /// Set (by a signal handler) to stop at the next safe point: between updates, before the
-    /// next credit. The run then ends with its final checkpoint and no final evaluation, and
+    /// next credit (step-locked runs: at the next episode end). The run then ends with its final checkpoint and no final evaluation, and
     /// [`LearnerOutcome::stopped_by_signal`] is set.
     pub stop: Option<&'a AtomicBool>,
 }
@@ -906,10 +906,7 @@ impl Learner<'_> {
             self.request_evaluation(transport)?;
             self.await_evaluation(transport, on_event)?;
         }
-        while self.outcome.env_steps < self.config.steps
-            && !self.outcome.stopped_early
-            && !self.stop_requested()
-        {
+        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
             transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
             let episodes_before = self.outcome.episodes;
@@ -954,6 +951,11 @@ impl Learner<'_> {
             }
             if episode_ended && self.outcome.env_steps < self.config.steps {
                 self.checkpoint_if_due(on_event);
+                // Step-locked runs stop at an episode end, where a periodic checkpoint would be
+                // taken, so the resumed run continues exactly as an uninterrupted one.
+                if self.stop_requested() {
+                    break;
+                }
             }
             self.progress(on_event);
         }
