@@ -40,6 +40,13 @@ fn long_run_args(run: &str) -> Vec<&str> {
     ]
 }
 
+/// [`long_run_args`], step-locked in one process with the replay in its checkpoints.
+fn sync_args(run: &str) -> Vec<&str> {
+    let mut args = long_run_args(run);
+    args.extend(["--single-process", "--sync", "--save-replay"]);
+    args
+}
+
 /// Starts `sqt` with its output going to `log`.
 fn spawn_logged(args: &[&str], log: &Path) -> Child {
     let out = File::create(log).unwrap();
@@ -200,4 +207,39 @@ fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
     assert_eq!(s["stopped_by_signal"], false, "{s}");
     assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400, "{s}");
     assert_eq!(domain.shm_files(), Vec::<String>::new());
+}
+
+/// A `--sync` run stopped by SIGINT (at an episode end) and resumed with its replay ends with the
+/// same weights as an uninterrupted run of the same seed and length.
+#[test]
+fn a_sync_run_stopped_by_sigint_resumes_exactly() {
+    let dir = fresh_dir("sigint-sync");
+    let (a, b) = (dir.join("stopped"), dir.join("straight"));
+    let (a_s, b_s) = (a.to_str().unwrap(), b.to_str().unwrap());
+    let log_path = dir.join("log");
+    let mut train = spawn_logged(&sync_args(a_s), &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGINT);
+    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
+    let stopped_at = assert_stopped_with_checkpoint(&a, &log);
+    // Pendulum episodes are 200 steps: the stop waited for one to end.
+    assert_eq!(stopped_at % 200, 0, "{log}");
+
+    let target = (stopped_at + 400).to_string();
+    for run in [a_s, b_s] {
+        let mut args = sync_args(run);
+        args[4] = &target;
+        sqt_ok(&args);
+        assert_eq!(
+            summary(Path::new(run))["env_steps"].as_u64().unwrap(),
+            stopped_at + 400
+        );
+    }
+    assert_eq!(
+        std::fs::read(a.join("final_policy.bin")).unwrap(),
+        std::fs::read(b.join("final_policy.bin")).unwrap(),
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
 }
