@@ -1,0 +1,245 @@
+//! Graceful stop (issues 4 and 6): a real SIGINT or SIGTERM ends a run at its next safe point
+//! with a final checkpoint and a summary that says so, in both modes, and the run resumes from
+//! it in either mode.
+
+mod util;
+
+use std::fs::File;
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use sqt_common::ipc::IpcDomain;
+use sqt_learner::{latest_checkpoint, ResumePoint};
+use util::{fresh_dir, sqt_ok, summary};
+
+/// Small free-running runs that would take minutes to finish: the signal ends them.
+fn long_run_args(run: &str) -> Vec<&str> {
+    vec![
+        "train",
+        "--run",
+        run,
+        "--steps",
+        "100000",
+        "--seed",
+        "3",
+        "--start-steps",
+        "300",
+        "--eval-every",
+        "400",
+        "--eval-episodes",
+        "2",
+        "--hidden-dim",
+        "32",
+        "--batch-size",
+        "32",
+        "--torch-threads",
+        "1",
+        "--peer-timeout-s",
+        "20",
+    ]
+}
+
+/// [`long_run_args`], step-locked in one process with the replay in its checkpoints.
+fn sync_args(run: &str) -> Vec<&str> {
+    let mut args = long_run_args(run);
+    args.extend(["--single-process", "--sync", "--save-replay"]);
+    args
+}
+
+/// Starts `sqt` with its output going to `log`.
+fn spawn_logged(args: &[&str], log: &Path) -> Child {
+    let out = File::create(log).unwrap();
+    let err = out.try_clone().unwrap();
+    Command::new(env!("CARGO_BIN_EXE_sqt"))
+        .args(args)
+        .stdout(Stdio::from(out))
+        .stderr(Stdio::from(err))
+        .spawn()
+        .expect("sqt starts")
+}
+
+/// Waits until `log` has a line for an evaluation after step 0 (training is under way).
+fn wait_for_training(log: &Path, child: &mut Child) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if text
+            .lines()
+            .any(|l| l.contains("eval return") && !l.contains("[       0 env steps"))
+        {
+            return;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("sqt exited early with {status}:\n{text}");
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("no evaluation past step 0 within 120 s:\n{text}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn send(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+}
+
+fn wait_exit(child: &mut Child, timeout: Duration) -> ExitStatus {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("sqt still running {timeout:?} after the signal");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Live processes whose command line names `run` (the learner and actors of that run).
+fn processes_of_run(run: &Path) -> Vec<String> {
+    let needle = run.to_str().unwrap();
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        if entry.file_name().to_string_lossy().parse::<u32>().is_err() {
+            continue;
+        }
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        let state = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+        let zombie = state
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'));
+        if cmdline.contains(needle) && !zombie {
+            found.push(cmdline);
+        }
+    }
+    found
+}
+
+/// The checkpoint is the one taken at the stop: the summary's counters are its resume point.
+fn assert_stopped_with_checkpoint(run: &Path, log: &str) -> u64 {
+    let s = summary(run);
+    assert_eq!(s["stopped_by_signal"], true, "{s}\n{log}");
+    let env_steps = s["env_steps"].as_u64().unwrap();
+    assert!(env_steps > 0 && env_steps < 100_000, "{s}");
+    let (_, checkpoint, _) = latest_checkpoint(run).expect("a checkpoint at the stop");
+    let point = ResumePoint::of(&checkpoint).unwrap();
+    assert_eq!(point.env_steps, env_steps, "{log}");
+    assert_eq!(point.episodes, s["episodes"].as_u64().unwrap());
+    env_steps
+}
+
+#[test]
+fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
+    let dir = fresh_dir("sigint-single");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run_s);
+    args.push("--single-process");
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGINT);
+    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
+    assert!(log.contains("stopped by SIGINT at"), "{log}");
+    let stopped_at = assert_stopped_with_checkpoint(&run, &log);
+
+    // The same command with a reachable length resumes from the stop and finishes.
+    let target = (stopped_at + 400).to_string();
+    let mut resumed = long_run_args(run_s);
+    resumed.push("--single-process");
+    resumed[4] = &target;
+    let out = sqt_ok(&resumed);
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400);
+}
+
+#[test]
+fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
+    let dir = fresh_dir("sigterm-multi");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run_s);
+    args.extend(["--actors", "1"]);
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGTERM);
+    let status = wait_exit(&mut train, Duration::from_secs(40));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{log}");
+    assert!(log.contains("stopped by SIGTERM"), "{log}");
+    // The actor left on the learner's Stop, not by a kill.
+    assert!(log.contains("sqt-actor 0: stopped by the learner"), "{log}");
+    assert_eq!(processes_of_run(&run), Vec::<String>::new(), "{log}");
+    let domain = IpcDomain::for_run_dir(&run).unwrap();
+    assert_eq!(domain.shm_files(), Vec::<String>::new(), "{log}");
+    let stopped_at = assert_stopped_with_checkpoint(&run, &log);
+
+    // Resumed with actor processes: the learner loads the checkpoint, the actor continues from
+    // its resume point, and the run ends at its new length.
+    let target = (stopped_at + 400).to_string();
+    let mut resumed = long_run_args(run_s);
+    resumed[4] = &target;
+    resumed.extend(["--actors", "1"]);
+    let out = sqt_ok(&resumed);
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400, "{s}");
+    assert_eq!(domain.shm_files(), Vec::<String>::new());
+}
+
+/// A `--sync` run stopped by SIGINT (at an episode end) and resumed with its replay ends with the
+/// same weights as an uninterrupted run of the same seed and length.
+#[test]
+fn a_sync_run_stopped_by_sigint_resumes_exactly() {
+    let dir = fresh_dir("sigint-sync");
+    let (a, b) = (dir.join("stopped"), dir.join("straight"));
+    let (a_s, b_s) = (a.to_str().unwrap(), b.to_str().unwrap());
+    let log_path = dir.join("log");
+    let mut train = spawn_logged(&sync_args(a_s), &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGINT);
+    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
+    let stopped_at = assert_stopped_with_checkpoint(&a, &log);
+    // Pendulum episodes are 200 steps: the stop waited for one to end.
+    assert_eq!(stopped_at % 200, 0, "{log}");
+
+    let target = (stopped_at + 400).to_string();
+    for run in [a_s, b_s] {
+        let mut args = sync_args(run);
+        args[4] = &target;
+        sqt_ok(&args);
+        assert_eq!(
+            summary(Path::new(run))["env_steps"].as_u64().unwrap(),
+            stopped_at + 400
+        );
+    }
+    assert_eq!(
+        std::fs::read(a.join("final_policy.bin")).unwrap(),
+        std::fs::read(b.join("final_policy.bin")).unwrap(),
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
+}
