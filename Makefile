@@ -37,6 +37,7 @@ run: build
 test: $(TORCH_STAMP)
 	$(CARGO) test --release --workspace
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1 ci_
+	$(CARGO) test --release --test multiprocess -- --ignored --test-threads 1 ci_
 
 test-learning: $(TORCH_STAMP)
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1

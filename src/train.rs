@@ -119,15 +119,7 @@ fn train_in_process(
         outputs.on_event(event);
         progress.on_event(event);
         match event {
-            LearnerEvent::Evaluation(e) => progress.println(&format!(
-                "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
-                e.env_steps,
-                started.elapsed().as_secs_f64(),
-                e.mean(),
-                e.min(),
-                e.max(),
-                e.policy_version
-            )),
+            LearnerEvent::Evaluation(e) => progress.println(&evaluation_line(e, started)),
             LearnerEvent::Rejected { actor_id, reason } => {
                 eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
@@ -257,14 +249,7 @@ impl EventPrinter {
     pub(crate) fn show(&mut self, event: &LearnerEvent<'_>) {
         let t = self.started.elapsed().as_secs_f64();
         match event {
-            LearnerEvent::Evaluation(e) => println!(
-                "[{:>8} env steps | {t:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
-                e.env_steps,
-                e.mean(),
-                e.min(),
-                e.max(),
-                e.policy_version
-            ),
+            LearnerEvent::Evaluation(e) => println!("{}", evaluation_line(e, self.started)),
             LearnerEvent::Rejected { actor_id, reason } => {
                 eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
@@ -416,6 +401,19 @@ pub(crate) fn write_results(
         println!("{which} evaluation return: {:.2}", e.mean());
     }
     Ok(())
+}
+
+/// The progress line of one evaluation, `started` being the run's start.
+fn evaluation_line(e: &EvaluationReport, started: Instant) -> String {
+    format!(
+        "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
+        e.env_steps,
+        started.elapsed().as_secs_f64(),
+        e.mean(),
+        e.min(),
+        e.max(),
+        e.policy_version
+    )
 }
 
 fn evaluation_json(e: &EvaluationReport) -> serde_json::Value {

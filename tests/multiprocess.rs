@@ -454,8 +454,8 @@ fn two_runs_at_once_do_not_see_each_other() {
 }
 
 #[test]
-#[ignore = "trains for minutes; run by `make test-learning`"]
-fn td3_with_two_actor_processes_swings_up_the_pendulum() {
+#[ignore = "trains for minutes; run by `make test` (CI) and `make test-learning`"]
+fn ci_td3_with_two_actor_processes_swings_up_the_pendulum() {
     let dir = fresh_dir("mp-learn");
     let mut passed = 0;
     for seed in [0u64, 1, 2] {
