@@ -7,13 +7,16 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use sqt_common::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::{RowLayout, RunConfig};
-use sqt_learner::{latest_checkpoint, run_learner_from, CheckpointLoadError, LearnerStart};
+use sqt_learner::{
+    latest_checkpoint, run_learner_from, CheckpointLoadError, LearnerStart, ResumePoint,
+};
 
 use crate::cli::LearnerArgs;
+use crate::progress::ProgressPrinter;
 use crate::run_dir::RunDir;
 use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
 use crate::train::{
-    build_checked_agent, resolve, stopped_by_signal_error, write_results, EventPrinter, RunOutputs,
+    build_checked_agent, resolve, stopped_by_signal_error, write_results, RunOutputs,
 };
 
 /// Runs the learner process.
@@ -99,7 +102,11 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         resume,
     };
     let mut outputs = RunOutputs::new(&run, &config, layout.clone())?;
-    let mut printer = EventPrinter::new(&config);
+    let first_env_steps = match &run.resume {
+        Some(checkpoint) => ResumePoint::of(checkpoint)?.env_steps,
+        None => 0,
+    };
+    let mut printer = ProgressPrinter::new(config.steps, config.batch_size, first_env_steps, false);
     // The supervisor's SIGTERM (or a Ctrl-C of a learner started by hand) stops the run at the
     // next safe point with a final checkpoint and summary.
     stop_signal::install(SecondSignal::Exit);
@@ -116,7 +123,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         },
         &mut |e| {
             outputs.on_event(e);
-            printer.show(e);
+            printer.on_event(e);
         },
     )?;
     outputs.finish()?;

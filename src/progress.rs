@@ -1,33 +1,49 @@
-//! Progress of a training run: an indicatif bar (env steps, rates, latest evaluation return,
-//! ETA) when stdout is a terminal, plain log lines every [`LOG_EVERY`] otherwise (CI logs,
-//! `nohup`, pipes). Evaluation results are printed as lines in both cases.
+//! What a training run prints while it runs, in both modes: evaluation lines, warnings for
+//! rejected batches and failed or departed actors, and every [`PROGRESS_PERIOD`] a progress
+//! line (env steps/s, updates/s, measured UTD, policy lag, the latest episode returns, ETA).
+//!
+//! A single-process run on a terminal shows the progress line as an indicatif bar instead.
+//! A multi-process run always prints plain lines: the supervisor and the actor processes
+//! write to the same terminal, and their lines would tear a bar apart.
+//!
+//! Rates are measured over the last period, not since the start, so the random phase's fast
+//! env steps (no updates) do not distort updates/s or the ETA of the learning phase.
+//!
+//! [`PROGRESS_PERIOD`]: sqt_learner::PROGRESS_PERIOD
 
+use std::collections::VecDeque;
 use std::io::IsTerminal;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use sqt_learner::LearnerEvent;
+use sqt_common::EvaluationReport;
+use sqt_learner::{LearnerEvent, Progress};
 
-/// Time between plain progress lines.
-pub const LOG_EVERY: Duration = Duration::from_secs(10);
+/// Episode returns shown in a progress line.
+const LATEST_RETURNS: usize = 3;
 
-/// Shows a run's progress.
-pub struct ProgressDisplay {
+/// Prints a run's events.
+pub struct ProgressPrinter {
     bar: Option<ProgressBar>,
     total: u64,
-    first_env_steps: u64,
-    env_steps: u64,
-    updates: u64,
-    first_updates: Option<u64>,
-    last_eval: Option<f64>,
+    batch_size: usize,
     started: Instant,
-    last_line: Instant,
+    /// When the previous progress event came (the start of the run before the first).
+    since: Instant,
+    /// Env steps and updates at `since`. A resumed run's updates are not known before its
+    /// first event: they are taken from that.
+    before_env_steps: u64,
+    before_updates: Option<u64>,
+    env_steps: u64,
+    latest_returns: VecDeque<f64>,
+    last_eval: Option<f64>,
 }
 
-impl ProgressDisplay {
-    /// Progress towards `total` env steps, starting at `env_steps` (a resumed run).
-    pub fn new(total: u64, env_steps: u64) -> Self {
-        let bar = std::io::stdout().is_terminal().then(|| {
+impl ProgressPrinter {
+    /// A printer for a run of `total` env steps that starts at `env_steps` (more than 0: a
+    /// resumed run). `bar_if_terminal`: show a bar when stdout is a terminal.
+    pub fn new(total: u64, batch_size: usize, env_steps: u64, bar_if_terminal: bool) -> Self {
+        let bar = (bar_if_terminal && std::io::stdout().is_terminal()).then(|| {
             let bar = ProgressBar::new(total);
             bar.set_style(
                 ProgressStyle::with_template("{bar:30} {pos}/{len} env steps {msg} | ETA {eta}")
@@ -37,79 +53,128 @@ impl ProgressDisplay {
             bar.reset_eta();
             bar
         });
-        ProgressDisplay {
+        let started = Instant::now();
+        ProgressPrinter {
             bar,
             total,
-            first_env_steps: env_steps,
+            batch_size,
+            started,
+            since: started,
+            before_env_steps: env_steps,
+            before_updates: (env_steps == 0).then_some(0),
             env_steps,
-            updates: 0,
-            first_updates: None,
+            latest_returns: VecDeque::new(),
             last_eval: None,
-            started: Instant::now(),
-            last_line: Instant::now(),
         }
     }
 
     /// Prints a line above the bar (or plainly).
-    pub fn println(&self, line: &str) {
+    fn println(&self, line: &str) {
         match &self.bar {
             Some(bar) => bar.println(line),
             None => println!("{line}"),
         }
     }
 
-    /// The status after this run's start: rates since then and the latest evaluation.
-    fn status(&self) -> String {
-        let secs = self.started.elapsed().as_secs_f64().max(1e-9);
-        let updates = self.updates - self.first_updates.unwrap_or(self.updates);
-        let eval = self
-            .last_eval
-            .map_or_else(|| "-".to_owned(), |r| format!("{r:.1}"));
-        format!("| {:.0} updates/s | eval {eval}", updates as f64 / secs)
-    }
-
-    /// Takes the counts and evaluation results an event carries.
+    /// Takes one event of the learner loop.
     pub fn on_event(&mut self, event: &LearnerEvent<'_>) {
         match event {
+            LearnerEvent::Evaluation(e) => {
+                self.last_eval = Some(e.mean());
+                self.advance(e.env_steps);
+                self.println(&evaluation_line(e, self.started));
+            }
+            LearnerEvent::Episode(e) => {
+                self.latest_returns.push_back(e.episode_return);
+                if self.latest_returns.len() > LATEST_RETURNS {
+                    self.latest_returns.pop_front();
+                }
+                self.advance(e.env_steps);
+            }
             LearnerEvent::Metrics {
                 env_steps, updates, ..
             } => {
-                self.env_steps = *env_steps;
-                self.first_updates.get_or_insert(*updates);
-                self.updates = *updates;
+                self.before_updates.get_or_insert(*updates);
+                self.advance(*env_steps);
             }
-            LearnerEvent::Episode(e) => self.env_steps = self.env_steps.max(e.env_steps),
-            LearnerEvent::Evaluation(e) => {
-                self.env_steps = self.env_steps.max(e.env_steps);
-                self.last_eval = Some(e.mean());
+            LearnerEvent::Progress(p) => self.progress(p),
+            LearnerEvent::Rejected { actor_id, reason } => {
+                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
-            _ => return,
+            LearnerEvent::ActorFailed { actor_id, message } => {
+                eprintln!("warning: actor {actor_id} failed: {message}")
+            }
+            LearnerEvent::Joined { actor_id } => self.println(&format!(
+                "[{:>7.1} s] actor {actor_id} joined",
+                self.started.elapsed().as_secs_f64()
+            )),
+            LearnerEvent::Left { actor_id } => {
+                eprintln!("warning: actor {actor_id}'s process is gone; the run goes on without it until it is back")
+            }
+            LearnerEvent::EvaluatedPolicy { .. } | LearnerEvent::Checkpoint { .. } => {}
         }
+    }
+
+    /// Moves the bar to `env_steps` (events arrive in order, but an episode report can trail a
+    /// later metrics event).
+    fn advance(&mut self, env_steps: u64) {
+        self.env_steps = self.env_steps.max(env_steps);
+        if let Some(bar) = &self.bar {
+            bar.set_position(self.env_steps);
+        }
+    }
+
+    fn progress(&mut self, p: &Progress) {
+        let now = Instant::now();
+        let dt = now.duration_since(self.since).as_secs_f64().max(1e-9);
+        let steps = p.env_steps.saturating_sub(self.before_env_steps);
+        let updates = p
+            .updates
+            .saturating_sub(self.before_updates.unwrap_or(p.updates));
+        let steps_per_s = steps as f64 / dt;
+        let updates_per_s = updates as f64 / dt;
+        let utd = if steps > 0 {
+            format!("{:.2}", updates as f64 / steps as f64)
+        } else {
+            "-".to_owned()
+        };
+        let lag = &p.recent_lag;
+        let lag = if lag.batches > 0 {
+            format!("{}/{:.1}/{}", lag.min, lag.mean(), lag.max)
+        } else {
+            "-".to_owned()
+        };
+        let eval = self
+            .last_eval
+            .map_or_else(|| "-".to_owned(), |r| format!("{r:.1}"));
+        self.since = now;
+        self.before_env_steps = p.env_steps;
+        self.before_updates = Some(p.updates);
+        self.advance(p.env_steps);
         match &self.bar {
-            Some(bar) => {
-                bar.set_position(self.env_steps);
-                bar.set_message(self.status());
-            }
-            None if self.last_line.elapsed() >= LOG_EVERY => {
-                self.last_line = Instant::now();
-                let secs = self.started.elapsed().as_secs_f64().max(1e-9);
-                let rate = (self.env_steps - self.first_env_steps) as f64 / secs;
-                let eta = if rate > 0.0 {
-                    format!(
-                        "{:.0} s",
-                        (self.total.saturating_sub(self.env_steps)) as f64 / rate
-                    )
+            Some(bar) => bar.set_message(format!(
+                "| {steps_per_s:.0} env steps/s | {updates_per_s:.0} updates/s | UTD {utd} | eval {eval}"
+            )),
+            None => {
+                let returns: Vec<String> = self
+                    .latest_returns
+                    .iter()
+                    .map(|r| format!("{r:.1}"))
+                    .collect();
+                let left = self.total.saturating_sub(self.env_steps);
+                let eta = if steps_per_s > 0.0 {
+                    format!("{:.0} s", left as f64 / steps_per_s)
                 } else {
                     "-".to_owned()
                 };
                 println!(
-                    "progress: {}/{} env steps {} | ETA {eta}",
-                    self.env_steps,
-                    self.total,
-                    self.status()
+                    "[{:>8} env steps | {:>7.1} s] {steps_per_s:.0} env steps/s, {updates_per_s:.0} updates/s ({:.0} samples/s), UTD {utd}, policy lag min/avg/max {lag}, latest returns [{}], eval {eval}, ETA {eta}",
+                    p.env_steps,
+                    self.started.elapsed().as_secs_f64(),
+                    updates_per_s * self.batch_size as f64,
+                    returns.join(", ")
                 );
             }
-            None => {}
         }
     }
 
@@ -119,4 +184,17 @@ impl ProgressDisplay {
             bar.finish_and_clear();
         }
     }
+}
+
+/// The progress line of one evaluation, `started` being the run's start.
+fn evaluation_line(e: &EvaluationReport, started: Instant) -> String {
+    format!(
+        "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
+        e.env_steps,
+        started.elapsed().as_secs_f64(),
+        e.mean(),
+        e.min(),
+        e.max(),
+        e.policy_version
+    )
 }

@@ -3,7 +3,6 @@
 //! `--single-process`, run the actor and learner as two threads joined by the in-process
 //! transport; the learner writes the summary.
 
-use std::collections::VecDeque;
 use std::fs;
 use std::io::Write;
 use std::path::Path;
@@ -16,12 +15,11 @@ use sqt_common::transport::in_process;
 use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_learner::{
-    build_agent, run_learner_from, Agent, LearnerEvent, LearnerOutcome, LearnerStart, Progress,
-    ResumePoint,
+    build_agent, run_learner_from, Agent, LearnerEvent, LearnerOutcome, LearnerStart, ResumePoint,
 };
 
 use crate::cli::TrainArgs;
-use crate::progress::ProgressDisplay;
+use crate::progress::ProgressPrinter;
 use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest};
 use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
@@ -113,21 +111,16 @@ fn train_in_process(
     let mut actor_end = actor_ends.pop().expect("one actor end");
 
     let mut outputs = RunOutputs::new(run, config, agent.policy_layout())?;
-    let mut progress = ProgressDisplay::new(config.steps, resume_point.env_steps);
+    let mut progress = ProgressPrinter::new(
+        config.steps,
+        config.batch_size,
+        resume_point.env_steps,
+        true,
+    );
     let started = Instant::now();
     let mut on_event = |event: &LearnerEvent<'_>| {
         outputs.on_event(event);
         progress.on_event(event);
-        match event {
-            LearnerEvent::Evaluation(e) => progress.println(&evaluation_line(e, started)),
-            LearnerEvent::Rejected { actor_id, reason } => {
-                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
-            }
-            LearnerEvent::ActorFailed { actor_id, message } => {
-                eprintln!("warning: actor {actor_id} failed: {message}")
-            }
-            _ => {}
-        }
     };
     let (outcome, actor_result) = std::thread::scope(|scope| {
         let actor = scope.spawn(|| run_actor(&mut actor_end, &settings));
@@ -227,87 +220,6 @@ impl<'r> RunOutputs<'r> {
     }
 }
 
-/// Prints a run's events: evaluations, rejected batches, actor failures and joins, and a
-/// progress line (rates, measured UTD, policy lag, latest returns) every few seconds.
-pub(crate) struct EventPrinter {
-    started: Instant,
-    batch_size: usize,
-    last: Option<(Instant, Progress)>,
-    latest_returns: VecDeque<f64>,
-}
-
-impl EventPrinter {
-    pub(crate) fn new(config: &RunConfig) -> Self {
-        EventPrinter {
-            started: Instant::now(),
-            batch_size: config.batch_size,
-            last: None,
-            latest_returns: VecDeque::new(),
-        }
-    }
-
-    pub(crate) fn show(&mut self, event: &LearnerEvent<'_>) {
-        let t = self.started.elapsed().as_secs_f64();
-        match event {
-            LearnerEvent::Evaluation(e) => println!("{}", evaluation_line(e, self.started)),
-            LearnerEvent::Rejected { actor_id, reason } => {
-                eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
-            }
-            LearnerEvent::ActorFailed { actor_id, message } => {
-                eprintln!("warning: actor {actor_id} failed, the run goes on without it until it is back: {message}")
-            }
-            LearnerEvent::Joined { actor_id } => {
-                println!("[{t:>7.1} s] actor {actor_id} joined")
-            }
-            LearnerEvent::Left { actor_id } => {
-                eprintln!("warning: actor {actor_id}'s process is gone; the run goes on without it until it is back")
-            }
-            LearnerEvent::Episode(e) => {
-                self.latest_returns.push_back(e.episode_return);
-                if self.latest_returns.len() > 3 {
-                    self.latest_returns.pop_front();
-                }
-            }
-            LearnerEvent::Metrics { .. }
-            | LearnerEvent::EvaluatedPolicy { .. }
-            | LearnerEvent::Checkpoint { .. } => {}
-            LearnerEvent::Progress(p) => {
-                let now = Instant::now();
-                let (since, before) = match &self.last {
-                    Some((at, before)) => (*at, before.clone()),
-                    None => (self.started, Progress::default()),
-                };
-                let dt = now.duration_since(since).as_secs_f64().max(1e-9);
-                let steps = p.env_steps - before.env_steps;
-                let updates = p.updates - before.updates;
-                let utd = if steps > 0 {
-                    format!("{:.2}", updates as f64 / steps as f64)
-                } else {
-                    "-".to_owned()
-                };
-                let lag = &p.recent_lag;
-                let returns: Vec<String> = self
-                    .latest_returns
-                    .iter()
-                    .map(|r| format!("{r:.1}"))
-                    .collect();
-                println!(
-                    "[{:>8} env steps | {t:>7.1} s] {:.0} env steps/s, {:.0} updates/s ({:.0} samples/s), UTD {utd}, policy lag min/avg/max {}/{:.1}/{}, latest returns [{}]",
-                    p.env_steps,
-                    steps as f64 / dt,
-                    updates as f64 / dt,
-                    (updates as f64 * self.batch_size as f64) / dt,
-                    lag.min,
-                    lag.mean(),
-                    lag.max,
-                    returns.join(", ")
-                );
-                self.last = Some((now, (*p).clone()));
-            }
-        }
-    }
-}
-
 /// Writes `final_policy.bin` and `summary.json` and prints the closing lines.
 pub(crate) fn write_results(
     run_dir: &Path,
@@ -401,19 +313,6 @@ pub(crate) fn write_results(
         println!("{which} evaluation return: {:.2}", e.mean());
     }
     Ok(())
-}
-
-/// The progress line of one evaluation, `started` being the run's start.
-fn evaluation_line(e: &EvaluationReport, started: Instant) -> String {
-    format!(
-        "[{:>8} env steps | {:>7.1} s] eval return {:>9.2} (min {:.2}, max {:.2}) policy v{}",
-        e.env_steps,
-        started.elapsed().as_secs_f64(),
-        e.mean(),
-        e.min(),
-        e.max(),
-        e.policy_version
-    )
 }
 
 fn evaluation_json(e: &EvaluationReport) -> serde_json::Value {
