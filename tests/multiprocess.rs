@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain};
 use sqt_common::transport::ActorTransport;
 use sqt_common::{BatchHeader, RowLayout, TransitionBatch};
-use util::{fresh_dir, sqt_ok, summary};
+use util::{fresh_dir, sqt_ok, summary, wait_exit};
 
 /// Small, fast runs: a narrow network, short evaluations.
 const TINY: &[&str] = &[
@@ -82,21 +82,6 @@ fn wait_line(
 fn drain(rx: &mpsc::Receiver<String>, seen: &mut Vec<String>) {
     while let Ok(line) = rx.recv_timeout(Duration::from_millis(200)) {
         seen.push(line);
-    }
-}
-
-/// Waits for a child with a deadline; kills it and panics if it is still running.
-fn wait_exit(child: &mut Child, timeout: Duration, what: &str) -> std::process::ExitStatus {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("{what} still running after {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
     }
 }
 

@@ -5,11 +5,11 @@ mod util;
 
 use std::path::{Path, PathBuf};
 
-use util::{fresh_dir, sqt_err, sqt_ok, summary};
+use util::{fresh_dir, sqt_err, sqt_ok, summary, with_small_nets};
 
 fn small_run(dir: &Path, name: &str, seed: &str) -> PathBuf {
     let run = dir.join(name);
-    sqt_ok(&[
+    sqt_ok(&with_small_nets(&[
         "train",
         "--run",
         run.to_str().unwrap(),
@@ -24,13 +24,7 @@ fn small_run(dir: &Path, name: &str, seed: &str) -> PathBuf {
         "200",
         "--eval-episodes",
         "2",
-        "--hidden-dim",
-        "32",
-        "--batch-size",
-        "32",
-        "--torch-threads",
-        "1",
-    ]);
+    ]));
     run
 }
 

@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use mcap::read::Options;
-use util::{fresh_dir, sqt_ok, summary};
+use util::{fresh_dir, sqt_ok, summary, with_small_nets};
 
 /// Every message readable from `bytes`, by topic, with the schema name of each topic; stops at
 /// the first unreadable record (the unfinished end of a killed writer's file).
@@ -45,7 +45,7 @@ fn read_messages(
 fn run_mcap_holds_metrics_episodes_evaluations_and_one_pose_per_body_per_step() {
     let dir = fresh_dir("mcap");
     let run = dir.join("run");
-    sqt_ok(&[
+    sqt_ok(&with_small_nets(&[
         "train",
         "--run",
         run.to_str().unwrap(),
@@ -60,13 +60,7 @@ fn run_mcap_holds_metrics_episodes_evaluations_and_one_pose_per_body_per_step() 
         "400",
         "--eval-episodes",
         "2",
-        "--hidden-dim",
-        "32",
-        "--batch-size",
-        "32",
-        "--torch-threads",
-        "1",
-    ]);
+    ]));
     let bytes = std::fs::read(run.join("run.mcap")).unwrap();
     // A finished file has a summary: chunked, compressed, with the four channels.
     let summary_section = mcap::Summary::read(&bytes)
@@ -149,7 +143,7 @@ fn a_killed_runs_mcap_reads_up_to_its_last_chunk() {
     let dir = fresh_dir("mcap-kill");
     let run = dir.join("run");
     let mut child = Command::new(env!("CARGO_BIN_EXE_sqt"))
-        .args([
+        .args(with_small_nets(&[
             "train",
             // One process, so that the kill stops the writer itself.
             "--single-process",
@@ -163,14 +157,8 @@ fn a_killed_runs_mcap_reads_up_to_its_last_chunk() {
             "200",
             "--eval-episodes",
             "1",
-            "--hidden-dim",
-            "32",
-            "--batch-size",
-            "32",
-            "--torch-threads",
-            "1",
             "--sync",
-        ])
+        ]))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()

@@ -8,12 +8,12 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use sqt_learner::{latest_checkpoint, ResumePoint, CHECKPOINT_FILE};
-use util::{fresh_dir, sqt_err, sqt_ok, summary};
+use util::{fresh_dir, sqt_err, sqt_ok, summary, with_small_nets};
 
 /// Small step-locked runs: 200-step pendulum episodes, training from step 400, a checkpoint at
 /// the first episode end after every 300 updates, the replay in every checkpoint.
 fn sync_args<'a>(algo: &'a str, run: &'a str, steps: &'a str) -> Vec<&'a str> {
-    vec![
+    with_small_nets(&[
         "train",
         // The threaded mode: it resumes, and a kill of `sqt` kills the whole run.
         "--single-process",
@@ -32,18 +32,12 @@ fn sync_args<'a>(algo: &'a str, run: &'a str, steps: &'a str) -> Vec<&'a str> {
         "400",
         "--eval-episodes",
         "2",
-        "--hidden-dim",
-        "32",
         "--zs-dim",
         "16",
-        "--batch-size",
-        "32",
-        "--torch-threads",
-        "1",
         "--checkpoint-every",
         "300",
         "--save-replay",
-    ]
+    ])
 }
 
 /// summary.json without its wall-clock fields.

@@ -6,16 +6,16 @@ mod util;
 
 use std::fs::File;
 use std::path::Path;
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use sqt_common::ipc::IpcDomain;
 use sqt_learner::{latest_checkpoint, ResumePoint};
-use util::{fresh_dir, sqt_ok, summary};
+use util::{fresh_dir, sqt_ok, summary, wait_exit, with_small_nets};
 
 /// Small free-running runs that would take minutes to finish: the signal ends them.
 fn long_run_args(run: &str) -> Vec<&str> {
-    vec![
+    with_small_nets(&[
         "train",
         "--run",
         run,
@@ -29,15 +29,9 @@ fn long_run_args(run: &str) -> Vec<&str> {
         "400",
         "--eval-episodes",
         "2",
-        "--hidden-dim",
-        "32",
-        "--batch-size",
-        "32",
-        "--torch-threads",
-        "1",
         "--peer-timeout-s",
         "20",
-    ]
+    ])
 }
 
 /// [`long_run_args`], step-locked in one process with the replay in its checkpoints.
@@ -86,20 +80,6 @@ fn send(child: &Child, signal: libc::c_int) {
     assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
 }
 
-fn wait_exit(child: &mut Child, timeout: Duration) -> ExitStatus {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("sqt still running {timeout:?} after the signal");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 /// Live processes whose command line names `run` (the learner and actors of that run).
 fn processes_of_run(run: &Path) -> Vec<String> {
     let needle = run.to_str().unwrap();
@@ -145,7 +125,7 @@ fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
     let mut train = spawn_logged(&args, &log_path);
     wait_for_training(&log_path, &mut train);
     send(&train, libc::SIGINT);
-    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let status = wait_exit(&mut train, Duration::from_secs(30), "sqt after the signal");
     let log = std::fs::read_to_string(&log_path).unwrap();
     assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
     assert!(log.contains("stopped by SIGINT at"), "{log}");
@@ -179,7 +159,7 @@ fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
     let mut train = spawn_logged(&args, &log_path);
     wait_for_training(&log_path, &mut train);
     send(&train, libc::SIGTERM);
-    let status = wait_exit(&mut train, Duration::from_secs(40));
+    let status = wait_exit(&mut train, Duration::from_secs(40), "sqt after the signal");
     let log = std::fs::read_to_string(&log_path).unwrap();
     assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{log}");
     assert!(log.contains("stopped by SIGTERM"), "{log}");
@@ -220,7 +200,7 @@ fn a_sync_run_stopped_by_sigint_resumes_exactly() {
     let mut train = spawn_logged(&sync_args(a_s), &log_path);
     wait_for_training(&log_path, &mut train);
     send(&train, libc::SIGINT);
-    let status = wait_exit(&mut train, Duration::from_secs(30));
+    let status = wait_exit(&mut train, Duration::from_secs(30), "sqt after the signal");
     let log = std::fs::read_to_string(&log_path).unwrap();
     assert_eq!(status.code(), Some(128 + libc::SIGINT), "{log}");
     let stopped_at = assert_stopped_with_checkpoint(&a, &log);

@@ -3,8 +3,20 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, ExitStatus, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+/// Training flags of the small runs most tests make: narrow networks, small batches, one
+/// libtorch thread (tests run side by side on 2 cores).
+pub const SMALL_NETS: &[&str] = &[
+    "--hidden-dim",
+    "32",
+    "--batch-size",
+    "32",
+    "--torch-threads",
+    "1",
+];
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
@@ -16,6 +28,11 @@ pub fn fresh_dir(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+/// `args` followed by [`SMALL_NETS`].
+pub fn with_small_nets<'a>(args: &[&'a str]) -> Vec<&'a str> {
+    [args, SMALL_NETS].concat()
 }
 
 /// Runs `sqt` with `args` and returns its output.
@@ -56,4 +73,19 @@ pub fn sqt_err(args: &[&str]) -> String {
 pub fn summary(run: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(run.join("summary.json")).expect("summary.json exists");
     serde_json::from_str(&text).expect("summary.json is JSON")
+}
+
+/// Waits for a child with a deadline; kills it and panics naming `what` if it is still running.
+pub fn wait_exit(child: &mut Child, timeout: Duration, what: &str) -> ExitStatus {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("{what} still running after {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
