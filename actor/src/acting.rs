@@ -575,12 +575,38 @@ fn mismatch(spec: &EnvSpec, actor_id: u32, layout: &str) -> ActorError {
 #[cfg(test)]
 mod tests {
     use std::sync::Arc;
+    use std::thread::JoinHandle;
 
-    use sqt_common::transport::{in_process, Incoming, LearnerTransport};
+    use sqt_common::transport::{in_process, InProcessLearner, Incoming, LearnerTransport};
     use sqt_common::{Algo, RunConfig};
     use sqt_envs::make_env;
 
     use super::*;
+
+    /// Actor 0 of `config` on `pendulum` in a thread, behind an in-process learner end that
+    /// has broadcast an all-zero policy.
+    fn zero_policy_actor(
+        config: &RunConfig,
+    ) -> (
+        InProcessLearner,
+        JoinHandle<Result<ActorStats, ActorError>>,
+        EnvSpec,
+    ) {
+        let spec = make_env("pendulum").unwrap().spec().clone();
+        let settings = ActorSettings::from_config(config, &spec, 0, 0);
+        let (mut learner, mut actors) = in_process(1);
+        let layout = &settings.policy_layout;
+        learner.publish_policy(PolicyMessage {
+            version: 0,
+            learner_step: 0,
+            layout_hash: layout.layout_hash(),
+            weights: Arc::new(vec![0.0; layout.num_params()]),
+            eval_weights: None,
+        });
+        let mut actor_end = actors.pop().unwrap();
+        let actor = std::thread::spawn(move || run_actor(&mut actor_end, &settings));
+        (learner, actor, spec)
+    }
 
     /// The normalised actions of the first `steps` training steps of one actor on `pendulum`
     /// (200-step episodes) with `start_steps` random steps, driven by a learner that broadcasts
@@ -595,19 +621,7 @@ mod tests {
             zs_dim: 4,
             ..RunConfig::default()
         };
-        let spec = make_env("pendulum").unwrap().spec().clone();
-        let settings = ActorSettings::from_config(&config, &spec, 0, 0);
-        let (mut learner, mut actors) = in_process(1);
-        let layout = settings.policy_layout.clone();
-        learner.publish_policy(PolicyMessage {
-            version: 0,
-            learner_step: 0,
-            layout_hash: layout.layout_hash(),
-            weights: Arc::new(vec![0.0; layout.num_params()]),
-            eval_weights: None,
-        });
-        let mut actor_end = actors.pop().unwrap();
-        let actor = std::thread::spawn(move || run_actor(&mut actor_end, &settings));
+        let (mut learner, actor, spec) = zero_policy_actor(&config);
         learner
             .send_control(
                 0,
@@ -676,20 +690,7 @@ mod tests {
             hidden_dim: 8,
             ..RunConfig::default()
         };
-        let spec = make_env("pendulum").unwrap().spec().clone();
-        let settings = ActorSettings::from_config(&config, &spec, 0, 0);
-        let (mut learner, mut actors) = in_process(1);
-        let layout = settings.policy_layout.clone();
-        learner.publish_policy(PolicyMessage {
-            version: 0,
-            learner_step: 0,
-            layout_hash: layout.layout_hash(),
-            weights: Arc::new(vec![0.0; layout.num_params()]),
-            eval_weights: None,
-        });
-        let mut actor_end = actors.pop().unwrap();
-        let actor_settings = settings.clone();
-        let actor = std::thread::spawn(move || run_actor(&mut actor_end, &actor_settings));
+        let (mut learner, actor, spec) = zero_policy_actor(&config);
         let rows = RowLayout {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
