@@ -14,6 +14,7 @@ pub const ENV_NAMES: &[&str] = &[
     "half-cheetah",
     "swimmer",
     "ant",
+    "humanoid",
 ];
 
 /// Prefix of an env name that names a task file instead of a registered task.

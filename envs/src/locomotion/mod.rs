@@ -33,7 +33,9 @@
 //! slide's its displacement plus `ref`; a free root has position, quaternion (w, x, y, z),
 //! the world-frame velocity of the body origin and the body-frame angular velocity.
 
+mod body_terms;
 mod fluid;
+mod parent_filter;
 mod task;
 
 use std::path::{Path, PathBuf};
@@ -105,6 +107,11 @@ const BUILTINS: &[Builtin] = &[
         task: include_str!("../../models/swimmer.toml"),
         model: include_str!("../../models/swimmer.xml"),
     },
+    Builtin {
+        name: "humanoid",
+        task: include_str!("../../models/humanoid.toml"),
+        model: include_str!("../../models/humanoid.xml"),
+    },
 ];
 
 /// Names of the built-in locomotion tasks.
@@ -132,8 +139,13 @@ pub struct Locomotion {
     /// The colliders of every MJCF body but the world, in MuJoCo's body order (the rows of
     /// `cfrc_ext[1:]`).
     contact_bodies: Vec<Vec<ColliderHandle>>,
-    /// `cfrc_ext[1:]` of the last physics step, clipped to ±1: per body torque then force.
+    /// `cfrc_ext[1:]` of the last physics step, clipped to ±`contact_force_clip`: per body
+    /// torque then force.
     contact_forces: Vec<f32>,
+    /// Humanoid's `cinert`, `cvel` and `qfrc_actuator` terms.
+    body_terms: body_terms::BodyTerms,
+    /// The clipped control of the last env step (zero after a reset, as MuJoCo's `ctrl`).
+    ctrl: Vec<f32>,
     qpos: Vec<f32>,
     qvel: Vec<f32>,
     steps: u32,
@@ -211,6 +223,9 @@ impl Locomotion {
         let actuators = robot.actuators.clone();
         let mjcf_body_ids: Vec<usize> = robot.bodies.iter().map(|b| b.mjcf_body_id).collect();
         let n_mjcf_bodies = mjcf_body_ids.iter().copied().max().unwrap_or(0) + 1;
+        let mjcf_parents: Vec<usize> = (1..n_mjcf_bodies)
+            .map(|id| model.bodies.get(id).and_then(|b| b.parent).unwrap_or(0))
+            .collect();
         let body_meta: Vec<_> = robot
             .bodies
             .iter()
@@ -253,6 +268,7 @@ impl Locomotion {
             sets.colliders.insert_with_parent(
                 ColliderBuilder::cuboid(500.0, 500.0, 0.5)
                     .translation(Vector::new(0.0, 0.0, -0.5))
+                    .collision_groups(InteractionGroups::all())
                     .friction(friction)
                     .friction_combine_rule(CoefficientCombineRule::Max),
                 floor,
@@ -350,6 +366,33 @@ impl Locomotion {
                 }
             }
         }
+        if task.physics.self_collisions {
+            parent_filter::apply(&mut sets.colliders, &contact_bodies, &mjcf_parents).map_err(
+                |parent_filter::TooManyBodies(n)| {
+                    mismatch(format!(
+                        "self_collisions supports at most 32 bodies; the model has {n}"
+                    ))
+                },
+            )?;
+        }
+        let mut mass_carriers = vec![None; n_mjcf_bodies.saturating_sub(1)];
+        for (i, &(intermediate, mass)) in body_meta.iter().enumerate() {
+            if !intermediate && mass > 0.0 && mjcf_body_ids[i] > 0 {
+                mass_carriers[mjcf_body_ids[i] - 1] = body_handle(i);
+            }
+        }
+        let dof_motors: Vec<Vec<(usize, f32)>> = qpos_dofs
+            .iter()
+            .filter(|d| d.kind != MjcfDofKind::Free)
+            .map(|d| {
+                actuators
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, a)| a.joint_index.is_some() && a.joint_index == d.joint)
+                    .map(|(i, a)| (i, a.actuator.gear[0] as f32))
+                    .collect()
+            })
+            .collect();
         if !task.contact_forces && task.reward.contact == 0.0 {
             contact_bodies.clear();
         }
@@ -452,8 +495,13 @@ impl Locomotion {
                 task.obs_skip_qpos
             )));
         }
+        let body_terms =
+            body_terms::BodyTerms::new(mass_carriers, dof_motors, &sets.multibody_joints);
+        let per_body = 10 * usize::from(task.include_cinert) + 6 * usize::from(task.include_cvel);
         let obs_dim = nq - task.obs_skip_qpos
             + nv
+            + per_body * body_terms.n_bodies()
+            + usize::from(task.include_qfrc_actuator) * body_terms.n_dofs()
             + if task.contact_forces {
                 6 * contact_bodies.len()
             } else {
@@ -469,6 +517,7 @@ impl Locomotion {
             dt: timestep * task.frame_skip as f32,
             default_start_steps: task.start_steps,
         };
+        let motors_len = motors.len();
         let world = World::new(sets, params, gravity);
         Ok(Self {
             spec,
@@ -485,6 +534,8 @@ impl Locomotion {
             shown,
             contact_forces: vec![0.0; 6 * contact_bodies.len()],
             contact_bodies,
+            body_terms,
+            ctrl: vec![0.0; motors_len],
             qpos: vec![0.0; nq],
             qvel: vec![0.0; nv],
             steps: 0,
@@ -615,7 +666,9 @@ impl Locomotion {
         }
         for id in synced {
             let mb = sets.multibody_joints.get_multibody_mut(id).expect("live");
-            mb.forward_kinematics(&sets.bodies, true);
+            // From the joint coordinates: reading the root pose from its body would undo the
+            // free root's displacement.
+            mb.forward_kinematics(&sets.bodies, false);
             mb.update_rigid_bodies(&mut sets.bodies, true);
         }
         // A free root's qvel is the body origin's world velocity and the body-frame angular
@@ -638,6 +691,7 @@ impl Locomotion {
         self.steps = 0;
         self.live = true;
         self.contact_forces.iter_mut().for_each(|f| *f = 0.0);
+        self.ctrl.iter_mut().for_each(|c| *c = 0.0);
         self.read_state();
         self.observation()
     }
@@ -648,6 +702,20 @@ impl Locomotion {
         match self.task.obs_clip_qvel {
             Some(c) => obs.extend(self.qvel.iter().map(|v| v.clamp(-c, c))),
             None => obs.extend_from_slice(&self.qvel),
+        }
+        if self.task.include_cinert || self.task.include_cvel {
+            let c = self.com();
+            let s = &self.world.sets;
+            if self.task.include_cinert {
+                self.body_terms.cinert(&s.bodies, c, &mut obs);
+            }
+            if self.task.include_cvel {
+                self.body_terms
+                    .cvel(&s.bodies, &s.multibody_joints, c, &mut obs);
+            }
+        }
+        if self.task.include_qfrc_actuator {
+            self.body_terms.qfrc_actuator(&self.ctrl, &mut obs);
         }
         if self.task.contact_forces {
             obs.extend_from_slice(&self.contact_forces);
@@ -698,10 +766,11 @@ impl Locomotion {
                     }
                 }
             }
+            let clip = self.task.contact_force_clip;
             let row = &mut self.contact_forces[6 * i..6 * i + 6];
             for k in 0..3 {
-                row[k] = torque[k].clamp(-1.0, 1.0);
-                row[3 + k] = force[k].clamp(-1.0, 1.0);
+                row[k] = torque[k].clamp(-clip, clip);
+                row[3 + k] = force[k].clamp(-clip, clip);
             }
         }
     }
@@ -835,6 +904,7 @@ impl Env for Locomotion {
             .map(|(i, a)| a.clamp(self.spec.action_low[i], self.spec.action_high[i]))
             .collect();
         let x_before = self.forward_x();
+        self.ctrl.copy_from_slice(&ctrl);
         for _ in 0..self.task.frame_skip {
             self.apply_forces(&ctrl);
             self.world.step();
@@ -877,5 +947,7 @@ impl Env for Locomotion {
     }
 }
 
+#[cfg(test)]
+mod humanoid_tests;
 #[cfg(test)]
 mod tests;

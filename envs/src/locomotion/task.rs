@@ -113,6 +113,10 @@ fn default_substeps() -> usize {
     4
 }
 
+fn default_contact_force_clip() -> f32 {
+    1.0
+}
+
 fn default_max_steps() -> u32 {
     1000
 }
@@ -146,9 +150,24 @@ pub struct TaskFile {
     #[serde(default)]
     pub obs_clip_qvel: Option<f32>,
     /// Append the external contact force of every body except the world (6 per body:
-    /// torque then force, clipped to ±1), as Ant-v5 does.
+    /// torque then force, clipped to ±`contact_force_clip`), as Ant-v5 and Humanoid-v5 do;
+    /// last in the observation.
     #[serde(default)]
     pub contact_forces: bool,
+    /// Bound of the contact-force rows, in the observation and the contact cost: Ant-v5
+    /// clips them to ±1 (the default); Humanoid-v5 does not (`inf`).
+    #[serde(default = "default_contact_force_clip")]
+    pub contact_force_clip: f32,
+    /// Append MuJoCo's `cinert` of every body but the world (10 per body), as Humanoid-v5
+    /// does. `cinert`, `cvel` and `qfrc_actuator` follow qvel, in that order.
+    #[serde(default)]
+    pub include_cinert: bool,
+    /// Append MuJoCo's `cvel` of every body but the world (6 per body).
+    #[serde(default)]
+    pub include_cvel: bool,
+    /// Append MuJoCo's `qfrc_actuator` of every DoF but a free root's.
+    #[serde(default)]
+    pub include_qfrc_actuator: bool,
     /// How forward progress is measured.
     pub forward: Forward,
     /// Reward weights.

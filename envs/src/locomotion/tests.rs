@@ -88,6 +88,7 @@ fn builtin_models_match_the_gymnasium_assets() {
         ("half-cheetah", "half_cheetah.xml", 14.0, 9),
         ("swimmer", "swimmer.xml", 3.0 * 35.6, 5),
         ("ant", "ant.xml", 0.911, 14),
+        ("humanoid", "humanoid.xml", 42.12, 23),
     ];
     for (name, file, mass, nv) in pairs {
         let b = BUILTINS.iter().find(|b| b.name == name).unwrap();
