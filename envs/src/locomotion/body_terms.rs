@@ -16,7 +16,7 @@
 //! generalized velocity, so the terms are those of the state just reached (also right after
 //! a reset, before rapier has written velocities to the bodies). **Deviation:** after
 //! `mj_step`, MuJoCo's `cinert` and `cvel` are left from the last evaluation inside the step
-//! (up to one physics step, 0.003 s for Humanoid, older than qpos and qvel); ours are of the
+//! (up to one physics step older than qpos and qvel); ours are of the
 //! current state.
 
 use rapier3d::prelude::*;

@@ -331,7 +331,10 @@ fn humanoid_random_policy_calibration_matches_mujoco() {
         Some(e.torso_up_z() < 0.0)
     });
     eprintln!("{}", serde_json::to_string(&r).unwrap());
-    let within = |x: f64, reference: f64| (x - reference).abs() <= 0.2 * reference;
-    assert!(within(r.length.mean, 24.1), "{r:?}");
-    assert!(within(r.r#return.mean, 112.6), "{r:?}");
+    let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference;
+    assert!(within(r.length.mean, 24.1, 0.2), "{r:?}");
+    assert!(within(r.r#return.mean, 112.6, 0.2), "{r:?}");
+    // Ours, pinned closer so that a change to the physics settings shows: 24.2 / 112.9.
+    assert!(within(r.length.mean, 24.2, 0.05), "{r:?}");
+    assert!(within(r.r#return.mean, 112.9, 0.05), "{r:?}");
 }
