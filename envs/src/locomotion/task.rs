@@ -104,7 +104,8 @@ pub struct Physics {
     #[serde(default)]
     pub limit_damping_ratio: Option<f32>,
     /// Whether links of the robot collide with each other (MuJoCo: yes for Hopper and
-    /// Humanoid, whose geoms have conaffinity 1; no for Walker2d, HalfCheetah and Ant).
+    /// Humanoid, whose geoms have conaffinity 1; no for Walker2d, HalfCheetah and Ant),
+    /// except a body with its parent, as in MuJoCo; at most 32 bodies.
     #[serde(default)]
     pub self_collisions: bool,
 }
