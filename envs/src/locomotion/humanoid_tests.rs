@@ -338,3 +338,52 @@ fn humanoid_random_policy_calibration_matches_mujoco() {
     assert!(within(r.length.mean, 24.2, 0.05), "{r:?}");
     assert!(within(r.r#return.mean, 112.9, 0.05), "{r:?}");
 }
+
+/// MuJoCo's parent filter: the pelvis's butt capsule overlaps both thighs and the lower
+/// waist at rest, yet a humanoid in the air feels no contact at all (without the filter the
+/// thighs, joined to the pelvis through two massless hinge spacers, would be pushed apart).
+#[test]
+fn a_body_does_not_collide_with_its_parent() {
+    let mut env = humanoid();
+    let mut dq = [0.0; 24];
+    dq[2] = 0.5; // 0.6 m above the floor
+    env.reset_to(&dq, &[0.0; 23]);
+    for _ in 0..3 {
+        let s = env.step(&[0.0; 17]).unwrap();
+        assert!(
+            s.obs[CFRC..].iter().all(|&f| f == 0.0),
+            "contact in the air: {:?}",
+            &s.obs[CFRC..]
+        );
+    }
+    // And the hip and knee still move freely: the thigh is not pushed out of the pelvis.
+    assert!(
+        env.qvel()[6..].iter().all(|v| v.abs() < 0.1),
+        "{:?}",
+        env.qvel()
+    );
+}
+
+/// Collision groups have 32 bits, one per body: a larger self-colliding robot is refused.
+#[test]
+fn self_collisions_refuse_more_than_32_bodies() {
+    let mut xml = String::from(
+        r#"<mujoco><worldbody><body name="torso" pos="0 0 1">
+        <joint name="root" type="free"/><geom type="sphere" size="0.05"/>"#,
+    );
+    for i in 0..32 {
+        xml.push_str(&format!(
+            r#"<body name="b{i}" pos="0.1 0 0"><joint name="j{i}" type="hinge" axis="0 0 1"/>
+            <geom type="sphere" size="0.05"/>"#
+        ));
+    }
+    xml.push_str(&"</body>".repeat(33));
+    xml.push_str("</worldbody></mujoco>");
+    let b = BUILTINS.iter().find(|b| b.name == "humanoid").unwrap();
+    let mut task = TaskFile::parse(b.task, Path::new("humanoid.toml")).unwrap();
+    task.healthy = None;
+    let err = Locomotion::from_mjcf_str(task, &xml, Path::new("."))
+        .err()
+        .expect("33 self-colliding bodies");
+    assert!(err.to_string().contains("at most 32 bodies"), "{err}");
+}
