@@ -33,8 +33,9 @@ pub(super) struct BodyTerms {
 }
 
 impl BodyTerms {
-    /// `bodies`: per MJCF body but the world, the rapier body carrying its mass (see
-    /// [`BodyTerms::bodies`]); `dof_motors`: per non-root DoF, the motors driving it.
+    /// `bodies`: per MJCF body but the world, the rapier body carrying its mass (`None`
+    /// without mass); `dof_motors`: per non-root DoF, the motors driving it as (action
+    /// index, gear).
     pub fn new(
         bodies: Vec<Option<RigidBodyHandle>>,
         dof_motors: Vec<Vec<(usize, f32)>>,

@@ -1,5 +1,6 @@
-//! Gymnasium-v5 locomotion tasks (Hopper, Walker2d, HalfCheetah, Swimmer, Ant) on rapier3d:
-//! an MJCF robot loaded with `rapier3d-mjcf` as one multibody, driven by a [`TaskFile`].
+//! Gymnasium-v5 locomotion tasks (Hopper, Walker2d, HalfCheetah, Swimmer, Ant, Humanoid) on
+//! rapier3d: an MJCF robot loaded with `rapier3d-mjcf` as one multibody, driven by a
+//! [`TaskFile`].
 //!
 //! Why MJCF files and not robots built in Rust: the loader turns an MJCF body tree into a
 //! rapier multibody with the geoms' masses and inertias, the joints' damping, armature,
@@ -20,7 +21,8 @@
 //! - `vx` is the finite difference of `qpos[0]` (or of the centre of mass) over the env dt;
 //!   reward `forward·vx + healthy·[healthy] − ctrl·‖a‖² − contact cost`;
 //! - terminated when the health rule fails; truncated after `max_episode_steps`;
-//! - obs `qpos[skip..]` then `qvel` (optionally clipped), then the contact forces if asked.
+//! - obs `qpos[skip..]` then `qvel` (optionally clipped), then Humanoid's `cinert`, `cvel`
+//!   and `qfrc_actuator` if asked (`body_terms`), then the contact forces if asked.
 //!
 //! Ant's contact forces (`contact_forces = true`): MuJoCo's `cfrc_ext` of every body but the
 //! world, 6 per body (torque, then force; world axes; torque about the robot's centre of
