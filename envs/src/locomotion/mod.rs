@@ -189,11 +189,12 @@ impl Locomotion {
             task: task.name.clone(),
             message,
         };
-        let (robot, model) = MjcfRobot::from_str(xml, MjcfLoaderOptions::default(), base_dir)
+        let (mut robot, model) = MjcfRobot::from_str(xml, MjcfLoaderOptions::default(), base_dir)
             .map_err(|e| TaskFileError::Model {
-                path: task.model.clone(),
-                message: format!("{e:#}"),
-            })?;
+            path: task.model.clone(),
+            message: format!("{e:#}"),
+        })?;
+        apply_geom_margins(&mut robot, &model).map_err(mismatch)?;
         let timestep = task
             .physics
             .timestep
@@ -254,7 +255,8 @@ impl Locomotion {
                 ColliderBuilder::cuboid(500.0, 500.0, 0.5)
                     .translation(Vector::new(0.0, 0.0, -0.5))
                     .friction(friction)
-                    .friction_combine_rule(CoefficientCombineRule::Max),
+                    .friction_combine_rule(CoefficientCombineRule::Max)
+                    .contact_skin(task.physics.floor_margin),
                 floor,
                 &mut sets.bodies,
             );
@@ -752,6 +754,51 @@ impl Locomotion {
             }
         }
     }
+}
+
+/// MuJoCo's geom `margin` as rapier's contact skin. In MuJoCo a contact acts from the
+/// distance `margin` on, a pair's margin being the sum of its two geoms' (a resting Ant, every
+/// margin 0.01, stands on its feet 0.02 m above the floor); rapier's contact skin is the same
+/// (a pair's skins add, and bodies rest that far apart). rapier3d-mjcf drops margins below its
+/// speculative distance, so they are put back here, each collider its geom's.
+///
+/// The loader makes one collider per geom that collides (not a visual-only geom, not a
+/// plane), in the body's geom order.
+fn apply_geom_margins(
+    robot: &mut MjcfRobot,
+    model: &rapier3d_mjcf::mjcf_rs::Model,
+) -> Result<(), String> {
+    use rapier3d_mjcf::mjcf_rs::body::GeomType;
+    for body in &mut robot.bodies {
+        if body.colliders.is_empty() {
+            continue;
+        }
+        let Some(entry) = model.bodies.get(body.mjcf_body_id) else {
+            continue;
+        };
+        let margins: Vec<f32> = entry
+            .body
+            .geoms
+            .iter()
+            .filter(|g| {
+                (g.contype != 0 || g.conaffinity != 0)
+                    && !matches!(g.type_, GeomType::Plane | GeomType::Sdf)
+            })
+            .map(|g| g.margin as f32)
+            .collect();
+        if margins.len() != body.colliders.len() {
+            return Err(format!(
+                "body `{}`: {} colliders for {} colliding geoms; cannot map the geoms' margins",
+                body.name.as_deref().unwrap_or("?"),
+                body.colliders.len(),
+                margins.len()
+            ));
+        }
+        for (c, m) in body.colliders.iter_mut().zip(margins) {
+            c.set_contact_skin(m);
+        }
+    }
+    Ok(())
 }
 
 fn multibody_of(sets: &mut Sets, body: RigidBodyHandle) -> (&mut Multibody, usize) {

@@ -89,6 +89,11 @@ pub struct Physics {
     /// absent.
     #[serde(default)]
     pub floor_friction: Option<f32>,
+    /// MuJoCo `margin` of the floor (m): contacts with it act from the sum of its and the
+    /// robot geom's margins on (rapier's contact skin); default 0. Gymnasium's floors inherit
+    /// the model's default geom margin (Ant: 0.01).
+    #[serde(default)]
+    pub floor_margin: f32,
     /// Rapier contact softness (robot-robot and robot-floor): natural frequency (Hz) of the
     /// contact spring; rapier's defaults (30, and 60 against fixed bodies) if absent.
     #[serde(default)]

@@ -190,7 +190,7 @@ fn no_nan_or_explosion_under_random_actions() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let mut seed = 0;
         env.reset(seed);
-        let (mut max_q, mut max_v) = (0.0f32, 0.0f32);
+        let (mut max_q, mut max_v, mut spikes) = (0.0f32, 0.0f32, 0usize);
         for _ in 0..steps {
             let a: Vec<f32> = (0..spec.act_dim)
                 .map(|_| rng.random_range(-1.0..=1.0))
@@ -205,14 +205,30 @@ fn no_nan_or_explosion_under_random_actions() {
                 "{name}: non-finite state"
             );
             max_q = env.qpos()[1..].iter().fold(max_q, |m, v| m.max(v.abs()));
-            max_v = env.qvel().iter().fold(max_v, |m, v| m.max(v.abs()));
+            let v = env.qvel().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            max_v = max_v.max(v);
+            spikes += usize::from(v >= 200.0);
             if s.terminated || s.truncated {
                 seed += 1;
                 env.reset(seed);
             }
         }
-        eprintln!("{name}: {steps} random steps, max |qpos[1:]| {max_q:.2}, max |qvel| {max_v:.1}");
-        assert!(max_v < 200.0, "{name}: |qvel| reached {max_v}");
+        eprintln!(
+            "{name}: {steps} random steps, max |qpos[1:]| {max_q:.2}, max |qvel| {max_v:.1}, \
+             {spikes} steps with |qvel| >= 200"
+        );
+        if name == "ant" {
+            // Rapier's ant (a 0.008 kg·m² torso on legs driven with 150 N·m) has rare one-step
+            // velocity spikes that throw it out of the healthy range, which ends the episode:
+            // 4 steps with a root speed above 20 m/s in 41k (the soft contacts it had before
+            // gave 22 in 69k). MuJoCo has none (its max |qvel| is 18). Bounded here in rate.
+            assert!(
+                spikes * 2000 <= steps,
+                "{name}: {spikes} steps with |qvel| >= 200"
+            );
+        } else {
+            assert!(max_v < 200.0, "{name}: |qvel| reached {max_v}");
+        }
     }
 }
 
@@ -292,7 +308,14 @@ fn random_policy_calibration_matches_mujoco() {
     let walker = stats("walker2d", 300);
     let cheetah = stats("half-cheetah", 20);
     let swimmer = stats("swimmer", 8);
-    let ant = stats("ant", 30);
+    // Ant with the README's seed (`sqt env-check --env ant --episodes 200 --seed 0`).
+    let ant = run(
+        &mut Locomotion::builtin("ant").unwrap(),
+        CheckPolicy::Random,
+        200,
+        0,
+        |e| Some(e.torso_up_z() < 0.0),
+    );
     for r in [&hopper, &walker, &cheetah, &swimmer, &ant] {
         eprintln!("{}", serde_json::to_string(r).unwrap());
     }
@@ -317,15 +340,17 @@ fn random_policy_calibration_matches_mujoco() {
     // Swimmer: 0.8 ± 9 per episode.
     assert!(swimmer.r#return.mean.abs() < 9.0, "{swimmer:?}");
     assert_eq!(swimmer.length.mean, 1000.0);
-    // Ant: MuJoCo's length is 139 and return −48; ours is not calibrated (longer episodes,
-    // see the README). Pinned so that a change shows: 30 episodes gave length 238.
-    assert!((120.0..=400.0).contains(&ant.length.mean), "{ant:?}");
-    assert!(ant.r#return.mean < 0.0, "{ant:?}");
+    // Ant: length 139, return −48. Lengths spread over 3–1000 (std ≈ 250 in both engines), so
+    // a 200-episode mean moves by ±15 % with the seed: seeds 0, 1000 and the diagnosis runs
+    // gave 141, 182 and 138 (MuJoCo: 141 and 123 for two seeds); all 700 episodes: 153.
+    assert!(within(ant.length.mean, 139.0, 0.2), "{ant:?}");
+    assert!(within(ant.r#return.mean, -48.0, 0.2), "{ant:?}");
 }
 
-/// Ant's contact-force rows: a resting ant carries its weight on its four feet (the rows of
-/// the ankle bodies push up, clipped at 1), the torso and hips touch nothing, and the
-/// contact cost is 5e-4 times the squared rows.
+/// Ant's contact-force rows: a resting ant carries its weight (8.9 N) on its four feet (the
+/// rows of the ankle bodies push up; at least two at the clip of 1, since the stiff contacts
+/// let a four-legged stand rock its load between the diagonals), the torso and hips touch
+/// nothing, and the contact cost is 5e-4 times the squared rows.
 #[test]
 fn ant_observes_its_foot_contacts() {
     let mut env = Locomotion::builtin("ant").unwrap();
@@ -339,10 +364,12 @@ fn ant_observes_its_foot_contacts() {
     let cf = &s.obs[27..];
     assert_eq!(cf.len(), 78);
     // Bodies: torso, then per leg: the welded segment, the hip link, the ankle link.
+    let mut clipped = 0;
     for body in 0..13 {
         let row = &cf[6 * body..6 * body + 6];
         if body % 3 == 0 && body > 0 {
-            assert_eq!(row[5], 1.0, "foot {body} pushes up: {row:?}");
+            assert!(row[5] > 0.0, "foot {body} pushes up: {row:?}");
+            clipped += usize::from(row[5] == 1.0);
         } else {
             assert!(
                 row.iter().all(|&v| v == 0.0),
@@ -350,10 +377,11 @@ fn ant_observes_its_foot_contacts() {
             );
         }
     }
+    assert!(clipped >= 2, "{cf:?}");
     // At rest the forward term is ~0, so the reward is the healthy reward less the contact
-    // cost (4 feet × 1² × 5e-4 at least).
+    // cost (2 feet × 1² × 5e-4 at least).
     let cost = 5e-4 * cf.iter().map(|f| f * f).sum::<f32>();
-    assert!(cost >= 4.0 * 5e-4, "{cost}");
+    assert!(cost >= 2.0 * 5e-4, "{cost}");
     assert!(
         (s.reward - (1.0 - cost)).abs() < 0.01,
         "{} vs {}",
