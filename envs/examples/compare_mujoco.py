@@ -1,10 +1,10 @@
 """Step-by-step comparison of sqt's hopper with Gymnasium's Hopper-v5 on MuJoCo.
 
 Not part of CI (it needs MuJoCo). Set up once, outside the repository:
-    python3 -m venv /work/mjvenv && /work/mjvenv/bin/pip install mujoco numpy
+    python3 -m venv /tmp/mjvenv && /tmp/mjvenv/bin/pip install mujoco numpy
     cargo build --release -p sqt-envs --example dump_trajectory
 Run from the repository root:
-    /work/mjvenv/bin/python envs/examples/compare_mujoco.py MUJOCO_HOPPER_XML [TASK.toml]
+    /tmp/mjvenv/bin/python envs/examples/compare_mujoco.py MUJOCO_HOPPER_XML [TASK.toml]
 
 Both start from qpos0 with zero velocity (Gymnasium's reset with reset_noise_scale=0).
 1. Open loop: zero actions, each actuator alone at +-0.5 and +-1, a sine sweep and uniform
