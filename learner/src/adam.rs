@@ -20,6 +20,8 @@
 
 use tch::{Device, Kind, Tensor};
 
+use crate::omp_pair::{pair_available, run_pair};
+
 /// Adam over a fixed list of parameters.
 #[derive(Debug)]
 pub struct Adam {
@@ -99,6 +101,7 @@ impl Adam {
             eps: self.eps as f32,
         };
         tch::no_grad(|| {
+            let mut cpu = Vec::with_capacity(grads.len());
             for (i, g) in grads.iter().enumerate() {
                 if !g.defined() {
                     continue;
@@ -107,19 +110,101 @@ impl Adam {
                 let (p, m, v) = (&self.params[i], &self.exp_avg[i], &self.exp_avg_sq[i]);
                 assert_eq!(g.size(), p.size(), "gradient {i} has the wrong shape");
                 if p.device() == Device::Cpu && g.kind() == Kind::Float {
-                    // SAFETY: p, m, v are contiguous f32 CPU tensors with g's element count
-                    // (checked in `new` and above; m, v were made with `zeros_like(p)`, and g
-                    // is made contiguous). m, v and g are owned here; p's storage is shared
-                    // with the model's shallow clones, which nothing reads or writes while the
-                    // agent's `&mut self` method runs. The four buffers are distinct
-                    // allocations.
-                    unsafe { fused_update_cpu(p, &g, m, v, &c) };
+                    cpu.push((i, g));
                 } else {
                     update_with_tensor_ops(p, &g, m, v, &c);
                 }
             }
+            // SAFETY: p, m, v are contiguous f32 CPU tensors with g's element count (checked
+            // in `new` and above; m, v were made with `zeros_like(p)`, and g is made
+            // contiguous). m, v and g are owned here; p's storage is shared with the model's
+            // shallow clones, which nothing reads or writes while the agent's `&mut self`
+            // method runs. The four buffers of a parameter are distinct allocations, and each
+            // parameter is listed once.
+            let mut slices: Vec<Slices<'_>> = cpu
+                .iter()
+                .map(|(i, g)| unsafe {
+                    Slices::of(&self.params[*i], g, &self.exp_avg[*i], &self.exp_avg_sq[*i])
+                })
+                .collect();
+            update_cpu(&mut slices, &c);
         });
     }
+}
+
+/// One parameter's (or a part of one parameter's) values, gradient and moments.
+struct Slices<'a> {
+    p: &'a mut [f32],
+    g: &'a [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+}
+
+impl<'a> Slices<'a> {
+    /// # Safety
+    /// `p`, `g`, `m`, `v` must be contiguous f32 CPU tensors of the same number of elements,
+    /// in four distinct allocations, and no other code may access their memory while the
+    /// slices live.
+    unsafe fn of(p: &'a Tensor, g: &'a Tensor, m: &'a Tensor, v: &'a Tensor) -> Self {
+        let n = p.numel();
+        Slices {
+            p: std::slice::from_raw_parts_mut(p.data_ptr() as *mut f32, n),
+            g: std::slice::from_raw_parts(g.data_ptr() as *const f32, n),
+            m: std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, n),
+            v: std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n),
+        }
+    }
+
+    fn split_at(self, k: usize) -> (Self, Self) {
+        let (p0, p1) = self.p.split_at_mut(k);
+        let (g0, g1) = self.g.split_at(k);
+        let (m0, m1) = self.m.split_at_mut(k);
+        let (v0, v1) = self.v.split_at_mut(k);
+        (
+            Slices {
+                p: p0,
+                g: g0,
+                m: m0,
+                v: v0,
+            },
+            Slices {
+                p: p1,
+                g: g1,
+                m: m1,
+                v: v1,
+            },
+        )
+    }
+}
+
+/// The update of every listed parameter. With two libtorch threads the elements are split in
+/// two equal halves, one per OpenMP thread ([`run_pair`]); the update is element-wise, so the
+/// result is the same either way.
+fn update_cpu(slices: &mut Vec<Slices<'_>>, c: &Coefficients) {
+    let total: usize = slices.iter().map(|s| s.p.len()).sum();
+    if tch::get_num_threads() < 2 || total < 1 << 15 || !pair_available() {
+        slices.drain(..).for_each(|s| fused_update(s, c));
+        return;
+    }
+    let (mut first, mut second) = (Vec::new(), Vec::new());
+    let mut left = total / 2;
+    for s in slices.drain(..) {
+        if left == 0 {
+            second.push(s);
+        } else if s.p.len() <= left {
+            left -= s.p.len();
+            first.push(s);
+        } else {
+            let (a, b) = s.split_at(left);
+            left = 0;
+            first.push(a);
+            second.push(b);
+        }
+    }
+    run_pair(
+        || first.into_iter().for_each(|s| fused_update(s, c)),
+        || second.into_iter().for_each(|s| fused_update(s, c)),
+    );
 }
 
 /// The per-step constants of the update.
@@ -134,26 +219,19 @@ struct Coefficients {
     eps: f32,
 }
 
-/// The update in place over raw CPU memory, one pass, in the widest SIMD the CPU has. Every
-/// path does the same IEEE operations (no fused multiply-add), so the result does not depend
-/// on the path.
-///
-/// # Safety
-/// `p`, `g`, `m`, `v` must be contiguous f32 CPU tensors of the same number of elements, in
-/// four distinct allocations, and no other code may access their memory during the call.
-unsafe fn fused_update_cpu(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, c: &Coefficients) {
-    let n = p.numel();
-    let p = std::slice::from_raw_parts_mut(p.data_ptr() as *mut f32, n);
-    let g = std::slice::from_raw_parts(g.data_ptr() as *const f32, n);
-    let m = std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, n);
-    let v = std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n);
+/// The update in place, one pass, in the widest SIMD the CPU has. Every path does the same
+/// IEEE operations (no fused multiply-add), so the result does not depend on the path.
+fn fused_update(s: Slices<'_>, c: &Coefficients) {
+    let Slices { p, g, m, v } = s;
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") {
-            return update_avx512(p, g, m, v, c);
+            // SAFETY: the CPU supports AVX-512F.
+            return unsafe { update_avx512(p, g, m, v, c) };
         }
         if is_x86_feature_detected!("avx2") {
-            return update_avx2(p, g, m, v, c);
+            // SAFETY: the CPU supports AVX2.
+            return unsafe { update_avx2(p, g, m, v, c) };
         }
     }
     update_slices(p, g, m, v, c);
@@ -226,6 +304,44 @@ impl Adam {
 mod tests {
     use super::*;
     use tch::nn::{self, OptimizerConfig};
+
+    /// With two threads a large parameter list is split between them; the update is the
+    /// single-threaded one, bit for bit.
+    #[test]
+    fn split_update_equals_the_single_threaded_one() {
+        tch::manual_seed(4);
+        let opts = (Kind::Float, Device::Cpu);
+        let inits = [
+            Tensor::randn([300, 200], opts),
+            Tensor::randn([7], opts),
+            Tensor::randn([50, 90], opts),
+        ];
+        let grads: Vec<Vec<Tensor>> = (0..3)
+            .map(|_| inits.iter().map(|t| t.randn_like()).collect())
+            .collect();
+        let run = |threads: i32| {
+            tch::set_num_threads(threads);
+            let params: Vec<Tensor> = inits
+                .iter()
+                .map(|t| t.copy().set_requires_grad(true))
+                .collect();
+            let mut adam = Adam::new(params.iter().map(Tensor::shallow_clone).collect(), 1e-2);
+            for g in &grads {
+                adam.step(g);
+            }
+            params
+                .iter()
+                .map(|p| Vec::<f32>::try_from(p.flatten(0, -1)).unwrap())
+                .collect::<Vec<_>>()
+        };
+        let (one, two) = (run(1), run(2));
+        tch::set_num_threads(1);
+        assert!(one == two, "the split update differs");
+        assert_ne!(
+            one[0],
+            Vec::<f32>::try_from(inits[0].flatten(0, -1)).unwrap()
+        );
+    }
 
     /// Ten steps on a small quadratic give the same parameters as tch's `nn::Adam` (libtorch's
     /// C++ optimizer) with the same learning rate.

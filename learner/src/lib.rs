@@ -13,6 +13,7 @@ mod checkpoint;
 mod ensemble;
 mod lap;
 mod nets;
+mod omp_pair;
 mod replay;
 mod sale;
 mod sqt;

@@ -69,6 +69,7 @@ use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateW
 use crate::ensemble::Td7Critic;
 use crate::lap::{lap_huber, LapSampler};
 use crate::nets::{compute_kind, set_requires_grad};
+use crate::omp_pair::run_pair;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sale::{flatten_params, SaleEncoder, Td7Actor};
 use crate::sqt::{sqt_target, SqtRule};
@@ -187,6 +188,9 @@ pub struct Td7 {
     target_interval: u64,
     min_priority: f64,
     intra_threads: i32,
+    /// Whether the encoder step and the critic's target run side by side ([`run_pair`]): on
+    /// the CPU with at least two libtorch threads.
+    pair_stages: bool,
     encoder: SaleEncoder,
     encoder_opt: Adam,
     fixed_encoder: SaleEncoder,
@@ -295,6 +299,7 @@ impl Td7 {
             target_interval: config.target_interval.max(1),
             min_priority: config.lap_min_priority,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
+            pair_stages: device == Device::Cpu && config.torch_threads >= 2,
             fixed_encoder: encoder.detached_copy(),
             fixed_encoder_target: encoder.detached_copy(),
             encoder,
@@ -386,18 +391,6 @@ impl Td7 {
             .to_device(self.device)
     }
 
-    /// Stage 1, the SALE loss MSE(g(f(s), a), f(s')); one encoder step. Returns the detached
-    /// loss.
-    fn encoder_step(&mut self) -> Tensor {
-        let b = &self.batch;
-        let next_zs = tch::no_grad(|| self.encoder.zs(&b.next_state));
-        let zs = self.encoder.zs(&b.state);
-        let pred_zs = self.encoder.zsa(&zs, &b.action);
-        let loss = pred_zs.mse_loss(&next_zs, tch::Reduction::Mean);
-        self.encoder_opt.backward_step(&loss);
-        loss.detach()
-    }
-
     /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update; returns the
     /// detached loss.
     fn actor_step(&mut self, fixed_zs: &Tensor) -> Tensor {
@@ -429,6 +422,23 @@ impl Td7 {
     }
 }
 
+/// Stage 1, the SALE loss MSE(g(f(s), a), f(s')), f(s') from the current encoder under
+/// no-grad; one encoder step. Returns the detached loss.
+fn sale_step(
+    encoder: &SaleEncoder,
+    opt: &mut Adam,
+    state: &Tensor,
+    action: &Tensor,
+    next_state: &Tensor,
+) -> Tensor {
+    let next_zs = tch::no_grad(|| encoder.zs(next_state));
+    let zs = encoder.zs(state);
+    let pred_zs = encoder.zsa(&zs, action);
+    let loss = pred_zs.mse_loss(&next_zs, tch::Reduction::Mean);
+    opt.backward_step(&loss);
+    loss.detach()
+}
+
 impl Agent for Td7 {
     fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
         ensure_intra_threads(self.intra_threads);
@@ -446,33 +456,51 @@ impl Agent for Td7 {
         self.training_steps += 1;
         let mut host = HostSync::default();
 
-        // ---- Encoder ----
-        let encoder_loss = self.encoder_step();
-
-        // ---- Critic ----
+        // ---- Encoder, and the critic's target and embeddings ----
+        // Neither reads what the other computes (the encoder step changes only the encoder,
+        // which this update's target and embeddings do not use), so with two threads they run
+        // side by side, one thread each ([`run_pair`]).
         let noise = self.target_noise();
         let clip = self.value_clip.bounds();
         let b = &self.batch;
-        let (target, fixed_zs, fixed_zsa) = tch::no_grad(|| {
-            let next_zs = self.fixed_encoder_target.zs(&b.next_state);
-            let next_action = self.actor_target.forward(&b.next_state, &next_zs);
-            let next_action = smoothed_target_action(&next_action, Some(&noise), self.noise_clip);
-            let next_zsa = self.fixed_encoder_target.zsa(&next_zs, &next_action);
-            let target_q =
-                self.critic_target
-                    .forward(&b.next_state, &next_action, &next_zsa, &next_zs);
-            let target = sqt_target(
-                &target_q,
-                &b.reward,
-                &b.not_done,
-                &self.rule,
-                Some(clip),
-                updates_done,
-            );
-            let fixed_zs = self.fixed_encoder.zs(&b.state);
-            let fixed_zsa = self.fixed_encoder.zsa(&fixed_zs, &b.action);
-            (target, fixed_zs, fixed_zsa)
-        });
+        let (state, action, next_state) = (
+            b.state.shallow_clone(),
+            b.action.shallow_clone(),
+            b.next_state.shallow_clone(),
+        );
+        let (encoder, encoder_opt) = (&mut self.encoder, &mut self.encoder_opt);
+        let mut sale = move || sale_step(encoder, encoder_opt, &state, &action, &next_state);
+        let critic_inputs = || {
+            tch::no_grad(|| {
+                let next_zs = self.fixed_encoder_target.zs(&b.next_state);
+                let next_action = self.actor_target.forward(&b.next_state, &next_zs);
+                let next_action =
+                    smoothed_target_action(&next_action, Some(&noise), self.noise_clip);
+                let next_zsa = self.fixed_encoder_target.zsa(&next_zs, &next_action);
+                let target_q =
+                    self.critic_target
+                        .forward(&b.next_state, &next_action, &next_zsa, &next_zs);
+                let target = sqt_target(
+                    &target_q,
+                    &b.reward,
+                    &b.not_done,
+                    &self.rule,
+                    Some(clip),
+                    updates_done,
+                );
+                let fixed_zs = self.fixed_encoder.zs(&b.state);
+                let fixed_zsa = self.fixed_encoder.zsa(&fixed_zs, &b.action);
+                (target, fixed_zs, fixed_zsa)
+            })
+        };
+        let ((target, fixed_zs, fixed_zsa), encoder_loss) = if self.pair_stages {
+            run_pair(critic_inputs, sale)
+        } else {
+            let encoder_loss = sale();
+            (critic_inputs(), encoder_loss)
+        };
+
+        // ---- Critic ----
         let q = self
             .critic
             .forward(&b.state, &b.action, &fixed_zsa, &fixed_zs);
@@ -933,6 +961,54 @@ mod tests {
                 .params()
                 .iter()
                 .all(|p| !p.requires_grad() && !p.grad().defined()));
+        }
+    }
+
+    /// With two torch threads the encoder step and the critic's target run side by side
+    /// (`pair_stages`); the update is the one the stages compute one after the other (up to
+    /// the rounding of single- against two-threaded kernels), and it is reproducible.
+    #[test]
+    fn paired_stages_compute_the_sequential_update() {
+        let config = RunConfig {
+            torch_threads: 2,
+            hidden_dim: 64,
+            zs_dim: 32,
+            batch_size: 64,
+            target_interval: 3,
+            ..small_config(9, Algo::SqtTd7)
+        };
+        let run = |paired: bool| {
+            let mut a = agent(&config, 5, 2);
+            assert!(a.pair_stages);
+            a.pair_stages = paired;
+            let mut rb = synthetic_replay(5, 2, 500, 3);
+            let metrics: Vec<UpdateMetrics> = (0..7).map(|_| a.train(&mut rb)).collect();
+            let mut params = a.encoder().params();
+            params.extend(a.critic().params());
+            params.extend(a.actor().params());
+            params.extend(a.fixed_encoder().params());
+            (snapshot(&params), metrics)
+        };
+        let (paired, paired_metrics) = run(true);
+        let (sequential, sequential_metrics) = run(false);
+        assert!(run(true).0 == paired, "paired updates are not reproducible");
+        let diff = paired
+            .iter()
+            .flatten()
+            .zip(sequential.iter().flatten())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            diff < 1e-5,
+            "paired and sequential weights differ by {diff}"
+        );
+        for (p, q) in paired_metrics.iter().zip(&sequential_metrics) {
+            let (ep, eq) = (p.encoder_loss.unwrap(), q.encoder_loss.unwrap());
+            assert!(
+                (ep - eq).abs() <= 1e-5 * eq.abs().max(1.0),
+                "{p:?} vs {q:?}"
+            );
+            assert!((p.critic_loss - q.critic_loss).abs() <= 1e-5 * q.critic_loss.max(1.0));
         }
     }
 
