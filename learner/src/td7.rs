@@ -54,6 +54,13 @@
 //! Precision (`--precision bf16`): every network's products and the activations between them
 //! run in bfloat16; the weights, gradients, Adam moments, losses, the target y and the
 //! networks' outputs (z_s, z_sa, actions, Q) are f32.
+//!
+//! Threads: with two libtorch threads on the CPU (the default), stage 1 and the no-grad part
+//! of stage 2 (the target and the fixed encoder's z_s, z_sa) run at the same time, one on each
+//! of libtorch's OpenMP threads ([`run_pair`]): neither reads what the other writes, and at
+//! batch 256 much of each is serial work that one thread alone cannot spread over two. The
+//! values are those of running them one after the other, up to the rounding of single- and
+//! two-threaded kernels.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -189,7 +196,8 @@ pub struct Td7 {
     min_priority: f64,
     intra_threads: i32,
     /// Whether the encoder step and the critic's target run side by side ([`run_pair`]): on
-    /// the CPU with at least two libtorch threads.
+    /// the CPU with exactly two libtorch threads (with more, each stage's own products use
+    /// them better than one thread each would).
     pair_stages: bool,
     encoder: SaleEncoder,
     encoder_opt: Adam,
@@ -299,7 +307,7 @@ impl Td7 {
             target_interval: config.target_interval.max(1),
             min_priority: config.lap_min_priority,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
-            pair_stages: device == Device::Cpu && config.torch_threads >= 2,
+            pair_stages: device == Device::Cpu && config.torch_threads == 2,
             fixed_encoder: encoder.detached_copy(),
             fixed_encoder_target: encoder.detached_copy(),
             encoder,
