@@ -199,6 +199,8 @@ pub struct Td7 {
     /// the CPU with exactly two libtorch threads (with more, each stage's own products use
     /// them better than one thread each would).
     pair_stages: bool,
+    /// The number format of the products ([`compute_kind`]).
+    compute: Kind,
     encoder: SaleEncoder,
     encoder_opt: Adam,
     fixed_encoder: SaleEncoder,
@@ -308,6 +310,7 @@ impl Td7 {
             min_priority: config.lap_min_priority,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
             pair_stages: device == Device::Cpu && config.torch_threads == 2,
+            compute: kind,
             fixed_encoder: encoder.detached_copy(),
             fixed_encoder_target: encoder.detached_copy(),
             encoder,
@@ -399,8 +402,8 @@ impl Td7 {
             .to_device(self.device)
     }
 
-    /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update; returns the
-    /// detached loss.
+    /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update (f32 or already in
+    /// the compute format); returns the detached loss.
     fn actor_step(&mut self, fixed_zs: &Tensor) -> Tensor {
         set_requires_grad(&self.critic_params, false);
         let b = &self.batch;
@@ -478,9 +481,12 @@ impl Agent for Td7 {
         );
         let (encoder, encoder_opt) = (&mut self.encoder, &mut self.encoder_opt);
         let mut sale = move || sale_step(encoder, encoder_opt, &state, &action, &next_state);
+        let k = self.compute;
         let critic_inputs = || {
             tch::no_grad(|| {
-                let next_zs = self.fixed_encoder_target.zs(&b.next_state);
+                // z_s' and z_s feed three networks each; cast to the compute format once
+                // (every network casts its inputs, a no-op on these).
+                let next_zs = self.fixed_encoder_target.zs(&b.next_state).to_kind(k);
                 let next_action = self.actor_target.forward(&b.next_state, &next_zs);
                 let next_action =
                     smoothed_target_action(&next_action, Some(&noise), self.noise_clip);
@@ -496,7 +502,7 @@ impl Agent for Td7 {
                     Some(clip),
                     updates_done,
                 );
-                let fixed_zs = self.fixed_encoder.zs(&b.state);
+                let fixed_zs = self.fixed_encoder.zs(&b.state).to_kind(k);
                 let fixed_zsa = self.fixed_encoder.zsa(&fixed_zs, &b.action);
                 (target, fixed_zs, fixed_zsa)
             })
