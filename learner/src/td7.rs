@@ -65,7 +65,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
+use sqt_common::{derive_seed, Penalty, PolicyLayout, Precision, RunConfig};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -309,7 +309,9 @@ impl Td7 {
             target_interval: config.target_interval.max(1),
             min_priority: config.lap_min_priority,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
-            pair_stages: device == Device::Cpu && config.torch_threads == 2,
+            pair_stages: device == Device::Cpu
+                && config.torch_threads == 2
+                && pairing_pays(config, obs_dim, act_dim),
             compute: kind,
             fixed_encoder: encoder.detached_copy(),
             fixed_encoder_target: encoder.detached_copy(),
@@ -431,6 +433,29 @@ impl Td7 {
         self.fixed_encoder_target.refresh_compute_copies();
         self.fixed_encoder.refresh_compute_copies();
     }
+}
+
+/// Whether running the encoder step and the critic's target side by side, one thread each,
+/// beats running each on both threads. It does while neither side dominates: the serial work
+/// of both then overlaps. In f32, with many heads, the target's products (one more head per
+/// head) outweigh the encoder step's, and that side is faster on two threads: so f32 pairs only
+/// while the target has at most 1.5× the encoder step's multiply-adds (N ≤ 3 at TD7's widths).
+/// bf16 products are about 3× faster, so the serial work dominates both sides and pairing pays
+/// for any N.
+fn pairing_pays(config: &RunConfig, obs_dim: usize, act_dim: usize) -> bool {
+    if config.precision != Precision::F32 {
+        return true;
+    }
+    let (s, a, h, z) = (obs_dim, act_dim, config.hidden_dim, config.zs_dim);
+    let f = s * h + h * h + h * z;
+    let g = (z + a) * h + h * h + h * z;
+    let head = (s + a) * h + (h + 2 * z) * h + h * h + h;
+    let actor = s * h + (h + z) * h + h * h + h * a;
+    // Per row: f(s') and f(s) forward, g forward, and the backward of both (2× each).
+    let encoder_step = 4 * f + 3 * g;
+    // f(s'), π'(s'), g(z_s', ã'), N target heads; the fixed encoder's f(s), g(z_s, a).
+    let target = 2 * f + 2 * g + actor + config.ensemble * head;
+    2 * target <= 3 * encoder_step
 }
 
 /// Stage 1, the SALE loss MSE(g(f(s), a), f(s')), f(s') from the current encoder under
@@ -976,6 +1001,22 @@ mod tests {
                 .iter()
                 .all(|p| !p.requires_grad() && !p.grad().defined()));
         }
+    }
+
+    #[test]
+    fn f32_pairs_the_stages_up_to_three_heads_bf16_always() {
+        let at = |ensemble, precision| {
+            let config = RunConfig {
+                algo: Algo::SqtTd7,
+                ensemble,
+                precision,
+                ..RunConfig::default()
+            };
+            pairing_pays(&config, 17, 6)
+        };
+        assert!(at(2, Precision::F32) && at(3, Precision::F32));
+        assert!(!at(4, Precision::F32) && !at(5, Precision::F32));
+        assert!(at(5, Precision::Bf16));
     }
 
     /// With two torch threads the encoder step and the critic's target run side by side
