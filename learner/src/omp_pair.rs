@@ -16,9 +16,10 @@
 //!
 //! Where the runtime is not GNU OpenMP (no `GOMP_parallel` symbol), the team has one thread,
 //! or the caller is already inside a parallel region, the two closures run one after the
-//! other on the calling thread. Both ways compute the same values: each closure runs with one
-//! thread either way only in the parallel case, so [`run_pair`] is used only where the agent
-//! always takes the same way for a given thread count.
+//! other on the calling thread, with the caller's thread count. The two ways may round
+//! differently (single- against multi-threaded kernels), so a caller whose results must be
+//! reproducible takes the same way every time for a given setting, as TD7 does
+//! (`pair_stages`); Adam's element-wise update is the same either way.
 
 use std::any::Any;
 use std::ffi::{c_int, c_uint, c_void};
