@@ -1,10 +1,13 @@
 //! Transport throughput and latency (issue 4).
 //!
-//! - `transport/transitions_11obs_3act`: transitions per second into the learner, 256-row
-//!   batches of Hopper-size rows (11 obs, 3 act: 28 floats), the learner summing every value:
+//! - `transport/transitions_11obs_3act`: transitions per second into the learner's replay,
+//!   256-row batches of Hopper-size rows (11 obs, 3 act: 28 floats), each batch validated row by
+//!   row (every value read) and stored with `ReplayBuffer::push_rows`, as the learner loop does:
 //!   iceoryx2 from 2 actor processes through the real `IpcActor`/`IpcLearner` (lossless, event
-//!   wake-ups), the crossbeam in-process transport from 2 threads, and a copying Unix-domain-socket
-//!   baseline from 2 processes.
+//!   wake-ups, rows lent straight from shared memory by `recv_lent`), the crossbeam in-process
+//!   transport from 2 threads (`recv_lent`, the batch moved, not copied), and a Unix-domain-socket
+//!   baseline from 2 processes (the kernel copies each batch into the learner, which decodes it
+//!   into rows before storing).
 //! - After criterion: policy broadcast latency of a 1 MB weight vector (262,144 f32) to 4
 //!   subscriber processes, from before the learner writes the sample to after each subscriber
 //!   has copied it out, p50 and p99 over 200 broadcasts.
@@ -19,8 +22,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use criterion::{criterion_group, Criterion, Throughput};
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
-use sqt_common::transport::{in_process, ActorTransport, Incoming, LearnerTransport};
-use sqt_common::{BatchHeader, PolicyMessage, RowLayout, TransitionBatch};
+use sqt_common::transport::{in_process, ActorTransport, LearnerTransport, Lent};
+use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
+use sqt_learner::ReplayBuffer;
 
 const ROWS: RowLayout = RowLayout {
     obs_dim: 11,
@@ -50,9 +54,24 @@ fn batch(actor_id: u32) -> TransitionBatch {
     }
 }
 
-/// Reads every value, as the learner's replay insert does.
+/// Reads every value.
 fn consume(rows: &[f32]) -> f32 {
     std::hint::black_box(rows.iter().sum::<f32>())
+}
+
+/// What the learner loop does with a batch: validate every row, then store them all.
+fn store(replay: &mut ReplayBuffer, rows: &[f32]) {
+    let bad = rows
+        .chunks_exact(ROWS.row_len())
+        .find_map(|row| ROWS.check_row(row));
+    assert_eq!(bad, None, "the bench's rows are valid");
+    replay.push_rows(rows);
+}
+
+/// A replay of the learner's default capacity.
+fn replay() -> ReplayBuffer {
+    let capacity = RunConfig::default().replay_capacity;
+    ReplayBuffer::new(ROWS.obs_dim, ROWS.act_dim, capacity, 0)
 }
 
 fn domain_dir(name: &str) -> PathBuf {
@@ -149,10 +168,11 @@ fn transitions(c: &mut Criterion) {
     let mut children: Vec<Child> = (0..2)
         .map(|id| spawn_child(&format!("ipc:{id}:{}", dir.display())))
         .collect();
+    let mut stored = replay();
     group.bench_function("iceoryx2_2_processes", |b| {
         b.iter(|| loop {
-            match learner.recv(Duration::from_secs(10)).unwrap() {
-                Some(Incoming::Transitions(t)) => break consume(&t.rows),
+            match learner.recv_lent(Duration::from_secs(10)).unwrap() {
+                Some(Lent::Transitions(t)) => break store(&mut stored, t.rows),
                 Some(_) => {}
                 None => panic!("no batch from the actor processes"),
             }
@@ -183,10 +203,10 @@ fn transitions(c: &mut Criterion) {
                 }
                 let mut got = 0;
                 while got < 2 * per_actor {
-                    if let Some(Incoming::Transitions(t)) =
-                        learner.recv(Duration::from_secs(10)).unwrap()
+                    if let Some(Lent::Transitions(t)) =
+                        learner.recv_lent(Duration::from_secs(10)).unwrap()
                     {
-                        consume(&t.rows);
+                        store(&mut stored, t.rows);
                         got += 1;
                     }
                 }
@@ -216,7 +236,7 @@ fn transitions(c: &mut Criterion) {
             for (r, c) in rows.iter_mut().zip(bytes.chunks_exact(4)) {
                 *r = f32::from_le_bytes(c.try_into().unwrap());
             }
-            consume(&rows)
+            store(&mut stored, &rows)
         })
     });
     drop(streams);

@@ -38,9 +38,12 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use crate::transport::{ActorTransport, Incoming, LearnerTransport, TransportError};
+use crate::transport::{
+    ActorTransport, Incoming, LearnerTransport, Lent, LentBatch, TransportError,
+};
 use crate::{
     fnv1a, ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage,
     RowLayout, TransitionBatch,
@@ -832,6 +835,8 @@ pub struct IpcLearner {
     endpoint: LearnerEndpoint,
     layout_hash: u64,
     transitions: Sub<WireBatchHeader>,
+    /// The batch whose rows were lent last; dropping it hands its chunk back to the actor.
+    lent: Option<Sample<ipc::Service, [f32], WireBatchHeader>>,
     reports: Sub<WireReportHeader, u8>,
     wake: Listener<ipc::Service>,
     policy: Pub<WirePolicyHeader>,
@@ -898,6 +903,7 @@ impl IpcLearner {
             _node: node,
             endpoint,
             transitions,
+            lent: None,
             reports,
             wake,
             policy,
@@ -947,21 +953,17 @@ impl IpcLearner {
         }
     }
 
-    /// Moves everything that arrived into `ready`: batches first, then the reports whose
-    /// batches are all in.
-    fn drain(&mut self) {
+    /// Whether a message can be taken now: one is ready, a batch is waiting, or reports whose
+    /// batches are all in were released. Reports are read (and the census taken) only once no
+    /// batch is waiting, so a report never overtakes a batch sent before it and a `Left` never
+    /// overtakes the last batches of the process that is gone.
+    fn poll(&mut self) -> bool {
         if self.last_reoffer.elapsed() >= POLICY_REOFFER {
             let _ = self.policy.update_connections();
             self.last_reoffer = Instant::now();
         }
-        while let Ok(Some(sample)) = self.transitions.receive() {
-            let h = *sample.user_header();
-            *self
-                .received
-                .entry((h.actor_id, h.incarnation))
-                .or_insert(0) += 1;
-            let incoming = self.batch(h, sample.payload());
-            self.ready.push_back(incoming);
+        if !self.ready.is_empty() || self.transitions.has_samples().unwrap_or(false) {
+            return true;
         }
         while let Ok(Some(sample)) = self.reports.receive() {
             self.held
@@ -991,6 +993,35 @@ impl IpcLearner {
                 i += 1;
             }
         }
+        !self.ready.is_empty()
+    }
+
+    /// The next message: a ready one, else the next batch, lent straight from its
+    /// shared-memory sample (held until the next call, which hands the chunk back).
+    fn next_lent(&mut self) -> Option<Lent<'_>> {
+        self.lent = None;
+        if let Some(m) = self.ready.pop_front() {
+            return Some(Lent::Message(m));
+        }
+        if let Ok(Some(sample)) = self.transitions.receive() {
+            let h = *sample.user_header();
+            *self
+                .received
+                .entry((h.actor_id, h.incarnation))
+                .or_insert(0) += 1;
+            return Some(match self.check_batch(h, sample.payload().len()) {
+                Err(malformed) => Lent::Message(malformed),
+                Ok(header) => Lent::Transitions(LentBatch {
+                    header,
+                    rows: self.lent.insert(sample).payload(),
+                }),
+            });
+        }
+        if self.poll() {
+            self.ready.pop_front().map(Lent::Message)
+        } else {
+            None
+        }
     }
 
     fn outside_range(&self, actor_id: u32, rows: u64) -> Incoming {
@@ -1004,49 +1035,47 @@ impl IpcLearner {
         }
     }
 
-    /// Checks the wire-level shape of a batch (layout hash, length) and copies it out; rows
-    /// themselves (dims, NaN/Inf, action range) are checked by the learner loop.
-    fn batch(&self, h: WireBatchHeader, rows: &[f32]) -> Incoming {
+    /// Checks the wire-level shape of a batch of `floats` floats (layout hash, length); rows
+    /// themselves (dims, NaN/Inf, action range) are checked by the learner loop on the lent
+    /// slice before it stores them.
+    fn check_batch(&self, h: WireBatchHeader, floats: usize) -> Result<BatchHeader, Incoming> {
         let layout = RowLayout {
             obs_dim: h.obs_dim as usize,
             act_dim: h.act_dim as usize,
         };
         let own = self.endpoint.rows;
         if h.actor_id as usize >= self.endpoint.num_actors {
-            return self.outside_range(h.actor_id, u64::from(h.rows));
+            return Err(self.outside_range(h.actor_id, u64::from(h.rows)));
         }
         if layout == own && h.layout_hash != self.layout_hash {
-            return Incoming::Malformed {
+            return Err(Incoming::Malformed {
                 actor_id: h.actor_id,
                 rows: u64::from(h.rows),
                 reason: format!(
                     "row layout hash {:#x} differs from the learner's {:#x} (another sqt version?)",
                     h.layout_hash, self.layout_hash
                 ),
-            };
+            });
         }
-        if rows.len() != h.rows as usize * layout.row_len() {
-            return Incoming::Malformed {
+        if floats != h.rows as usize * layout.row_len() {
+            return Err(Incoming::Malformed {
                 actor_id: h.actor_id,
                 rows: u64::from(h.rows),
                 reason: format!(
                     "payload of {} floats does not hold the {} rows of {} floats the header announces",
-                    rows.len(),
+                    floats,
                     h.rows,
                     layout.row_len()
                 ),
-            };
+            });
         }
-        Incoming::Transitions(TransitionBatch {
-            header: BatchHeader {
-                actor_id: h.actor_id,
-                sequence: h.sequence,
-                policy_version: h.policy_version,
-                obs_dim: h.obs_dim,
-                act_dim: h.act_dim,
-                env_steps: h.env_steps,
-            },
-            rows: rows.to_vec(),
+        Ok(BatchHeader {
+            actor_id: h.actor_id,
+            sequence: h.sequence,
+            policy_version: h.policy_version,
+            obs_dim: h.obs_dim,
+            act_dim: h.act_dim,
+            env_steps: h.env_steps,
         })
     }
 }
@@ -1094,12 +1123,11 @@ impl LearnerTransport for IpcLearner {
         true
     }
 
-    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
+    fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError> {
         let deadline = Instant::now() + timeout;
         loop {
-            self.drain();
-            if let Some(m) = self.ready.pop_front() {
-                return Ok(Some(m));
+            if self.poll() {
+                return Ok(self.next_lent());
             }
             let now = Instant::now();
             if now >= deadline {
@@ -1109,11 +1137,8 @@ impl LearnerTransport for IpcLearner {
         }
     }
 
-    fn try_recv(&mut self) -> Result<Option<Incoming>, TransportError> {
-        if self.ready.is_empty() {
-            self.drain();
-        }
-        Ok(self.ready.pop_front())
+    fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError> {
+        Ok(self.next_lent())
     }
 
     fn publish_policy(&mut self, policy: PolicyMessage) {
@@ -1385,6 +1410,35 @@ mod tests {
             Incoming::Report(ActorReport::Evaluation(eval))
         );
         assert!(learner.send_control(2, Control::Stop).is_err());
+    }
+
+    /// Rows are lent straight from shared memory and each chunk goes back at the next
+    /// receive: more batches than the subscriber may borrow at once arrive one after another.
+    #[test]
+    fn lent_rows_are_the_sent_rows_and_chunks_go_back() {
+        let t = TestDomain::new("lent");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(0, false));
+        let mut actor = t.actor(0, 0);
+        tick(&mut learner);
+        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+        let sent: Vec<Vec<f32>> = (0..6)
+            .map(|k| (0..8).map(|i| (k * 8 + i) as f32 * 0.01).collect())
+            .collect();
+        for rows in &sent {
+            actor.send_transitions(batch(0, rows.clone())).unwrap();
+        }
+        for rows in &sent {
+            match learner.recv_lent(Duration::from_secs(5)).unwrap() {
+                Some(Lent::Transitions(b)) => {
+                    assert_eq!(b.rows, &rows[..]);
+                    assert_eq!(b.header.actor_id, 0);
+                }
+                other => panic!("expected lent rows, got {other:?}"),
+            }
+        }
+        assert_eq!(learner.try_recv_lent().unwrap(), None);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam::channel::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 
-use crate::{ActorReport, Control, PolicyMessage, TransitionBatch};
+use crate::{ActorReport, BatchHeader, Control, PolicyMessage, TransitionBatch};
 
 /// A transport operation that could not complete.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -57,6 +57,39 @@ pub enum Incoming {
         /// What is wrong with it.
         reason: String,
     },
+}
+
+/// Transition rows lent by the transport until its next receive: the iceoryx2 transport lends
+/// them straight from the shared-memory sample, so the learner validates and stores them in its
+/// replay with no copy in between.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LentBatch<'a> {
+    /// Who sent the rows and how.
+    pub header: BatchHeader,
+    /// The rows, back to back.
+    pub rows: &'a [f32],
+}
+
+/// A message from [`LearnerTransport::recv_lent`]: transition rows lent, anything else owned.
+#[derive(Debug, PartialEq)]
+pub enum Lent<'a> {
+    /// Transition rows, borrowed from the transport.
+    Transitions(LentBatch<'a>),
+    /// Any other message (never [`Incoming::Transitions`]).
+    Message(Incoming),
+}
+
+impl Lent<'_> {
+    /// The message as an owned [`Incoming`] (copies lent rows).
+    pub fn into_owned(self) -> Incoming {
+        match self {
+            Lent::Transitions(b) => Incoming::Transitions(TransitionBatch {
+                header: b.header,
+                rows: b.rows.to_vec(),
+            }),
+            Lent::Message(m) => m,
+        }
+    }
 }
 
 /// The actor's end.
@@ -119,16 +152,34 @@ pub trait LearnerTransport {
     }
 
     /// Waits up to `timeout` for the next message from any actor; `Ok(None)` on timeout.
+    /// Transition rows are lent until the next receive (the learner's path: no copy).
     ///
     /// # Errors
     /// [`TransportError::PeerGone`] once every actor is gone and nothing is queued.
-    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError>;
+    fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError>;
 
-    /// The next queued message, without waiting.
+    /// The next queued message, without waiting; transition rows lent as by
+    /// [`LearnerTransport::recv_lent`].
     ///
     /// # Errors
     /// [`TransportError::PeerGone`] once every actor is gone and nothing is queued.
-    fn try_recv(&mut self) -> Result<Option<Incoming>, TransportError>;
+    fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError>;
+
+    /// [`LearnerTransport::recv_lent`] with the rows copied out.
+    ///
+    /// # Errors
+    /// As [`LearnerTransport::recv_lent`].
+    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
+        Ok(self.recv_lent(timeout)?.map(Lent::into_owned))
+    }
+
+    /// [`LearnerTransport::try_recv_lent`] with the rows copied out.
+    ///
+    /// # Errors
+    /// As [`LearnerTransport::try_recv_lent`].
+    fn try_recv(&mut self) -> Result<Option<Incoming>, TransportError> {
+        Ok(self.try_recv_lent()?.map(Lent::into_owned))
+    }
 
     /// Publishes new weights; they replace the previous ones (history 1). Never blocks.
     fn publish_policy(&mut self, policy: PolicyMessage);
@@ -156,6 +207,8 @@ struct PolicySlotState {
 /// The learner's end of the in-process transport.
 pub struct InProcessLearner {
     incoming: Receiver<Incoming>,
+    /// The batch whose rows were lent last (moved here from the channel, not copied).
+    lent: Option<TransitionBatch>,
     control: Vec<Sender<Control>>,
     policy: Arc<PolicySlot>,
 }
@@ -193,6 +246,7 @@ pub fn in_process(num_actors: usize) -> (InProcessLearner, Vec<InProcessActor>) 
     (
         InProcessLearner {
             incoming,
+            lent: None,
             control,
             policy,
         },
@@ -225,6 +279,22 @@ impl LearnerTransport for InProcessLearner {
         self.control.len()
     }
 
+    fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError> {
+        match self.incoming.recv_timeout(timeout) {
+            Ok(m) => Ok(Some(self.lend(m))),
+            Err(RecvTimeoutError::Timeout) => Ok(None),
+            Err(RecvTimeoutError::Disconnected) => Err(actors_gone()),
+        }
+    }
+
+    fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError> {
+        match self.incoming.try_recv() {
+            Ok(m) => Ok(Some(self.lend(m))),
+            Err(TryRecvError::Empty) => Ok(None),
+            Err(TryRecvError::Disconnected) => Err(actors_gone()),
+        }
+    }
+
     fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
         match self.incoming.recv_timeout(timeout) {
             Ok(m) => Ok(Some(m)),
@@ -253,6 +323,22 @@ impl LearnerTransport for InProcessLearner {
         };
         let tx = self.control.get(actor_id as usize).ok_or_else(gone)?;
         tx.send(control).map_err(|_| gone())
+    }
+}
+
+impl InProcessLearner {
+    /// Lends a batch's rows from where the channel delivered them (the batch moves, no copy).
+    fn lend(&mut self, m: Incoming) -> Lent<'_> {
+        match m {
+            Incoming::Transitions(batch) => {
+                let batch = self.lent.insert(batch);
+                Lent::Transitions(LentBatch {
+                    header: batch.header,
+                    rows: &batch.rows,
+                })
+            }
+            other => Lent::Message(other),
+        }
     }
 }
 
@@ -336,7 +422,6 @@ impl ActorTransport for InProcessActor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::BatchHeader;
 
     fn policy(version: u64) -> PolicyMessage {
         PolicyMessage {

@@ -5,10 +5,10 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
+use sqt_common::transport::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
 use sqt_common::{
     config_changes, derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport,
-    PolicyMessage, RowLayout, RunConfig, TransitionBatch,
+    PolicyMessage, RowLayout, RunConfig,
 };
 
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
@@ -408,6 +408,21 @@ struct Learner<'a> {
     stop: Option<&'a AtomicBool>,
 }
 
+/// What [`Learner::receive`] took.
+enum Taken {
+    /// A batch, already validated and stored (or refused).
+    Batch {
+        /// Rows stored (0: refused).
+        stored: u64,
+        /// Whether its last row ended an episode.
+        ended: bool,
+        /// Transitions stored before it.
+        before: u64,
+    },
+    /// Any other message.
+    Message(Incoming),
+}
+
 /// What the learner knows about one actor's credits.
 #[derive(Clone, Copy, Debug, Default)]
 struct ActorCredits {
@@ -745,7 +760,7 @@ impl Learner<'_> {
     /// returns the rows stored and whether the last one ended an episode.
     fn insert(
         &mut self,
-        batch: &TransitionBatch,
+        batch: LentBatch<'_>,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> (u64, bool) {
         let h = &batch.header;
@@ -776,7 +791,7 @@ impl Learner<'_> {
             });
             return (0, false);
         }
-        self.replay.push_rows(&batch.rows);
+        self.replay.push_rows(batch.rows);
         let lag = self.outcome.policy_version.saturating_sub(h.policy_version);
         self.policy_lag = lag;
         self.outcome.policy_lag.add(lag);
@@ -869,7 +884,7 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         while self.pending_eval.is_some() {
-            let Some(m) = transport.recv(self.timeout())? else {
+            let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
                 return Err(TransportError::Timeout {
                     what: "an evaluation report",
                     peer: format!("actor {EVAL_ACTOR}"),
@@ -877,14 +892,10 @@ impl Learner<'_> {
                 }
                 .into());
             };
-            match self.transport_message(m, transport, on_event)? {
-                Some(Incoming::Report(r)) => {
+            if let Taken::Message(m) = m {
+                if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
                     self.report(r, transport, on_event)?;
                 }
-                Some(Incoming::Transitions(b)) => {
-                    self.insert(&b, on_event);
-                }
-                _ => {}
             }
             self.progress(on_event);
         }
@@ -917,7 +928,7 @@ impl Learner<'_> {
             while self.outcome.env_steps == before
                 || (episode_ended && self.outcome.episodes == episodes_before)
             {
-                let Some(m) = transport.recv(self.timeout())? else {
+                let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
                     return Err(TransportError::Timeout {
                         what: "a transition",
                         peer: "actor 0".into(),
@@ -925,21 +936,24 @@ impl Learner<'_> {
                     }
                     .into());
                 };
-                let unreadable = matches!(m, Incoming::Malformed { .. });
-                match self.transport_message(m, transport, on_event)? {
-                    Some(Incoming::Transitions(b)) => {
-                        let (stored, ended) = self.insert(&b, on_event);
+                match m {
+                    Taken::Batch { stored, ended, .. } => {
                         episode_ended |= ended;
                         if stored == 0 {
                             // A refused row still used the credit.
                             transport.send_control(0, self.credits(1))?;
                         }
                     }
-                    Some(Incoming::Report(r)) => {
-                        self.report(r, transport, on_event)?;
+                    Taken::Message(m) => {
+                        let unreadable = matches!(m, Incoming::Malformed { .. });
+                        match self.transport_message(m, transport, on_event)? {
+                            Some(Incoming::Report(r)) => {
+                                self.report(r, transport, on_event)?;
+                            }
+                            _ if unreadable => transport.send_control(0, self.credits(1))?,
+                            _ => {}
+                        }
                     }
-                    _ if unreadable => transport.send_control(0, self.credits(1))?,
-                    _ => {}
                 }
             }
             if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
@@ -983,7 +997,7 @@ impl Learner<'_> {
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
             let episodes_before = self.outcome.episodes;
-            while let Some(m) = transport.try_recv()? {
+            while let Some(m) = self.receive(transport, None, on_event)? {
                 progressed = true;
                 self.take(m, transport, on_event)?;
             }
@@ -999,7 +1013,7 @@ impl Learner<'_> {
             {
                 self.train(transport, on_event);
             } else if !progressed {
-                match transport.recv(self.timeout())? {
+                match self.receive(transport, Some(self.timeout()), on_event)? {
                     Some(m) => self.take(m, transport, on_event)?,
                     None if last_progress.elapsed() > self.timeout() => {
                         return Err(TransportError::Timeout {
@@ -1058,19 +1072,50 @@ impl Learner<'_> {
         Ok(())
     }
 
+    /// The next message, waiting up to `wait` (`None`: only what is queued). A batch is
+    /// validated and stored while the transport lends its rows (iceoryx2: straight from shared
+    /// memory), so it comes back as what was stored.
+    fn receive<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        wait: Option<Duration>,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Taken>, LearnerError> {
+        let lent = match wait {
+            Some(timeout) => transport.recv_lent(timeout)?,
+            None => transport.try_recv_lent()?,
+        };
+        let before = self.outcome.env_steps;
+        let mut store = |learner: &mut Self, batch: LentBatch<'_>| {
+            let (stored, ended) = learner.insert(batch, on_event);
+            Taken::Batch {
+                stored,
+                ended,
+                before,
+            }
+        };
+        Ok(lent.map(|m| match m {
+            Lent::Transitions(batch) => store(self, batch),
+            // Not lent, but a batch all the same.
+            Lent::Message(Incoming::Transitions(b)) => store(
+                self,
+                LentBatch {
+                    header: b.header,
+                    rows: &b.rows,
+                },
+            ),
+            Lent::Message(m) => Taken::Message(m),
+        }))
+    }
+
     fn take<T: LearnerTransport>(
         &mut self,
-        m: Incoming,
+        m: Taken,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
-        let Some(m) = self.transport_message(m, transport, on_event)? else {
-            return Ok(());
-        };
         match m {
-            Incoming::Transitions(b) => {
-                let before = self.outcome.env_steps;
-                self.insert(&b, on_event);
+            Taken::Batch { before, .. } => {
                 if self.eval_due(before)
                     && self.outcome.env_steps < self.config.steps
                     && self.pending_eval.is_none()
@@ -1078,10 +1123,11 @@ impl Learner<'_> {
                     self.request_evaluation(transport)?;
                 }
             }
-            Incoming::Report(r) => {
-                self.report(r, transport, on_event)?;
+            Taken::Message(m) => {
+                if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
+                    self.report(r, transport, on_event)?;
+                }
             }
-            Incoming::Joined { .. } | Incoming::Left { .. } | Incoming::Malformed { .. } => {}
         }
         Ok(())
     }
