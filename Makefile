@@ -16,7 +16,7 @@ export LIBTORCH_USE_PYTORCH := 1
 CARGO ?= cargo
 RUN_ARGS ?=
 
-.PHONY: run test test-learning bench build fmt clippy venv
+.PHONY: run test test-learning bench bench-e2e build fmt clippy venv
 
 venv: $(TORCH_STAMP)
 
@@ -45,6 +45,10 @@ test-learning: $(TORCH_STAMP)
 
 bench: $(TORCH_STAMP)
 	$(CARGO) bench --bench envs --bench learner --bench transport
+
+# Learner updates/s inside `sqt train --actors 2` against `sqt bench learner` (README, Benchmarks).
+bench-e2e: build
+	scripts/bench-e2e.sh
 
 fmt:
 	$(CARGO) fmt --all

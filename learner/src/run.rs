@@ -258,6 +258,21 @@ impl RateLimiter {
         self.start_steps + paid_for + self.slack_inserts
     }
 
+    /// Credits to hand out now of the `extra` the ratio allows beyond those granted: none
+    /// until half a message's worth has gathered, unless the actors hold none (`outstanding`)
+    /// or the run's `last` steps are due. Each grant wakes an actor process, and on a small
+    /// machine a wake-up per update (the credits one update frees) costs the learner's threads
+    /// far more than the step it pays for; the actors stay between half and a whole message
+    /// ahead of the ratio, so the learner does not wait for them.
+    fn grant_now(&self, extra: u64, outstanding: u64, last: bool) -> u64 {
+        let quantum = (self.slack_inserts / 2).max(1);
+        if extra >= quantum || outstanding == 0 || last {
+            extra
+        } else {
+            0
+        }
+    }
+
     /// Whether one more update keeps the ratio once `inserts` transitions are stored.
     fn may_update(&self, updates: u64, inserts: u64) -> bool {
         inserts >= self.start_steps
@@ -1056,6 +1071,9 @@ impl Learner<'_> {
         let listening: Vec<u32> = (0..self.actors.len() as u32)
             .filter(|&id| self.actors[id as usize].joined)
             .collect();
+        let extra = self
+            .limiter
+            .grant_now(extra, outstanding, allowed >= self.config.steps);
         if extra == 0 || listening.is_empty() {
             return Ok(());
         }
@@ -1198,5 +1216,31 @@ mod tests {
         // 1000 inserts past start-up allow at most 1100 updates.
         assert!(l.may_update(1099, 1100));
         assert!(!l.may_update(1101, 1100));
+    }
+
+    #[test]
+    fn credits_go_out_in_grants_of_half_a_message() {
+        let config = RunConfig {
+            transitions_per_batch: 32,
+            ..RunConfig::default()
+        };
+        let l = RateLimiter::new(&config, 100);
+        // The credits single updates free are held back while the actors still hold some...
+        assert_eq!(l.grant_now(1, 31, false), 0);
+        assert_eq!(l.grant_now(15, 17, false), 0);
+        // ...and go out together once half a message has gathered.
+        assert_eq!(l.grant_now(16, 16, false), 16);
+        // Actors holding nothing, or the run's last steps, get whatever there is.
+        assert_eq!(l.grant_now(3, 0, false), 3);
+        assert_eq!(l.grant_now(2, 9, true), 2);
+        // One-row messages: every credit goes out at once, as before.
+        let one = RateLimiter::new(
+            &RunConfig {
+                transitions_per_batch: 1,
+                ..RunConfig::default()
+            },
+            0,
+        );
+        assert_eq!(one.grant_now(1, 5, false), 1);
     }
 }
