@@ -36,7 +36,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -58,6 +58,9 @@ const SPARE_PORTS: usize = 8;
 
 /// Batches the learner's transition buffer holds before an actor has to wait.
 const TRANSITION_BUFFER: usize = 1024;
+
+/// How long a publisher sleeps between tries while the learner's buffer is full.
+const BACKPRESSURE_SLEEP: Duration = Duration::from_micros(50);
 
 /// Reports the learner's report buffer holds.
 const REPORT_BUFFER: usize = 256;
@@ -435,6 +438,19 @@ fn sleep_on(listener: &Listener<ipc::Service>, timeout: Duration) {
     }
 }
 
+/// How a publisher waits while the learner's buffer is full: it sleeps between tries.
+/// iceoryx2's own wait yields 10,000 times before it sleeps, so blocked actors would keep
+/// both cores of a small machine busy and slow the learner that is to free the room.
+fn wait_for_room(info: &BackpressureInfo, timeout: Duration) -> BackpressureAction {
+    if info.elapsed_time > timeout {
+        return BackpressureAction::DiscardDataAndFail;
+    }
+    if info.retries > 0 {
+        std::thread::sleep(BACKPRESSURE_SLEEP);
+    }
+    BackpressureAction::Retry
+}
+
 /// What an actor process needs to join a run.
 #[derive(Clone, Debug)]
 pub struct ActorEndpoint {
@@ -490,13 +506,7 @@ impl IpcActor {
             .initial_max_slice_len(endpoint.transitions_per_batch * endpoint.rows.row_len())
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info| {
-                if info.elapsed_time > timeout {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
+            .set_backpressure_handler(move |info| wait_for_room(info, timeout))
             .create()
             .map_err(|e| TransportOpenError::new("the transitions publisher", e))?;
         let reports = reports_service(&node, limits)?
@@ -504,13 +514,7 @@ impl IpcActor {
             .initial_max_slice_len(REPORT_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info| {
-                if info.elapsed_time > timeout {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
+            .set_backpressure_handler(move |info| wait_for_room(info, timeout))
             .create()
             .map_err(|e| TransportOpenError::new("the reports publisher", e))?;
         let wake_learner = notifier(&node, limits, "transitions")?;
