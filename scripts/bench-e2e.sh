@@ -29,6 +29,10 @@ in_run=$(awk '/updates\/s \(/ {
         for (i = 1; i < n - 1; i++) sum += rates[i]
         printf "%.1f", sum / (n - 2)
     }' "$run/log")
+if [ "$in_run" = nan ]; then
+    echo "the run printed fewer than 3 progress lines with updates; raise STEPS (now $steps)" >&2
+    exit 1
+fi
 utd=$(sed -n 's/.*"measured_utd": *\([0-9.]*\).*/\1/p' "$run/run/summary.json" | head -1)
 awk -v b="$bench" -v r="$in_run" -v t="$threads" -v u="$utd" 'BEGIN {
     printf "torch threads %d: sqt bench learner %.1f updates/s, sqt train --actors 2 %.1f updates/s (%.0f%%), measured UTD %s\n", t, b, r, 100 * r / b, u
