@@ -5,10 +5,10 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
+use sqt_common::transport::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
 use sqt_common::{
     config_changes, derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport,
-    PolicyMessage, RowLayout, RunConfig, TransitionBatch,
+    PolicyMessage, RowLayout, RunConfig,
 };
 
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
@@ -258,6 +258,21 @@ impl RateLimiter {
         self.start_steps + paid_for + self.slack_inserts
     }
 
+    /// Credits to hand out now of the `extra` the ratio allows beyond those granted: none
+    /// until half a message's worth has gathered, unless the actors hold none (`outstanding`)
+    /// or the run's `last` steps are due. Each grant wakes an actor process, and on a small
+    /// machine a wake-up per update (the credits one update frees) costs the learner's threads
+    /// far more than the step it pays for; the actors stay between half and a whole message
+    /// ahead of the ratio, so the learner does not wait for them.
+    fn grant_now(&self, extra: u64, outstanding: u64, last: bool) -> u64 {
+        let quantum = (self.slack_inserts / 2).max(1);
+        if extra >= quantum || outstanding == 0 || last {
+            extra
+        } else {
+            0
+        }
+    }
+
     /// Whether one more update keeps the ratio once `inserts` transitions are stored.
     fn may_update(&self, updates: u64, inserts: u64) -> bool {
         inserts >= self.start_steps
@@ -406,6 +421,21 @@ struct Learner<'a> {
     last_progress: Instant,
     /// Set when the run must stop at the next safe point.
     stop: Option<&'a AtomicBool>,
+}
+
+/// What [`Learner::receive`] took.
+enum Taken {
+    /// A batch, already validated and stored (or refused).
+    Batch {
+        /// Rows stored (0: refused).
+        stored: u64,
+        /// Whether its last row ended an episode.
+        ended: bool,
+        /// Transitions stored before it.
+        before: u64,
+    },
+    /// Any other message.
+    Message(Incoming),
 }
 
 /// What the learner knows about one actor's credits.
@@ -745,7 +775,7 @@ impl Learner<'_> {
     /// returns the rows stored and whether the last one ended an episode.
     fn insert(
         &mut self,
-        batch: &TransitionBatch,
+        batch: LentBatch<'_>,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> (u64, bool) {
         let h = &batch.header;
@@ -776,7 +806,7 @@ impl Learner<'_> {
             });
             return (0, false);
         }
-        self.replay.push_rows(&batch.rows);
+        self.replay.push_rows(batch.rows);
         let lag = self.outcome.policy_version.saturating_sub(h.policy_version);
         self.policy_lag = lag;
         self.outcome.policy_lag.add(lag);
@@ -869,7 +899,7 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         while self.pending_eval.is_some() {
-            let Some(m) = transport.recv(self.timeout())? else {
+            let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
                 return Err(TransportError::Timeout {
                     what: "an evaluation report",
                     peer: format!("actor {EVAL_ACTOR}"),
@@ -877,14 +907,10 @@ impl Learner<'_> {
                 }
                 .into());
             };
-            match self.transport_message(m, transport, on_event)? {
-                Some(Incoming::Report(r)) => {
+            if let Taken::Message(m) = m {
+                if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
                     self.report(r, transport, on_event)?;
                 }
-                Some(Incoming::Transitions(b)) => {
-                    self.insert(&b, on_event);
-                }
-                _ => {}
             }
             self.progress(on_event);
         }
@@ -917,7 +943,7 @@ impl Learner<'_> {
             while self.outcome.env_steps == before
                 || (episode_ended && self.outcome.episodes == episodes_before)
             {
-                let Some(m) = transport.recv(self.timeout())? else {
+                let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
                     return Err(TransportError::Timeout {
                         what: "a transition",
                         peer: "actor 0".into(),
@@ -925,21 +951,24 @@ impl Learner<'_> {
                     }
                     .into());
                 };
-                let unreadable = matches!(m, Incoming::Malformed { .. });
-                match self.transport_message(m, transport, on_event)? {
-                    Some(Incoming::Transitions(b)) => {
-                        let (stored, ended) = self.insert(&b, on_event);
+                match m {
+                    Taken::Batch { stored, ended, .. } => {
                         episode_ended |= ended;
                         if stored == 0 {
                             // A refused row still used the credit.
                             transport.send_control(0, self.credits(1))?;
                         }
                     }
-                    Some(Incoming::Report(r)) => {
-                        self.report(r, transport, on_event)?;
+                    Taken::Message(m) => {
+                        let unreadable = matches!(m, Incoming::Malformed { .. });
+                        match self.transport_message(m, transport, on_event)? {
+                            Some(Incoming::Report(r)) => {
+                                self.report(r, transport, on_event)?;
+                            }
+                            _ if unreadable => transport.send_control(0, self.credits(1))?,
+                            _ => {}
+                        }
                     }
-                    _ if unreadable => transport.send_control(0, self.credits(1))?,
-                    _ => {}
                 }
             }
             if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
@@ -983,7 +1012,7 @@ impl Learner<'_> {
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
             let episodes_before = self.outcome.episodes;
-            while let Some(m) = transport.try_recv()? {
+            while let Some(m) = self.receive(transport, None, on_event)? {
                 progressed = true;
                 self.take(m, transport, on_event)?;
             }
@@ -999,7 +1028,7 @@ impl Learner<'_> {
             {
                 self.train(transport, on_event);
             } else if !progressed {
-                match transport.recv(self.timeout())? {
+                match self.receive(transport, Some(self.timeout()), on_event)? {
                     Some(m) => self.take(m, transport, on_event)?,
                     None if last_progress.elapsed() > self.timeout() => {
                         return Err(TransportError::Timeout {
@@ -1042,6 +1071,9 @@ impl Learner<'_> {
         let listening: Vec<u32> = (0..self.actors.len() as u32)
             .filter(|&id| self.actors[id as usize].joined)
             .collect();
+        let extra = self
+            .limiter
+            .grant_now(extra, outstanding, allowed >= self.config.steps);
         if extra == 0 || listening.is_empty() {
             return Ok(());
         }
@@ -1058,19 +1090,50 @@ impl Learner<'_> {
         Ok(())
     }
 
+    /// The next message, waiting up to `wait` (`None`: only what is queued). A batch is
+    /// validated and stored while the transport lends its rows (iceoryx2: straight from shared
+    /// memory), so it comes back as what was stored.
+    fn receive<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        wait: Option<Duration>,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Taken>, LearnerError> {
+        let lent = match wait {
+            Some(timeout) => transport.recv_lent(timeout)?,
+            None => transport.try_recv_lent()?,
+        };
+        let before = self.outcome.env_steps;
+        let mut store = |learner: &mut Self, batch: LentBatch<'_>| {
+            let (stored, ended) = learner.insert(batch, on_event);
+            Taken::Batch {
+                stored,
+                ended,
+                before,
+            }
+        };
+        Ok(lent.map(|m| match m {
+            Lent::Transitions(batch) => store(self, batch),
+            // Not lent, but a batch all the same.
+            Lent::Message(Incoming::Transitions(b)) => store(
+                self,
+                LentBatch {
+                    header: b.header,
+                    rows: &b.rows,
+                },
+            ),
+            Lent::Message(m) => Taken::Message(m),
+        }))
+    }
+
     fn take<T: LearnerTransport>(
         &mut self,
-        m: Incoming,
+        m: Taken,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
-        let Some(m) = self.transport_message(m, transport, on_event)? else {
-            return Ok(());
-        };
         match m {
-            Incoming::Transitions(b) => {
-                let before = self.outcome.env_steps;
-                self.insert(&b, on_event);
+            Taken::Batch { before, .. } => {
                 if self.eval_due(before)
                     && self.outcome.env_steps < self.config.steps
                     && self.pending_eval.is_none()
@@ -1078,10 +1141,11 @@ impl Learner<'_> {
                     self.request_evaluation(transport)?;
                 }
             }
-            Incoming::Report(r) => {
-                self.report(r, transport, on_event)?;
+            Taken::Message(m) => {
+                if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
+                    self.report(r, transport, on_event)?;
+                }
             }
-            Incoming::Joined { .. } | Incoming::Left { .. } | Incoming::Malformed { .. } => {}
         }
         Ok(())
     }
@@ -1152,5 +1216,31 @@ mod tests {
         // 1000 inserts past start-up allow at most 1100 updates.
         assert!(l.may_update(1099, 1100));
         assert!(!l.may_update(1101, 1100));
+    }
+
+    #[test]
+    fn credits_go_out_in_grants_of_half_a_message() {
+        let config = RunConfig {
+            transitions_per_batch: 32,
+            ..RunConfig::default()
+        };
+        let l = RateLimiter::new(&config, 100);
+        // The credits single updates free are held back while the actors still hold some...
+        assert_eq!(l.grant_now(1, 31, false), 0);
+        assert_eq!(l.grant_now(15, 17, false), 0);
+        // ...and go out together once half a message has gathered.
+        assert_eq!(l.grant_now(16, 16, false), 16);
+        // Actors holding nothing, or the run's last steps, get whatever there is.
+        assert_eq!(l.grant_now(3, 0, false), 3);
+        assert_eq!(l.grant_now(2, 9, true), 2);
+        // One-row messages: every credit goes out at once, as before.
+        let one = RateLimiter::new(
+            &RunConfig {
+                transitions_per_batch: 1,
+                ..RunConfig::default()
+            },
+            0,
+        );
+        assert_eq!(one.grant_now(1, 5, false), 1);
     }
 }
