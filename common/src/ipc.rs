@@ -1262,6 +1262,18 @@ mod tests {
             .unwrap()
         }
 
+        /// A learner that has published policy 0 and actor `actor_id`, which has received it
+        /// and whose join the learner has seen.
+        fn joined(&self, actor_id: u32) -> (IpcLearner, IpcActor) {
+            let mut learner = self.learner();
+            learner.publish_policy(policy(0, false));
+            let mut actor = self.actor(actor_id, 0);
+            tick(&mut learner);
+            actor.wait_policy(0, Duration::from_secs(5)).unwrap();
+            assert_eq!(recv(&mut learner), Incoming::Joined { actor_id });
+            (learner, actor)
+        }
+
         fn actor(&self, actor_id: u32, incarnation: u64) -> IpcActor {
             IpcActor::open(ActorEndpoint {
                 domain: self.domain.clone(),
@@ -1345,12 +1357,7 @@ mod tests {
     #[test]
     fn batches_reports_and_commands_flow_in_order() {
         let t = TestDomain::new("flow");
-        let mut learner = t.learner();
-        learner.publish_policy(policy(0, false));
-        let mut actor = t.actor(1, 0);
-        tick(&mut learner);
-        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
-        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 1 });
+        let (mut learner, mut actor) = t.joined(1);
 
         learner
             .send_control(
@@ -1421,12 +1428,7 @@ mod tests {
     #[test]
     fn lent_rows_are_the_sent_rows_and_chunks_go_back() {
         let t = TestDomain::new("lent");
-        let mut learner = t.learner();
-        learner.publish_policy(policy(0, false));
-        let mut actor = t.actor(0, 0);
-        tick(&mut learner);
-        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
-        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+        let (mut learner, mut actor) = t.joined(0);
         let sent: Vec<Vec<f32>> = (0..6)
             .map(|k| (0..8).map(|i| (k * 8 + i) as f32 * 0.01).collect())
             .collect();
@@ -1448,12 +1450,7 @@ mod tests {
     #[test]
     fn values_pass_through_for_validation_but_bad_shapes_are_malformed() {
         let t = TestDomain::new("shapes");
-        let mut learner = t.learner();
-        learner.publish_policy(policy(0, false));
-        let mut actor = t.actor(0, 0);
-        tick(&mut learner);
-        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
-        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+        let (mut learner, mut actor) = t.joined(0);
         // NaN rows are delivered as they are: the learner loop rejects and counts them.
         let mut rows = vec![0.0; 8];
         rows[0] = f32::NAN;
@@ -1493,12 +1490,7 @@ mod tests {
     #[test]
     fn the_learner_hears_when_an_actor_process_is_gone() {
         let t = TestDomain::new("left");
-        let mut learner = t.learner();
-        learner.publish_policy(policy(0, false));
-        let mut actor = t.actor(1, 0);
-        tick(&mut learner);
-        actor.wait_policy(0, Duration::from_secs(5)).unwrap();
-        assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 1 });
+        let (mut learner, actor) = t.joined(1);
         drop(actor);
         assert_eq!(recv(&mut learner), Incoming::Left { actor_id: 1 });
     }
