@@ -41,6 +41,25 @@ fn sync_args(run: &str) -> Vec<&str> {
     args
 }
 
+/// Runs [`long_run_args`] with `extra` again on the stopped `run`, 400 env steps longer, and
+/// checks that it resumed from the stop and finished at the new length.
+fn resumes_to_its_new_length(run: &Path, stopped_at: u64, extra: &[&str]) {
+    let target = (stopped_at + 400).to_string();
+    let mut resumed = long_run_args(run.to_str().unwrap());
+    resumed[4] = &target;
+    resumed.extend_from_slice(extra);
+    let out = sqt_ok(&resumed);
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
+    let s = summary(run);
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400, "{s}");
+}
+
 /// Starts `sqt` with its output going to `log`.
 fn spawn_logged(args: &[&str], log: &Path) -> Child {
     let out = File::create(log).unwrap();
@@ -132,20 +151,7 @@ fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
     let stopped_at = assert_stopped_with_checkpoint(&run, &log);
 
     // The same command with a reachable length resumes from the stop and finishes.
-    let target = (stopped_at + 400).to_string();
-    let mut resumed = long_run_args(run_s);
-    resumed.push("--single-process");
-    resumed[4] = &target;
-    let out = sqt_ok(&resumed);
-    assert!(
-        out.contains(&format!(
-            "resuming from the checkpoint at {stopped_at} env steps"
-        )),
-        "{out}"
-    );
-    let s = summary(&run);
-    assert_eq!(s["stopped_by_signal"], false, "{s}");
-    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400);
+    resumes_to_its_new_length(&run, stopped_at, &["--single-process"]);
 }
 
 #[test]
@@ -172,20 +178,7 @@ fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
 
     // Resumed with actor processes: the learner loads the checkpoint, the actor continues from
     // its resume point, and the run ends at its new length.
-    let target = (stopped_at + 400).to_string();
-    let mut resumed = long_run_args(run_s);
-    resumed[4] = &target;
-    resumed.extend(["--actors", "1"]);
-    let out = sqt_ok(&resumed);
-    assert!(
-        out.contains(&format!(
-            "resuming from the checkpoint at {stopped_at} env steps"
-        )),
-        "{out}"
-    );
-    let s = summary(&run);
-    assert_eq!(s["stopped_by_signal"], false, "{s}");
-    assert_eq!(s["env_steps"].as_u64().unwrap(), stopped_at + 400, "{s}");
+    resumes_to_its_new_length(&run, stopped_at, &["--actors", "1"]);
     assert_eq!(domain.shm_files(), Vec::<String>::new());
 }
 
