@@ -274,7 +274,8 @@ pub(crate) fn write_results(
         "single_process": config.single_process,
         "actors": if config.single_process { 1 } else { config.actors },
         "actor_failures": outcome.actor_failures,
-        "measured_utd": outcome.measured_utd(start_steps),
+        "training_from_step": outcome.train_from,
+        "measured_utd": outcome.measured_utd(),
         "target_utd": config.samples_per_insert / config.batch_size as f64,
         "policy_lag": {
             "min": outcome.policy_lag.min,

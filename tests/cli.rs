@@ -326,9 +326,12 @@ fn tiny_sqt_td7_runs_train_in_checkpoint_bursts_or_per_step() {
     assert_eq!(s["penalty"], "sqt");
     assert_eq!(s["critic_heads"], 3);
     assert_eq!(s["penalty_placement"], "inside");
-    // Without checkpoints: one update per env step from the 250th on.
+    // Without checkpoints (TD7.py's `allow_train` all the same): one update per env step
+    // from the step after the episode end at 400, steps 401..=700.
     let per_step = run("per-step", "false");
-    assert_eq!(per_step["updates"], 451);
+    assert_eq!(per_step["updates"], 300);
+    assert_eq!(per_step["training_from_step"], 401);
+    assert_eq!(s["training_from_step"], 401);
     // TD7 policy = fixed encoder f (3→16→16→16) + actor (3→16, [16+16]→16→16→1).
     let f = (3 * 16 + 16) + (16 * 16 + 16) + (16 * 16 + 16);
     let actor = (3 * 16 + 16) + (32 * 16 + 16) + (16 * 16 + 16) + (16 + 1);

@@ -172,6 +172,52 @@ fn two_actor_processes_train_and_leave_no_shared_memory() {
     no_shm_left(&run);
 }
 
+/// TD7 without policy checkpoints trains per step, but only from the first episode end past
+/// `start_steps` (TD7.py's `allow_train`): the learner must grant the actors enough credits to
+/// reach that episode end before any update pays for them.
+#[test]
+fn td7_per_step_training_starts_after_an_episode_end_across_processes() {
+    let dir = fresh_dir("mp-td7-per-step");
+    let run = dir.join("run");
+    let mut args = vec![
+        "train",
+        "--run",
+        run.to_str().unwrap(),
+        "--algo",
+        "td7",
+        "--use-checkpoints",
+        "false",
+        "--actors",
+        "2",
+        "--steps",
+        "1200",
+        "--start-steps",
+        "250",
+        "--eval-every",
+        "600",
+        "--zs-dim",
+        "16",
+    ];
+    args.extend_from_slice(TINY);
+    sqt_ok(&args);
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 1200);
+    // Pendulum episodes are 200 steps: the first one to end past step 250 ends by the time
+    // both actors have had an episode beyond it (250 + 2 × 200), plus a message in flight.
+    let from = s["training_from_step"].as_u64().unwrap();
+    assert!(
+        (252..=250 + 400 + 64 + 1).contains(&from),
+        "training from {from}"
+    );
+    let updates = s["updates"].as_u64().unwrap();
+    let due = 1200 - from + 1;
+    assert!(
+        (due * 85 / 100..=due * 11 / 10).contains(&updates),
+        "{updates} updates for {due} steps of training"
+    );
+    no_shm_left(&run);
+}
+
 #[test]
 fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let dir = fresh_dir("mp-kill-actor");

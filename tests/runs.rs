@@ -226,6 +226,13 @@ fn an_async_run_resumes_to_its_new_length() {
         a
     };
     sqt_ok(&args("1200"));
+    let learner_time = |s: &serde_json::Value| -> Vec<f64> {
+        ["waiting", "ingest", "update", "publish", "other"]
+            .iter()
+            .map(|p| s["learner_time_s"][p].as_f64().unwrap())
+            .collect()
+    };
+    let first_time = learner_time(&summary(&run));
     let out = sqt_ok(&args("2000"));
     assert!(
         out.contains("resuming from the checkpoint at 1200 env steps"),
@@ -240,6 +247,17 @@ fn an_async_run_resumes_to_its_new_length() {
         .map(|e| e["env_steps"].as_u64().unwrap())
         .collect();
     assert_eq!(at, [0, 400, 800, 1200, 1600, 2000]);
+    // The learner's time per phase adds up across the resume.
+    for (phase, (before, after)) in first_time.iter().zip(learner_time(&s)).enumerate() {
+        assert!(
+            after >= *before,
+            "phase {phase}: {before} s before the resume, {after} s after"
+        );
+    }
+    assert!(
+        learner_time(&s)[2] > first_time[2],
+        "updates took no time after the resume"
+    );
     // Held to samples_per_insert (256) / batch_size (32) = 8 updates per env step after the
     // 400 random ones (+10% / − one message of slack), across the resume.
     let updates = s["updates"].as_u64().unwrap();

@@ -182,7 +182,8 @@ impl LagStats {
 
 /// Wall time of the learner loop by what it was doing, so a run shows whether the learner
 /// is starved (`waiting`) or busy, and with what. Every moment of the loop is in exactly one
-/// phase; the totals cover the loop from the first broadcast to the final checkpoint.
+/// phase; the totals cover the loop from the first broadcast to the final checkpoint, and a
+/// resumed run adds its time to the checkpoint's.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LearnerTime {
     /// Blocked in the transport, waiting for transitions or reports (rate limiter: the
@@ -197,6 +198,36 @@ pub struct LearnerTime {
     /// Everything else: credits, evaluation requests and reports, events (recording,
     /// progress, checkpoints).
     pub other: Duration,
+}
+
+impl LearnerTime {
+    /// Seconds per phase, in field order (a checkpoint's `learner.time_s`).
+    fn to_secs(self) -> [f64; 5] {
+        [
+            self.waiting,
+            self.ingest,
+            self.update,
+            self.publish,
+            self.other,
+        ]
+        .map(|d| d.as_secs_f64())
+    }
+
+    /// The inverse of [`LearnerTime::to_secs`]; `None` unless 5 finite non-negative values.
+    fn from_secs(secs: &[f64]) -> Option<Self> {
+        let d: Vec<Duration> = secs
+            .iter()
+            .map(|&s| Duration::try_from_secs_f64(s).ok())
+            .collect::<Option<_>>()?;
+        let [waiting, ingest, update, publish, other] = d.try_into().ok()?;
+        Some(LearnerTime {
+            waiting,
+            ingest,
+            update,
+            publish,
+            other,
+        })
+    }
 }
 
 /// A phase of [`LearnerTime`].
@@ -280,6 +311,10 @@ pub struct LearnerOutcome {
     pub stopped_by_signal: bool,
     /// Where the learner loop's wall time went.
     pub time: LearnerTime,
+    /// The env step from which training is allowed (per-step agents update after its
+    /// insert): `start_steps`, or for TD7 one past the first episode end beyond it; `None` if
+    /// that was never reached.
+    pub train_from: Option<u64>,
 }
 
 impl LearnerOutcome {
@@ -288,10 +323,12 @@ impl LearnerOutcome {
         self.evaluations.last()
     }
 
-    /// Measured updates per env step after the random start-up (the rate limiter's target is
+    /// Measured updates per env step since training began (the rate limiter's target is
     /// `samples_per_insert / batch_size`); `None` before any step past start-up.
-    pub fn measured_utd(&self, start_steps: u64) -> Option<f64> {
-        let learning_steps = self.env_steps.checked_sub(start_steps)?;
+    pub fn measured_utd(&self) -> Option<f64> {
+        let learning_steps = self
+            .env_steps
+            .checked_sub(self.train_from?.saturating_sub(1))?;
         (learning_steps > 0).then(|| self.updates as f64 / learning_steps as f64)
     }
 
@@ -304,23 +341,31 @@ impl LearnerOutcome {
     }
 }
 
-/// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). After `start_steps`
-/// inserts, updates × batch_size follows `samples_per_insert` × inserts: actors may run ahead of
+/// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). From `train_from`
+/// inserts on, updates × batch_size follows `samples_per_insert` × inserts: actors may run ahead of
 /// the ratio by one message's worth of rows (`slack_inserts`), the learner by `tolerance`
 /// (relative). So the measured ratio stays within [1 − slack/inserts, 1 + tolerance] of the
 /// target whichever side is faster, instead of settling at the slow side's edge of a ±band.
 #[derive(Clone, Copy, Debug)]
 struct RateLimiter {
-    start_steps: u64,
+    /// The insert count at which updates begin: `start_steps`, or for the TD7 algorithms one
+    /// past the first episode end beyond `start_steps` (TD7.py's `allow_train`). `None` while
+    /// that episode end is awaited.
+    train_from: Option<u64>,
+    /// Inserts allowed while `train_from` is unknown: the random steps and one episode per
+    /// actor, so that whichever way the credits are shared one actor can end its episode
+    /// (otherwise the actors would wait for updates and the learner for an episode end).
+    warmup_inserts: u64,
     updates_per_insert: f64,
     tolerance: f64,
     slack_inserts: u64,
 }
 
 impl RateLimiter {
-    fn new(config: &RunConfig, start_steps: u64) -> Self {
+    fn new(config: &RunConfig, train_from: Option<u64>, warmup_inserts: u64) -> Self {
         RateLimiter {
-            start_steps,
+            train_from,
+            warmup_inserts,
             updates_per_insert: config.samples_per_insert / config.batch_size as f64,
             tolerance: config.rate_tolerance,
             slack_inserts: config.transitions_per_batch as u64,
@@ -329,8 +374,11 @@ impl RateLimiter {
 
     /// Inserts the actors may have made when `updates` updates are done.
     fn allowed_inserts(&self, updates: u64) -> u64 {
+        let Some(train_from) = self.train_from else {
+            return self.warmup_inserts + self.slack_inserts;
+        };
         let paid_for = (updates as f64 / self.updates_per_insert).ceil() as u64;
-        self.start_steps + paid_for + self.slack_inserts
+        train_from + paid_for + self.slack_inserts
     }
 
     /// Credits to hand out now of the `extra` the ratio allows beyond those granted: none
@@ -350,11 +398,19 @@ impl RateLimiter {
 
     /// Whether one more update keeps the ratio once `inserts` transitions are stored.
     fn may_update(&self, updates: u64, inserts: u64) -> bool {
-        inserts >= self.start_steps
-            && ((updates + 1) as f64)
-                <= (inserts - self.start_steps + 1) as f64
-                    * self.updates_per_insert
-                    * (1.0 + self.tolerance)
+        self.train_from.is_some_and(|from| {
+            inserts >= from
+                && ((updates + 1) as f64)
+                    <= (inserts - from + 1) as f64
+                        * self.updates_per_insert
+                        * (1.0 + self.tolerance)
+        })
+    }
+
+    /// Whether the step that brought the inserts to `inserts` is followed by an update
+    /// (step-locked runs).
+    fn trains_after(&self, inserts: u64) -> bool {
+        self.train_from.is_some_and(|from| inserts >= from)
     }
 }
 
@@ -429,12 +485,16 @@ pub fn run_learner_from<T: LearnerTransport>(
         ),
         layout_hash: layout.layout_hash(),
         rows,
-        limiter: RateLimiter::new(config, start_steps),
+        limiter: RateLimiter::new(
+            config,
+            (!config.algo.is_td7()).then_some(start_steps),
+            start_steps + transport.num_actors() as u64 * episode_limit,
+        ),
+        start_steps,
         outcome: LearnerOutcome::default(),
         next_request: 0,
         pending_eval: None,
         episodic: agent.trains_at_episode_ends(),
-        allow_train: false,
         episode_limit,
         next_checkpoint_at: config.checkpoint_every,
         resumed: false,
@@ -464,6 +524,7 @@ pub fn run_learner_from<T: LearnerTransport>(
     learner.outcome.updates = learner.agent.updates();
     learner.outcome.final_policy = learner.agent.policy_weights();
     learner.outcome.time = learner.clock.totals();
+    learner.outcome.train_from = learner.limiter.train_from;
     Ok(learner.outcome)
 }
 
@@ -480,9 +541,8 @@ struct Learner<'a> {
     pending_eval: Option<Control>,
     /// The agent trains in bursts at episode ends (TD7 checkpoints), not per step.
     episodic: bool,
-    /// Episode-end training has begun: set after the first episode that ends past
-    /// `start_steps` (TD7.py's `allow_train`).
-    allow_train: bool,
+    /// Uniform-random env steps before training.
+    start_steps: u64,
     /// Longest episode of the task: the credits of one episode in episodic mode.
     episode_limit: u64,
     /// Updates at which the next periodic checkpoint is due (taken at the next episode end).
@@ -544,7 +604,10 @@ impl Learner<'_> {
         w.u64("learner.policy_lag.max", lag.max);
         w.u64("learner.policy_lag.sum", lag.sum);
         w.u64("learner.next_request", self.next_request);
-        w.bool("learner.allow_train", self.allow_train);
+        w.f64s("learner.time_s", &self.clock.totals.to_secs());
+        if let Some(from) = self.limiter.train_from {
+            w.u64("learner.train_from", from);
+        }
         w.u64("learner.evaluations", o.evaluations.len() as u64);
         for (i, e) in o.evaluations.iter().enumerate() {
             w.u64(&format!("learner.evaluation.{i}.request"), e.request);
@@ -586,7 +649,20 @@ impl Learner<'_> {
             sum: r.u64("learner.policy_lag.sum")?,
         };
         self.next_request = r.u64("learner.next_request")?;
-        self.allow_train = r.bool("learner.allow_train")?;
+        if r.has("learner.time_s") {
+            self.clock.totals = LearnerTime::from_secs(r.f64s("learner.time_s")?).ok_or(
+                CheckpointLoadError::Malformed(
+                    "learner.time_s is not 5 non-negative seconds".into(),
+                ),
+            )?;
+        }
+        if r.has("learner.train_from") {
+            self.limiter.train_from = Some(r.u64("learner.train_from")?);
+        } else if r.has("learner.allow_train") && r.bool("learner.allow_train")? {
+            // A checkpoint from before `train_from` was saved: TD7 with policy checkpoints
+            // had begun its bursts; the start it trained from is no longer known.
+            self.limiter.train_from = Some(self.start_steps);
+        }
         o.evaluations.clear();
         for i in 0..r.u64("learner.evaluations")? {
             o.evaluations.push(EvaluationReport {
@@ -917,17 +993,20 @@ impl Learner<'_> {
             ActorReport::Episode(e) => {
                 self.outcome.episodes += 1;
                 on_event(&LearnerEvent::Episode(&e));
+                if self.episodic && self.limiter.train_from.is_some() {
+                    let owed = self
+                        .agent
+                        .end_episode(u64::from(e.length), e.episode_return);
+                    self.train_burst(transport, owed, on_event)?;
+                }
+                // TD7.py: training is allowed from the episode after the one that takes step
+                // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
+                // the same episode end at which the actor leaves its random phase. Without
+                // policy checkpoints it trains once per step from the next step on.
+                if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
+                    self.limiter.train_from = Some(self.outcome.env_steps + 1);
+                }
                 if self.episodic {
-                    if self.allow_train {
-                        let owed = self
-                            .agent
-                            .end_episode(u64::from(e.length), e.episode_return);
-                        self.train_burst(transport, owed, on_event)?;
-                    }
-                    // TD7.py: training is allowed from the episode after the one that takes
-                    // step index `start_steps` (`t >= timesteps_before_training` at its end, t
-                    // 0-based), the same episode end at which the actor leaves its random phase.
-                    self.allow_train |= self.outcome.env_steps > self.limiter.start_steps;
                     if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
                         // Its episode is over: the credits it had left are void.
                         a.outstanding = 0;
@@ -1057,7 +1136,7 @@ impl Learner<'_> {
                     }
                 }
             }
-            if !self.episodic && self.outcome.env_steps >= self.limiter.start_steps {
+            if !self.episodic && self.limiter.trains_after(self.outcome.env_steps) {
                 self.train(transport, on_event);
             }
             if self.eval_due(before) {
@@ -1306,7 +1385,7 @@ mod tests {
             transitions_per_batch: 4,
             ..RunConfig::default()
         };
-        let l = RateLimiter::new(&config, 100);
+        let l = RateLimiter::new(&config, Some(100), 100);
         // Before start-up only the random steps (and the batch slack) are granted.
         assert_eq!(l.allowed_inserts(0), 104);
         assert!(!l.may_update(0, 99));
@@ -1319,12 +1398,52 @@ mod tests {
     }
 
     #[test]
+    fn learner_time_round_trips_through_seconds_and_refuses_bad_ones() {
+        let t = LearnerTime {
+            waiting: Duration::from_millis(1),
+            ingest: Duration::from_millis(20),
+            update: Duration::from_secs(300),
+            publish: Duration::from_millis(4_500),
+            other: Duration::ZERO,
+        };
+        assert_eq!(LearnerTime::from_secs(&t.to_secs()), Some(t));
+        assert_eq!(LearnerTime::from_secs(&[1.0; 4]), None);
+        assert_eq!(LearnerTime::from_secs(&[1.0, -1.0, 1.0, 1.0, 1.0]), None);
+        assert_eq!(
+            LearnerTime::from_secs(&[1.0, f64::NAN, 1.0, 1.0, 1.0]),
+            None
+        );
+    }
+
+    #[test]
+    fn td7_rate_limiter_waits_for_the_episode_end_past_start_steps() {
+        let config = RunConfig {
+            transitions_per_batch: 4,
+            ..RunConfig::default()
+        };
+        // 100 random steps, 2 actors with 200-step episodes.
+        let mut l = RateLimiter::new(&config, None, 100 + 2 * 200);
+        // Until an episode ends past start-up: no update, and credits for every actor to
+        // finish the episode it is in.
+        assert_eq!(l.allowed_inserts(0), 504);
+        assert!(!l.may_update(0, 400));
+        assert!(!l.trains_after(400));
+        // The episode end at 400 inserts: updates are paid for from the next step on.
+        l.train_from = Some(401);
+        assert!(!l.may_update(0, 400));
+        assert!(!l.trains_after(400));
+        assert!(l.may_update(0, 401));
+        assert!(l.trains_after(401));
+        assert_eq!(l.allowed_inserts(100), 401 + 100 + 4);
+    }
+
+    #[test]
     fn credits_go_out_in_grants_of_half_a_message() {
         let config = RunConfig {
             transitions_per_batch: 32,
             ..RunConfig::default()
         };
-        let l = RateLimiter::new(&config, 100);
+        let l = RateLimiter::new(&config, Some(100), 100);
         // The credits single updates free are held back while the actors still hold some...
         assert_eq!(l.grant_now(1, 31, false), 0);
         assert_eq!(l.grant_now(15, 17, false), 0);
@@ -1339,6 +1458,7 @@ mod tests {
                 transitions_per_batch: 1,
                 ..RunConfig::default()
             },
+            Some(0),
             0,
         );
         assert_eq!(one.grant_now(1, 5, false), 1);

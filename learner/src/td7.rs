@@ -44,9 +44,6 @@
 //!   loss while the priority uses `min_priority`; both are 1 by default).
 //! - The actor loss averages all N heads for TD7 as well as for SQT-TD7 (TD7's −Q.mean() over
 //!   its 2 heads is the same thing for N = 2).
-//! - With `use_checkpoints = false` the learner loop trains once per step from `start_steps`
-//!   on, while TD7.py waits for the end of the episode that crosses it (`allow_train`), as it
-//!   does with checkpoints (the actor's random phase follows TD7.py either way).
 //!
 //! Policy checkpoints (§4.8) are the agent's ([`Agent::end_episode`],
 //! [`Agent::eval_policy_weights`]); the learner loop runs the training bursts.
