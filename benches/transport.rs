@@ -1,13 +1,19 @@
 //! Transport throughput and latency (issue 4).
 //!
-//! - `transport/transitions_11obs_3act`: transitions per second into the learner's replay,
-//!   256-row batches of Hopper-size rows (11 obs, 3 act: 28 floats), each batch validated row by
-//!   row (every value read) and stored with `ReplayBuffer::push_rows`, as the learner loop does:
-//!   iceoryx2 from 2 actor processes through the real `IpcActor`/`IpcLearner` (lossless, event
-//!   wake-ups, rows lent straight from shared memory by `recv_lent`), the crossbeam in-process
-//!   transport from 2 threads (`recv_lent`, the batch moved, not copied), and a Unix-domain-socket
-//!   baseline from 2 processes (the kernel copies each batch into the learner, which decodes it
-//!   into rows before storing).
+//! Transitions per second to the learner in batches of Hopper-size rows (11 obs, 3 act: 28
+//! floats), of 32 rows (`transitions_per_batch`'s default: what a run's actors send) and of
+//! 256, over three transports: iceoryx2 from 2 actor processes through the real
+//! `IpcActor`/`IpcLearner` (lossless, event wake-ups, rows lent straight from shared memory by
+//! `recv_lent`), the crossbeam in-process transport from 2 threads (`recv_lent`, the batch
+//! moved, not copied), and a Unix-domain-socket baseline from 2 processes (the kernel copies
+//! each batch into the learner's buffer, which `read_exact` fills in place). Two groups:
+//! - `transport/read_11obs_3act`: the learner reads every value of every batch, validating it
+//!   with `check_rows` (finite, actions in [−1, 1], flags 0 or 1), and keeps nothing: what the
+//!   transport itself delivers.
+//! - `transport/transitions_11obs_3act`: each batch validated and then stored with
+//!   `ReplayBuffer::push_rows` into a replay of the learner's default capacity, as the learner
+//!   loop does: the figure a run sees, where the store's memory traffic is shared by every
+//!   transport.
 //! - After criterion: policy broadcast latency of a 1 MB weight vector (262,144 f32) to 4
 //!   subscriber processes, from before the learner writes the sample to after each subscriber
 //!   has copied it out, p50 and p99 over 200 broadcasts.
@@ -20,7 +26,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use criterion::{criterion_group, Criterion, Throughput};
+use criterion::measurement::WallTime;
+use criterion::{criterion_group, BenchmarkGroup, BenchmarkId, Criterion, Throughput};
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::transport::{in_process, ActorTransport, LearnerTransport, Lent};
 use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
@@ -30,14 +37,17 @@ const ROWS: RowLayout = RowLayout {
     obs_dim: 11,
     act_dim: 3,
 };
-const BATCH_ROWS: usize = 256;
+/// Rows per batch: `RunConfig::default().transitions_per_batch` (32), and a large batch.
+fn batch_sizes() -> [usize; 2] {
+    [RunConfig::default().transitions_per_batch, 256]
+}
 const CHILD_ENV: &str = "SQT_TRANSPORT_BENCH_CHILD";
 const POLICY_FLOATS: usize = 262_144;
 const BROADCASTS: u64 = 200;
 
-fn batch(actor_id: u32) -> TransitionBatch {
-    let mut rows = Vec::with_capacity(BATCH_ROWS * ROWS.row_len());
-    for i in 0..BATCH_ROWS {
+fn batch(actor_id: u32, batch_rows: usize) -> TransitionBatch {
+    let mut rows = Vec::with_capacity(batch_rows * ROWS.row_len());
+    for i in 0..batch_rows {
         let v = i as f32 * 1e-3;
         ROWS.push(&mut rows, &[v; 11], &[0.5; 3], 1.0, &[v; 11], false, false);
     }
@@ -59,10 +69,37 @@ fn consume(rows: &[f32]) -> f32 {
     std::hint::black_box(rows.iter().sum::<f32>())
 }
 
-/// What the learner loop does with a batch: validate every row, then store them all.
-fn store(replay: &mut ReplayBuffer, rows: &[f32]) {
-    assert_eq!(check_rows(ROWS, rows), None, "the bench's rows are valid");
-    replay.push_rows(rows);
+/// What the learner does with each batch of a group.
+#[derive(Clone, Copy, Debug)]
+enum Sink {
+    /// Validate every value (reads them all), keep nothing.
+    Read,
+    /// What the learner loop does: validate every value, then store every row.
+    Store,
+}
+
+impl Sink {
+    fn group(self) -> &'static str {
+        match self {
+            Sink::Read => "transport/read_11obs_3act",
+            Sink::Store => "transport/transitions_11obs_3act",
+        }
+    }
+
+    fn take(self, replay: &mut ReplayBuffer, rows: &[f32]) {
+        assert_eq!(check_rows(ROWS, rows), None, "the bench's rows are valid");
+        if let Sink::Store = self {
+            replay.push_rows(rows);
+        }
+    }
+}
+
+/// The bytes of `rows`, as the socket baseline sends and receives them (same machine, so
+/// native byte order; reading into the rows in place spares the baseline a decoding copy).
+fn as_bytes_mut(rows: &mut [f32]) -> &mut [u8] {
+    // SAFETY: u8 has alignment 1, the length covers exactly the floats' bytes, every bit
+    // pattern is a valid f32, and the borrow of `rows` is held for the slice's lifetime.
+    unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr().cast::<u8>(), size_of_val(rows)) }
 }
 
 /// A replay of the learner's default capacity.
@@ -85,40 +122,66 @@ fn spawn_child(role: &str) -> Child {
         .expect("bench child starts")
 }
 
-fn endpoint(dir: &Path, num_actors: usize, actor_id: u32) -> ActorEndpoint {
+fn endpoint(dir: &Path, num_actors: usize, actor_id: u32, batch_rows: usize) -> ActorEndpoint {
     ActorEndpoint {
         domain: IpcDomain::for_run_dir(dir).unwrap(),
         num_actors,
         actor_id,
         incarnation: 0,
         rows: ROWS,
-        transitions_per_batch: BATCH_ROWS,
+        transitions_per_batch: batch_rows,
         peer_timeout: Duration::from_secs(30),
     }
 }
 
-/// A child process: publish transitions, feed a socket, or time policy broadcasts.
+/// A socket message: the payload's byte length in the first two floats' bits, then the rows,
+/// so that one `write` sends it and one `read_exact` takes it in place.
+fn socket_message(rows: &[f32]) -> Vec<f32> {
+    let len = size_of_val(rows) as u64;
+    let mut message = vec![
+        f32::from_bits(len as u32),
+        f32::from_bits((len >> 32) as u32),
+    ];
+    message.extend_from_slice(rows);
+    message
+}
+
+/// The payload of a [`socket_message`], after checking its length.
+fn socket_payload(message: &[f32]) -> &[f32] {
+    let len = u64::from(message[0].to_bits()) | (u64::from(message[1].to_bits()) << 32);
+    let rows = &message[2..];
+    assert_eq!(
+        len,
+        size_of_val(rows) as u64,
+        "socket message of the expected size"
+    );
+    rows
+}
+
+/// A child process (`KIND:ID:ROWS:PATH`): publish transitions, feed a socket, or time policy
+/// broadcasts.
 fn child(role: &str) {
-    let mut parts = role.splitn(3, ':');
+    let mut parts = role.splitn(4, ':');
     let kind = parts.next().unwrap();
     let id: u32 = parts.next().unwrap().parse().unwrap();
+    let batch_rows: usize = parts.next().unwrap().parse().unwrap();
     let path = PathBuf::from(parts.next().unwrap());
     match kind {
         "ipc" => {
-            let mut actor = IpcActor::open(endpoint(&path, 2, id)).unwrap();
-            let b = batch(id);
-            // Lossless: blocks while the learner's buffer is full; killed by the parent.
+            let mut actor = IpcActor::open(endpoint(&path, 2, id, batch_rows)).unwrap();
+            let b = batch(id, batch_rows);
+            // As the actor does: a new batch each time, the transport copies it into a
+            // loaned shared-memory sample. Lossless: blocks while the learner's buffer is
+            // full; killed by the parent.
             while actor.send_transitions(b.clone()).is_ok() {}
         }
         "socket" => {
             let mut stream = UnixStream::connect(&path).unwrap();
-            let b = batch(id);
-            let bytes: Vec<u8> = b.rows.iter().flat_map(|v| v.to_le_bytes()).collect();
-            let len = (bytes.len() as u64).to_le_bytes();
-            while stream.write_all(&len).is_ok() && stream.write_all(&bytes).is_ok() {}
+            let mut message = socket_message(&batch(id, batch_rows).rows);
+            while stream.write_all(as_bytes_mut(&mut message)).is_ok() {}
         }
         "policy" => {
-            let mut endpoint = endpoint(&path, 4, id);
+            let mut endpoint = endpoint(&path, 4, id, 1);
             endpoint.rows = RowLayout {
                 obs_dim: 1,
                 act_dim: 1,
@@ -148,12 +211,22 @@ fn unix_nanos() -> u64 {
 }
 
 fn transitions(c: &mut Criterion) {
-    let mut group = c.benchmark_group("transport/transitions_11obs_3act");
-    group.throughput(Throughput::Elements(BATCH_ROWS as u64));
-    group.measurement_time(Duration::from_secs(5));
+    for sink in [Sink::Read, Sink::Store] {
+        let mut group = c.benchmark_group(sink.group());
+        group.measurement_time(Duration::from_secs(5));
+        for batch_rows in batch_sizes() {
+            group.throughput(Throughput::Elements(batch_rows as u64));
+            transitions_into(&mut group, sink, batch_rows);
+        }
+        group.finish();
+    }
+}
 
+/// The three transports' benches of `batch_rows`-row batches, each taking them into `sink`.
+fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_rows: usize) {
+    let id = |transport: &str| BenchmarkId::new(transport, batch_rows);
     // iceoryx2: 2 actor processes -> this process.
-    let dir = domain_dir("ipc");
+    let dir = domain_dir(&format!("ipc-{sink:?}-{batch_rows}"));
     let domain = IpcDomain::for_run_dir(&dir).unwrap();
     let mut learner = IpcLearner::open(LearnerEndpoint {
         domain: domain.clone(),
@@ -163,13 +236,13 @@ fn transitions(c: &mut Criterion) {
     })
     .unwrap();
     let mut children: Vec<Child> = (0..2)
-        .map(|id| spawn_child(&format!("ipc:{id}:{}", dir.display())))
+        .map(|actor| spawn_child(&format!("ipc:{actor}:{batch_rows}:{}", dir.display())))
         .collect();
     let mut stored = replay();
-    group.bench_function("iceoryx2_2_processes", |b| {
+    group.bench_function(id("iceoryx2_2_processes"), |b| {
         b.iter(|| loop {
             match learner.recv_lent(Duration::from_secs(10)).unwrap() {
-                Some(Lent::Transitions(t)) => break store(&mut stored, t.rows),
+                Some(Lent::Transitions(t)) => break sink.take(&mut stored, t.rows),
                 Some(_) => {}
                 None => panic!("no batch from the actor processes"),
             }
@@ -184,15 +257,15 @@ fn transitions(c: &mut Criterion) {
     let _ = std::fs::remove_dir_all(&dir);
 
     // crossbeam: 2 actor threads -> this thread, each iteration batch sent then taken.
-    group.bench_function("crossbeam_2_threads", |b| {
+    group.bench_function(id("crossbeam_2_threads"), |b| {
         b.iter_custom(|iters| {
             let (mut learner, actors) = in_process(2);
             let per_actor = iters.div_ceil(2);
             let started = Instant::now();
             std::thread::scope(|s| {
-                for (id, mut actor) in actors.into_iter().enumerate() {
+                for (actor_id, mut actor) in actors.into_iter().enumerate() {
                     s.spawn(move || {
-                        let b = batch(id as u32);
+                        let b = batch(actor_id as u32, batch_rows);
                         for _ in 0..per_actor {
                             actor.send_transitions(b.clone()).unwrap();
                         }
@@ -203,7 +276,7 @@ fn transitions(c: &mut Criterion) {
                     if let Some(Lent::Transitions(t)) =
                         learner.recv_lent(Duration::from_secs(10)).unwrap()
                     {
-                        store(&mut stored, t.rows);
+                        sink.take(&mut stored, t.rows);
                         got += 1;
                     }
                 }
@@ -212,28 +285,23 @@ fn transitions(c: &mut Criterion) {
         })
     });
 
-    // Unix-domain sockets: 2 processes -> this process, length-prefixed f32 bytes.
-    let dir = domain_dir("socket");
+    // Unix-domain sockets: 2 processes -> this process, one length-prefixed message per
+    // batch.
+    let dir = domain_dir(&format!("socket-{sink:?}-{batch_rows}"));
     let socket = dir.join("transitions.sock");
     let listener = UnixListener::bind(&socket).unwrap();
     let mut children: Vec<Child> = (0..2)
-        .map(|id| spawn_child(&format!("socket:{id}:{}", socket.display())))
+        .map(|actor| spawn_child(&format!("socket:{actor}:{batch_rows}:{}", socket.display())))
         .collect();
     let mut streams: Vec<UnixStream> = (0..2).map(|_| listener.accept().unwrap().0).collect();
-    let mut bytes = vec![0u8; BATCH_ROWS * ROWS.row_len() * 4];
-    let mut rows = vec![0f32; BATCH_ROWS * ROWS.row_len()];
+    let mut message = vec![0f32; 2 + batch_rows * ROWS.row_len()];
     let mut turn = 0;
-    group.bench_function("unix_socket_copy_2_processes", |b| {
+    group.bench_function(id("unix_socket_copy_2_processes"), |b| {
         b.iter(|| {
             let stream = &mut streams[turn % 2];
             turn += 1;
-            let mut len = [0u8; 8];
-            stream.read_exact(&mut len).unwrap();
-            stream.read_exact(&mut bytes).unwrap();
-            for (r, c) in rows.iter_mut().zip(bytes.chunks_exact(4)) {
-                *r = f32::from_le_bytes(c.try_into().unwrap());
-            }
-            store(&mut stored, &rows)
+            stream.read_exact(as_bytes_mut(&mut message)).unwrap();
+            sink.take(&mut stored, socket_payload(&message))
         })
     });
     drop(streams);
@@ -242,7 +310,6 @@ fn transitions(c: &mut Criterion) {
         let _ = c.wait();
     }
     let _ = std::fs::remove_dir_all(&dir);
-    group.finish();
 }
 
 /// 1 MB policy broadcasts to 4 subscriber processes; prints p50 and p99.
@@ -271,7 +338,7 @@ fn policy_latency() {
     };
     publish(&mut learner, 0);
     let mut children: Vec<Child> = (0..4)
-        .map(|id| spawn_child(&format!("policy:{id}:{}", dir.display())))
+        .map(|id| spawn_child(&format!("policy:{id}:1:{}", dir.display())))
         .collect();
     // Let every subscriber connect and take version 0.
     let settle = Instant::now() + Duration::from_secs(2);
