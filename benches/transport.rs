@@ -170,10 +170,10 @@ fn child(role: &str) {
         "ipc" => {
             let mut actor = IpcActor::open(endpoint(&path, 2, id, batch_rows)).unwrap();
             let b = batch(id, batch_rows);
-            // As the actor does: a new batch each time, the transport copies it into a
-            // loaned shared-memory sample. Lossless: blocks while the learner's buffer is
-            // full; killed by the parent.
-            while actor.send_transitions(b.clone()).is_ok() {}
+            // As the actor does: the transport copies the rows into a loaned shared-memory
+            // sample. Lossless: blocks while the learner's buffer is full; killed by the
+            // parent.
+            while actor.send_transitions(b.as_lent()).is_ok() {}
         }
         "socket" => {
             let mut stream = UnixStream::connect(&path).unwrap();
@@ -267,7 +267,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
                     s.spawn(move || {
                         let b = batch(actor_id as u32, batch_rows);
                         for _ in 0..per_actor {
-                            actor.send_transitions(b.clone()).unwrap();
+                            actor.send_transitions(b.as_lent()).unwrap();
                         }
                     });
                 }

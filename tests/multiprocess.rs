@@ -11,8 +11,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain};
-use sqt_common::transport::ActorTransport;
-use sqt_common::{BatchHeader, RowLayout, TransitionBatch};
+use sqt_common::transport::{ActorTransport, LentBatch};
+use sqt_common::{BatchHeader, RowLayout};
 use util::{fresh_dir, sqt_ok, summary, wait_exit};
 
 /// Small, fast runs: a narrow network, short evaluations.
@@ -402,7 +402,7 @@ fn a_mismatched_actor_is_refused_and_a_nan_batch_is_counted_while_the_learner_go
         false,
     );
     client
-        .send_transitions(TransitionBatch {
+        .send_transitions(LentBatch {
             header: BatchHeader {
                 actor_id: 1,
                 sequence: 0,
@@ -411,7 +411,7 @@ fn a_mismatched_actor_is_refused_and_a_nan_batch_is_counted_while_the_learner_go
                 act_dim: 1,
                 env_steps: 1,
             },
-            rows: row,
+            rows: &row,
         })
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));

@@ -5,10 +5,10 @@ use std::time::Duration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use sqt_common::transport::{ActorTransport, TransportError};
+use sqt_common::transport::{ActorTransport, LentBatch, TransportError};
 use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
-    PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig, TransitionBatch,
+    PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig,
 };
 use sqt_envs::{make_env, Env, MakeEnvError, StepError, VecEnv, VecEnvError};
 
@@ -465,11 +465,12 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             act_dim: self.spec.act_dim as u32,
             env_steps: self.stats.env_steps,
         };
-        let capacity = self.pending.capacity();
-        let rows = std::mem::replace(&mut self.pending, Vec::with_capacity(capacity));
-        self.transport
-            .send_transitions(TransitionBatch { header, rows })
-            .map_err(|e| self.transport_err(e))?;
+        let sent = self.transport.send_transitions(LentBatch {
+            header,
+            rows: &self.pending,
+        });
+        sent.map_err(|e| self.transport_err(e))?;
+        self.pending.clear();
         self.sequence += 1;
         self.pending_rows = 0;
         Ok(())

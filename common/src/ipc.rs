@@ -46,7 +46,7 @@ use crate::transport::{
 };
 use crate::{
     fnv1a, ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage,
-    RowLayout, TransitionBatch,
+    RowLayout,
 };
 
 /// How often a waiting actor checks that the learner still exists.
@@ -665,7 +665,7 @@ impl IpcActor {
 }
 
 impl ActorTransport for IpcActor {
-    fn send_transitions(&mut self, batch: TransitionBatch) -> Result<(), TransportError> {
+    fn send_transitions(&mut self, batch: LentBatch<'_>) -> Result<(), TransportError> {
         let h = batch.header;
         let row_len = self.endpoint.rows.row_len().max(1);
         let header = WireBatchHeader {
@@ -686,7 +686,7 @@ impl ActorTransport for IpcActor {
                 .loan_slice_uninit(batch.rows.len())
                 .map_err(|_| Self::learner_gone())?;
             *sample.user_header_mut() = header;
-            let reached = sample.write_from_slice(&batch.rows).send().map_err(|_| {
+            let reached = sample.write_from_slice(batch.rows).send().map_err(|_| {
                 TransportError::Timeout {
                     what: "room in the learner's transition buffer",
                     peer: "learner".into(),
@@ -1310,8 +1310,8 @@ mod tests {
         }
     }
 
-    fn batch(actor_id: u32, rows: Vec<f32>) -> TransitionBatch {
-        TransitionBatch {
+    fn batch(actor_id: u32, rows: Vec<f32>) -> crate::TransitionBatch {
+        crate::TransitionBatch {
             header: BatchHeader {
                 actor_id,
                 sequence: 0,
@@ -1388,7 +1388,9 @@ mod tests {
 
         let rows = vec![0.1, 0.2, 0.5, -1.0, 0.3, 0.4, 0.0, 1.0];
         for _ in 0..3 {
-            actor.send_transitions(batch(1, rows.clone())).unwrap();
+            actor
+                .send_transitions(batch(1, rows.clone()).as_lent())
+                .unwrap();
         }
         let summary = EpisodeSummary {
             actor_id: 1,
@@ -1438,7 +1440,9 @@ mod tests {
             .map(|k| (0..8).map(|i| (k * 8 + i) as f32 * 0.01).collect())
             .collect();
         for rows in &sent {
-            actor.send_transitions(batch(0, rows.clone())).unwrap();
+            actor
+                .send_transitions(batch(0, rows.clone()).as_lent())
+                .unwrap();
         }
         for rows in &sent {
             match learner.recv_lent(Duration::from_secs(5)).unwrap() {
@@ -1459,13 +1463,15 @@ mod tests {
         // NaN rows are delivered as they are: the learner loop rejects and counts them.
         let mut rows = vec![0.0; 8];
         rows[0] = f32::NAN;
-        actor.send_transitions(batch(0, rows)).unwrap();
+        actor.send_transitions(batch(0, rows).as_lent()).unwrap();
         match recv(&mut learner) {
             Incoming::Transitions(b) => assert!(b.rows[0].is_nan()),
             other => panic!("expected a batch, got {other:?}"),
         }
         // A payload that is not a whole number of rows is refused by the transport.
-        actor.send_transitions(batch(0, vec![0.0; 5])).unwrap();
+        actor
+            .send_transitions(batch(0, vec![0.0; 5]).as_lent())
+            .unwrap();
         match recv(&mut learner) {
             Incoming::Malformed {
                 actor_id, reason, ..

@@ -59,9 +59,10 @@ pub enum Incoming {
     },
 }
 
-/// Transition rows lent by the transport until its next receive: the iceoryx2 transport lends
-/// them straight from the shared-memory sample, so the learner validates and stores them in its
-/// replay with no copy in between.
+/// Borrowed transition rows: lent to the learner by the transport until its next receive (the
+/// iceoryx2 transport lends them straight from the shared-memory sample, so the learner
+/// validates and stores them in its replay with no copy in between), or by an actor to
+/// [`ActorTransport::send_transitions`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LentBatch<'a> {
     /// Who sent the rows and how.
@@ -79,6 +80,16 @@ pub enum Lent<'a> {
     Message(Incoming),
 }
 
+impl TransitionBatch {
+    /// The batch's rows, borrowed.
+    pub fn as_lent(&self) -> LentBatch<'_> {
+        LentBatch {
+            header: self.header,
+            rows: &self.rows,
+        }
+    }
+}
+
 impl Lent<'_> {
     /// The message as an owned [`Incoming`] (copies lent rows).
     pub fn into_owned(self) -> Incoming {
@@ -94,11 +105,13 @@ impl Lent<'_> {
 
 /// The actor's end.
 pub trait ActorTransport {
-    /// Sends a batch of transitions.
+    /// Sends a batch of transitions. The rows are borrowed, so an actor fills the same buffer
+    /// batch after batch (iceoryx2 copies them into a shared-memory sample, with no
+    /// allocation).
     ///
     /// # Errors
     /// [`TransportError::PeerGone`] if the learner is gone.
-    fn send_transitions(&mut self, batch: TransitionBatch) -> Result<(), TransportError>;
+    fn send_transitions(&mut self, batch: LentBatch<'_>) -> Result<(), TransportError>;
 
     /// Sends an episode or evaluation report.
     ///
@@ -343,9 +356,9 @@ impl InProcessLearner {
 }
 
 impl ActorTransport for InProcessActor {
-    fn send_transitions(&mut self, batch: TransitionBatch) -> Result<(), TransportError> {
+    fn send_transitions(&mut self, batch: LentBatch<'_>) -> Result<(), TransportError> {
         self.outgoing
-            .send(Incoming::Transitions(batch))
+            .send(Lent::Transitions(batch).into_owned())
             .map_err(|_| learner_gone())
     }
 
@@ -469,9 +482,9 @@ mod tests {
             env_steps: 1,
         };
         actors[0]
-            .send_transitions(TransitionBatch {
+            .send_transitions(LentBatch {
                 header,
-                rows: vec![1.0],
+                rows: &[1.0],
             })
             .unwrap();
         actors[0]
