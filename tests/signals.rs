@@ -154,6 +154,31 @@ fn sigint_stops_a_single_process_run_with_a_checkpoint_and_it_resumes() {
     resumes_to_its_new_length(&run, stopped_at, &["--single-process"]);
 }
 
+/// A single-process run stopped (SIGSTOP, as a debugger or Ctrl-Z of a lone process does) for
+/// longer than its peer timeout goes on when continued: the actor and learner threads were
+/// stopped together, and the time stopped does not count as a silent peer.
+#[test]
+fn a_single_process_run_stopped_longer_than_its_peer_timeout_goes_on() {
+    let dir = fresh_dir("sigstop-single");
+    let run = dir.join("run");
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run.to_str().unwrap());
+    args[4] = "3000";
+    args[14] = "2";
+    args.push("--single-process");
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(5));
+    send(&train, libc::SIGCONT);
+    let status = wait_exit(&mut train, Duration::from_secs(120), "sqt after SIGCONT");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "{log}");
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 3000, "{s}");
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+}
+
 #[test]
 fn sigterm_stops_a_multi_process_run_cleanly_and_it_resumes() {
     let dir = fresh_dir("sigterm-multi");

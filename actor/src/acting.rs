@@ -5,7 +5,7 @@ use std::time::Duration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use sqt_common::transport::{ActorTransport, LentBatch, TransportError};
+use sqt_common::transport::{ActorTransport, LentBatch, PeerWait, TransportError};
 use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
     PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig,
@@ -191,12 +191,13 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         let eval_env = make_env(&settings.env)?;
         let spec = envs.spec().clone();
         let id = settings.actor_id;
-        let first = transport
-            .wait_policy(0, settings.peer_timeout)
-            .map_err(|source| ActorError::Transport {
-                actor_id: id,
-                source,
-            })?;
+        let first = PeerWait::run(settings.peer_timeout, |slice| {
+            transport.wait_policy(0, slice)
+        })
+        .map_err(|source| ActorError::Transport {
+            actor_id: id,
+            source,
+        })?;
         if settings.policy_layout.obs_dim() != spec.obs_dim
             || settings.policy_layout.act_dim() != spec.act_dim
         {
@@ -272,11 +273,9 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             // Commands first: block when out of credits, otherwise just look.
             let control = if credits == 0 {
                 self.flush()?;
-                Some(
-                    self.transport
-                        .recv_control(self.settings.peer_timeout)
-                        .map_err(|e| self.transport_err(e))?,
-                )
+                let timeout = self.settings.peer_timeout;
+                let control = PeerWait::run(timeout, |slice| self.transport.recv_control(slice));
+                Some(control.map_err(|e| self.transport_err(e))?)
             } else {
                 self.transport
                     .try_recv_control()
@@ -430,11 +429,11 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
     /// older.
     fn refresh_policy(&mut self, min_version: u64) -> Result<(), ActorError> {
         let message = if self.policy_version < min_version {
-            Some(
-                self.transport
-                    .wait_policy(min_version, self.settings.peer_timeout)
-                    .map_err(|e| self.transport_err(e))?,
-            )
+            let timeout = self.settings.peer_timeout;
+            let policy = PeerWait::run(timeout, |slice| {
+                self.transport.wait_policy(min_version, slice)
+            });
+            Some(policy.map_err(|e| self.transport_err(e))?)
         } else {
             self.transport
                 .latest_policy(Some(self.policy_version))

@@ -5,7 +5,9 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use sqt_common::transport::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
+use sqt_common::transport::{
+    Incoming, LearnerTransport, Lent, LentBatch, PeerWait, TransportError,
+};
 use sqt_common::{
     config_changes, derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport,
     PolicyMessage, RowLayout, RunConfig,
@@ -1064,7 +1066,7 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         while self.pending_eval.is_some() {
-            let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
+            let Some(m) = self.receive_patiently(transport, on_event)? else {
                 return Err(TransportError::Timeout {
                     what: "an evaluation report",
                     peer: format!("actor {EVAL_ACTOR}"),
@@ -1108,7 +1110,7 @@ impl Learner<'_> {
             while self.outcome.env_steps == before
                 || (episode_ended && self.outcome.episodes == episodes_before)
             {
-                let Some(m) = self.receive(transport, Some(self.timeout()), on_event)? else {
+                let Some(m) = self.receive_patiently(transport, on_event)? else {
                     return Err(TransportError::Timeout {
                         what: "a transition",
                         peer: "actor 0".into(),
@@ -1164,7 +1166,6 @@ impl Learner<'_> {
         if !self.resumed {
             self.request_evaluation(transport)?;
         }
-        let mut last_progress = Instant::now();
         while self.outcome.env_steps < self.config.steps
             && !self.outcome.stopped_early
             && !self.stop_requested()
@@ -1193,19 +1194,15 @@ impl Learner<'_> {
             {
                 self.train(transport, on_event);
             } else if !progressed {
-                match self.receive(transport, Some(self.timeout()), on_event)? {
-                    Some(m) => self.take(m, transport, on_event)?,
-                    None if last_progress.elapsed() > self.timeout() => {
-                        return Err(TransportError::Timeout {
-                            what: "transitions",
-                            peer: "actors".into(),
-                            waited: self.timeout(),
-                        }
-                        .into())
+                let Some(m) = self.receive_patiently(transport, on_event)? else {
+                    return Err(TransportError::Timeout {
+                        what: "transitions",
+                        peer: "actors".into(),
+                        waited: self.timeout(),
                     }
-                    None => {}
-                }
-                last_progress = Instant::now();
+                    .into());
+                };
+                self.take(m, transport, on_event)?;
             }
         }
         if !self.outcome.stopped_early && !self.outcome.stopped_by_signal {
@@ -1303,6 +1300,24 @@ impl Learner<'_> {
         });
         self.clock.switch(was);
         Ok(taken)
+    }
+
+    /// The next message, waiting up to `peer_timeout_s` of this process's running time (time
+    /// it spent stopped does not count: [`PeerWait`]); `None` if nothing came.
+    fn receive_patiently<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Taken>, LearnerError> {
+        let mut wait = PeerWait::new(self.timeout());
+        while let Some(slice) = wait.slice() {
+            let started = Instant::now();
+            if let Some(m) = self.receive(transport, Some(slice), on_event)? {
+                return Ok(Some(m));
+            }
+            wait.charge(slice, started.elapsed());
+        }
+        Ok(None)
     }
 
     fn take<T: LearnerTransport>(
