@@ -1,6 +1,8 @@
 //! SIGINT/SIGTERM as a stop request: the first signal sets a flag that the learner loop (or the
 //! supervisor) checks at its next safe point, so the run ends with a final checkpoint and a
-//! summary; a second signal means "now".
+//! summary; a second signal means "now". And job control for the supervisor, whose children
+//! run in a process group of their own: Ctrl-Z (SIGTSTP) stops that group with it, and the
+//! SIGCONT of `fg` or `bg` continues it.
 
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
@@ -47,6 +49,49 @@ pub fn install(second: SecondSignal) {
     unsafe {
         libc::signal(libc::SIGINT, handler);
         libc::signal(libc::SIGTERM, handler);
+    }
+}
+
+/// The children's process group that job control is passed on to (0: none).
+static CHILD_PROCESS_GROUP: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_terminal_stop(_: libc::c_int) {
+    let group = CHILD_PROCESS_GROUP.load(Ordering::SeqCst);
+    // SAFETY: kill(2) and raise(3) are async-signal-safe. SIGSTOP, which cannot be caught,
+    // stops this process as SIGTSTP's default action would have.
+    unsafe {
+        if group > 0 {
+            libc::kill(-group, libc::SIGSTOP);
+        }
+        libc::raise(libc::SIGSTOP);
+    }
+}
+
+extern "C" fn on_continue(_: libc::c_int) {
+    let group = CHILD_PROCESS_GROUP.load(Ordering::SeqCst);
+    if group > 0 {
+        // SAFETY: kill(2) is async-signal-safe.
+        unsafe {
+            libc::kill(-group, libc::SIGCONT);
+        }
+    }
+}
+
+/// Passes job control on to process group `group` (the run's children): SIGTSTP stops it and
+/// then this process, SIGCONT continues it. The children's waits for each other count only
+/// the time they run, so a run stopped for any length of time goes on when continued.
+pub fn forward_job_control(group: u32) {
+    CHILD_PROCESS_GROUP.store(group as i32, Ordering::SeqCst);
+    // SAFETY: the handlers only read an atomic and call async-signal-safe functions.
+    unsafe {
+        libc::signal(
+            libc::SIGTSTP,
+            on_terminal_stop as extern "C" fn(libc::c_int) as libc::sighandler_t,
+        );
+        libc::signal(
+            libc::SIGCONT,
+            on_continue as extern "C" fn(libc::c_int) as libc::sighandler_t,
+        );
     }
 }
 

@@ -2,8 +2,10 @@
 //! processes on the run directory (its own iceoryx2 prefix), restart crashed actors with a
 //! bounded budget, and stop everything and remove the run's shared memory on Ctrl-C or SIGTERM.
 //!
-//! The supervisor owns SIGINT/SIGTERM: the children run in their own process group (a terminal's
-//! Ctrl-C reaches only the supervisor) with iceoryx2's signal handling off. On the first signal
+//! The supervisor owns SIGINT/SIGTERM: the children run in a process group of their own, the
+//! learner's (a terminal's Ctrl-C and Ctrl-Z reach only the supervisor), with iceoryx2's signal
+//! handling off; Ctrl-Z stops the children's group with the supervisor, and `fg` or `bg`
+//! continues it. On the first signal
 //! the supervisor sends SIGTERM to the learner, which stops at its next safe point, writes its
 //! final checkpoint and summary and tells the actors to stop; a second signal (or a learner that
 //! does not exit within the peer timeout) kills every child at once.
@@ -37,27 +39,27 @@ struct Children {
 }
 
 impl Children {
-    fn command(&self, name: &str) -> Command {
-        let mut command = Command::new(self.exe_dir.join(name));
-        command.arg("--run").arg(&self.run_dir);
-        std::os::unix::process::CommandExt::process_group(&mut command, 0);
-        command
-    }
-
     fn spawn_actor(&mut self, id: usize) -> Result<()> {
-        let child = self
-            .command("sqt-actor")
-            .args([
-                "--id",
-                &id.to_string(),
-                "--restart",
-                &self.restarts[id].to_string(),
-                "--first-episode",
-                &self.resume_point.episodes.to_string(),
-                "--first-env-step",
-                &self.resume_point.env_steps.to_string(),
-            ])
-            .spawn()
+        let mut command = Command::new(self.exe_dir.join("sqt-actor"));
+        command.arg("--run").arg(&self.run_dir).args([
+            "--id",
+            &id.to_string(),
+            "--restart",
+            &self.restarts[id].to_string(),
+            "--first-episode",
+            &self.resume_point.episodes.to_string(),
+            "--first-env-step",
+            &self.resume_point.env_steps.to_string(),
+        ]);
+        // The learner's process group, which job control reaches; if the learner has just
+        // exited (the group is gone), one of its own.
+        let learner_group = self.learner.id() as i32;
+        std::os::unix::process::CommandExt::process_group(&mut command, learner_group);
+        let child = command.spawn().or_else(|_| {
+            std::os::unix::process::CommandExt::process_group(&mut command, 0);
+            command.spawn()
+        });
+        let child = child
             .with_context(|| format!("starting {}", self.exe_dir.join("sqt-actor").display()))?;
         self.actors[id] = Some(child);
         Ok(())
@@ -119,6 +121,7 @@ pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) 
     learner_command.arg("--run").arg(run_dir);
     std::os::unix::process::CommandExt::process_group(&mut learner_command, 0);
     let learner = learner_command.spawn().context("starting sqt-learner")?;
+    stop_signal::forward_job_control(learner.id());
     let mut children = Children {
         exe_dir,
         run_dir: run_dir.to_path_buf(),

@@ -120,6 +120,26 @@ fn processes_of_run(run: &Path) -> Vec<String> {
     found
 }
 
+/// The scheduler states (`R`, `S`, `T`, ...) of the live processes whose command line names `run`.
+fn states_of_run(run: &Path) -> Vec<char> {
+    let needle = run.to_str().unwrap();
+    let mut states = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        if !String::from_utf8_lossy(&cmdline).contains(needle) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+        if let Some(state) = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.trim_start().chars().next())
+        {
+            states.push(state);
+        }
+    }
+    states
+}
+
 /// The checkpoint is the one taken at the stop: the summary's counters are its resume point.
 fn assert_stopped_with_checkpoint(run: &Path, log: &str) -> u64 {
     let s = summary(run);
@@ -177,6 +197,45 @@ fn a_single_process_run_stopped_longer_than_its_peer_timeout_goes_on() {
     let s = summary(&run);
     assert_eq!(s["env_steps"], 3000, "{s}");
     assert_eq!(s["stopped_by_signal"], false, "{s}");
+}
+
+/// Ctrl-Z (SIGTSTP to `sqt train`) stops the learner and the actors with it, for longer than
+/// their peer timeout; SIGCONT (`fg`) continues them all, and the run ends normally with no
+/// actor restarted.
+#[test]
+fn ctrl_z_stops_a_multi_process_run_whole_and_fg_continues_it() {
+    let dir = fresh_dir("sigtstp-multi");
+    let run = dir.join("run");
+    let log_path = dir.join("log");
+    let mut args = long_run_args(run.to_str().unwrap());
+    args[4] = "3000";
+    args[14] = "3";
+    args.extend(["--actors", "2"]);
+    let mut train = spawn_logged(&args, &log_path);
+    wait_for_training(&log_path, &mut train);
+    send(&train, libc::SIGTSTP);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut states = states_of_run(&run);
+    while states.iter().any(|&s| s != 'T') && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+        states = states_of_run(&run);
+    }
+    // The supervisor, the learner and two actors.
+    assert_eq!(states, ['T'; 4], "states after SIGTSTP");
+    let log_before = std::fs::read_to_string(&log_path).unwrap();
+    std::thread::sleep(Duration::from_secs(6));
+    assert_eq!(
+        std::fs::read_to_string(&log_path).unwrap(),
+        log_before,
+        "stopped runs print nothing"
+    );
+    send(&train, libc::SIGCONT);
+    let status = wait_exit(&mut train, Duration::from_secs(120), "sqt after SIGCONT");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(status.success(), "{log}");
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 3000, "{s}");
+    assert_eq!(s["actor_restarts"], serde_json::json!([0, 0]), "{log}");
 }
 
 #[test]

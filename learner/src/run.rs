@@ -136,6 +136,11 @@ impl ResumePoint {
 /// How often [`LearnerEvent::Progress`] is emitted.
 pub const PROGRESS_PERIOD: Duration = Duration::from_secs(5);
 
+/// How often the learner tells its actors it is alive while they may be waiting on it (an
+/// actor holding no credits while the others hold the ratio's, or every actor during an
+/// episode-end training burst), so none gives up on a busy learner.
+const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+
 /// Running counters of a run, for progress lines.
 #[derive(Clone, Debug, Default)]
 pub struct Progress {
@@ -504,6 +509,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         actors: vec![ActorCredits::default(); transport.num_actors()],
         recent_lag: LagStats::default(),
         last_progress: Instant::now(),
+        last_heartbeat: Instant::now(),
         clock: PhaseClock::new(),
         stop: start.stop,
         config,
@@ -558,6 +564,7 @@ struct Learner<'a> {
     /// Lag since the last progress event.
     recent_lag: LagStats,
     last_progress: Instant,
+    last_heartbeat: Instant,
     /// Where the loop's time goes.
     clock: PhaseClock,
     /// Set when the run must stop at the next safe point.
@@ -737,6 +744,20 @@ impl Learner<'_> {
         self.clock.switch(was);
     }
 
+    /// A heartbeat to every actor if [`HEARTBEAT_PERIOD`] has passed since the last one.
+    fn heartbeat_if_due<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        if self.last_heartbeat.elapsed() >= HEARTBEAT_PERIOD {
+            for id in 0..transport.num_actors() as u32 {
+                transport.send_control(id, Control::Heartbeat)?;
+            }
+            self.last_heartbeat = Instant::now();
+        }
+        Ok(())
+    }
+
     /// `n` training iterations in a row (an episode-end burst), then one broadcast. A burst
     /// can outlast the actors' patience (20 episodes of 1,000 steps at 40 updates/s is 500 s),
     /// so they hear a heartbeat every second.
@@ -749,16 +770,10 @@ impl Learner<'_> {
         if n == 0 {
             return Ok(());
         }
-        let mut beat = Instant::now();
         for _ in 0..n {
             self.update();
             self.report_metrics(on_event);
-            if beat.elapsed() >= Duration::from_secs(1) {
-                for id in 0..transport.num_actors() as u32 {
-                    transport.send_control(id, Control::Heartbeat)?;
-                }
-                beat = Instant::now();
-            }
+            self.heartbeat_if_due(transport)?;
         }
         self.outcome.policy_version += 1;
         self.publish(transport);
@@ -1175,6 +1190,7 @@ impl Learner<'_> {
             if !self.episodic {
                 self.grant_ratio_credits(transport)?;
             }
+            self.heartbeat_if_due(transport)?;
             // Take everything queued, then train if the ratio allows, else wait for data.
             let mut progressed = false;
             let episodes_before = self.outcome.episodes;
