@@ -30,13 +30,6 @@ pub struct ActorSettings {
     pub envs_per_actor: usize,
     /// Run seed.
     pub seed: u64,
-    /// Env steps of uniform random actions before the policy acts.
-    pub start_steps: u64,
-    /// Whether the random phase lasts to the end of the episode that takes step
-    /// `start_steps` (TD7's `main.py`: the actor switches when `allow_train` is set at that
-    /// episode's end) instead of ending at `start_steps` exactly (`sfujim/TD3`'s
-    /// `t < start_timesteps`). True for the TD7 algorithms.
-    pub random_until_episode_end: bool,
     /// Gaussian exploration std, normalised action units.
     pub exploration_noise: f64,
     /// Episodes per evaluation.
@@ -50,8 +43,8 @@ pub struct ActorSettings {
     /// Training episodes already done (a resumed run: the learner's `ResumePoint`); the
     /// actor starts with episode number `first_episode` (default 0).
     pub first_episode: u64,
-    /// Env steps already taken by this actor (a resumed run; default 0): decides whether the
-    /// random start-up steps are over.
+    /// Env steps already taken by this actor (a resumed run; default 0): where its step count
+    /// continues.
     pub first_env_step: u64,
 }
 
@@ -60,8 +53,6 @@ impl ActorSettings {
     pub fn from_config(config: &RunConfig, spec: &EnvSpec, actor_id: u32, restart: u64) -> Self {
         ActorSettings {
             policy_layout: config.policy_layout(spec.obs_dim, spec.act_dim),
-            start_steps: config.resolved_start_steps(spec.default_start_steps),
-            random_until_episode_end: config.algo.is_td7(),
             actor_id,
             restart,
             env: config.env.clone(),
@@ -181,7 +172,7 @@ struct Actor<'t, T> {
     pending: Vec<f32>,
     pending_rows: usize,
     sequence: u64,
-    /// Still in the uniform-random phase (see [`ActorSettings::random_until_episode_end`]).
+    /// Still in the uniform-random phase: until the learner's [`Control::EndRandomPhase`].
     random_phase: bool,
 }
 
@@ -232,8 +223,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             pending: Vec::with_capacity(settings.transitions_per_batch * rows.row_len()),
             pending_rows: 0,
             sequence: 0,
-            // A resumed run starts at an episode end: past start_steps the random phase is over.
-            random_phase: settings.first_env_step <= settings.start_steps,
+            random_phase: true,
             stats: ActorStats {
                 env_steps: settings.first_env_step,
                 ..ActorStats::default()
@@ -306,6 +296,10 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     continue;
                 }
                 Some(Control::Heartbeat) => continue,
+                Some(Control::EndRandomPhase) => {
+                    self.random_phase = false;
+                    continue;
+                }
                 Some(Control::Stop) => {
                     self.flush()?;
                     return Ok(self.stats.clone());
@@ -324,10 +318,6 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     .copy_from_slice(&self.envs.observations()[i * d..(i + 1) * d]);
             }
             for (j, &i) in order.iter().enumerate() {
-                if !self.settings.random_until_episode_end {
-                    self.random_phase =
-                        self.stats.env_steps + (j as u64) < self.settings.start_steps;
-                }
                 let action = &mut normalized[j * a..(j + 1) * a];
                 let rng = &mut self.slots[i].noise_rng;
                 if self.random_phase {
@@ -399,11 +389,6 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
 
     /// Env `i`'s episode just ended: report it (after its transitions) and start the next.
     fn end_episode(&mut self, i: usize) -> Result<(), ActorError> {
-        // TD7.py: `if t >= timesteps_before_training: allow_train = True` at an
-        // episode end, t the 0-based index of the step just taken.
-        if self.stats.env_steps > self.settings.start_steps {
-            self.random_phase = false;
-        }
         self.flush()?;
         let slot = &mut self.slots[i];
         let summary = EpisodeSummary {
@@ -608,39 +593,42 @@ mod tests {
         (learner, actor, spec)
     }
 
-    /// The normalised actions of the first `steps` training steps of one actor on `pendulum`
-    /// (200-step episodes) with `start_steps` random steps, driven by a learner that broadcasts
+    /// The normalised actions of one actor on `pendulum` given `random` credits, then the
+    /// learner's `EndRandomPhase`, then `policy` credits, driven by a learner that broadcasts
     /// an all-zero policy: with no exploration noise a policy action is exactly 0, a random one
     /// is not.
-    fn actions(algo: Algo, start_steps: u64, steps: u64) -> Vec<f32> {
+    fn actions(algo: Algo, random: u64, policy: u64) -> Vec<f32> {
         let config = RunConfig {
             algo,
-            start_steps: Some(start_steps),
             exploration_noise: 0.0,
             hidden_dim: 8,
             zs_dim: 4,
             ..RunConfig::default()
         };
         let (mut learner, actor, spec) = zero_policy_actor(&config);
-        learner
-            .send_control(
-                0,
-                Control::Credits {
-                    steps,
-                    min_policy_version: 0,
-                    episode_bound: false,
-                },
-            )
-            .unwrap();
         let rows = RowLayout {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
         };
         let mut actions = Vec::new();
-        while (actions.len() as u64) < steps {
-            if let Some(Incoming::Transitions(b)) = learner.recv(Duration::from_secs(30)).unwrap() {
-                for row in b.rows.chunks_exact(rows.row_len()) {
-                    actions.push(row[rows.action()]);
+        for (phase, steps) in [(None, random), (Some(Control::EndRandomPhase), policy)] {
+            if let Some(control) = phase {
+                learner.send_control(0, control).unwrap();
+            }
+            let credits = Control::Credits {
+                steps,
+                min_policy_version: 0,
+                episode_bound: false,
+            };
+            learner.send_control(0, credits).unwrap();
+            let until = actions.len() as u64 + steps;
+            while (actions.len() as u64) < until {
+                if let Some(Incoming::Transitions(b)) =
+                    learner.recv(Duration::from_secs(30)).unwrap()
+                {
+                    for row in b.rows.chunks_exact(rows.row_len()) {
+                        actions.push(row[rows.action()]);
+                    }
                 }
             }
         }
@@ -649,32 +637,20 @@ mod tests {
         actions
     }
 
+    /// Whoever the algorithm, the actor acts uniformly at random until the learner ends the
+    /// run's random phase (the learner decides when: `run.rs`), then with the policy, from
+    /// its very next step and across episode ends (pendulum episodes are 200 steps).
     #[test]
-    fn td3_acts_randomly_for_start_steps_exactly() {
-        let a = actions(Algo::Td3, 50, 300);
-        assert!(a[..50].iter().all(|&x| x != 0.0), "{:?}", &a[..50]);
-        assert!(a[50..].iter().all(|&x| x == 0.0), "{:?}", &a[50..60]);
-    }
-
-    /// TD7's `main.py` sets `allow_train` at the end of the episode whose last step index t
-    /// (0-based) is ≥ `timesteps_before_training`: here the first episode (t = 199 ≥ 50).
-    #[test]
-    fn td7_acts_randomly_until_the_episode_that_crosses_start_steps_ends() {
-        for algo in [Algo::Td7, Algo::SqtTd7] {
-            let a = actions(algo, 50, 400);
-            assert!(a[..200].iter().all(|&x| x != 0.0), "{algo}");
+    fn an_actor_acts_randomly_until_the_learner_ends_the_random_phase() {
+        for algo in [Algo::Td3, Algo::Td7, Algo::SqtTd7] {
+            let a = actions(algo, 250, 300);
+            assert!(a[..250].iter().all(|&x| x != 0.0), "{algo}: {:?}", &a[..10]);
             assert!(
-                a[200..].iter().all(|&x| x == 0.0),
+                a[250..].iter().all(|&x| x == 0.0),
                 "{algo}: {:?}",
-                &a[200..210]
+                &a[250..260]
             );
         }
-        // An episode ending at step index 199 = start_steps is still random to its end, and
-        // the next one is the policy's; with start_steps = 200 the second episode is random.
-        let a = actions(Algo::Td7, 199, 400);
-        assert!(a[..200].iter().all(|&x| x != 0.0) && a[200..].iter().all(|&x| x == 0.0));
-        let a = actions(Algo::Td7, 200, 600);
-        assert!(a[..400].iter().all(|&x| x != 0.0) && a[400..].iter().all(|&x| x == 0.0));
     }
 
     /// Three envs on `pendulum` (200-step episodes) with grants of 7, 5 and 591 credits: a

@@ -1,5 +1,5 @@
-//! sqt-actor: the acting loop. It steps a task, picks actions (uniform random for the first
-//! `start_steps`, then the policy plus Gaussian noise), runs the policy with the nalgebra forward
+//! sqt-actor: the acting loop. It steps a task, picks actions (uniform random until the learner
+//! ends the run's random phase, then the policy plus Gaussian noise), runs the policy with the nalgebra forward
 //! pass on the latest broadcast weights, batches transitions to the learner, and runs the
 //! deterministic evaluations the learner asks for. It knows the learner only through
 //! [`sqt_common::transport::ActorTransport`], so the same loop runs in a thread or a process.

@@ -170,6 +170,7 @@ const CONTROL_CREDITS: u32 = 0;
 const CONTROL_EVALUATE: u32 = 1;
 const CONTROL_HEARTBEAT: u32 = 2;
 const CONTROL_STOP: u32 = 3;
+const CONTROL_END_RANDOM_PHASE: u32 = 4;
 
 /// The hash a batch header carries for rows of `layout`: both sides compute it, so a sender
 /// with another row format is refused even when the widths happen to agree.
@@ -659,6 +660,7 @@ impl IpcActor {
                 env_steps: c.env_steps,
             },
             CONTROL_HEARTBEAT => Control::Heartbeat,
+            CONTROL_END_RANDOM_PHASE => Control::EndRandomPhase,
             _ => Control::Stop,
         })
     }
@@ -1211,6 +1213,10 @@ impl LearnerTransport for IpcLearner {
                 kind: CONTROL_HEARTBEAT,
                 ..WireControl::default()
             },
+            Control::EndRandomPhase => WireControl {
+                kind: CONTROL_END_RANDOM_PHASE,
+                ..WireControl::default()
+            },
             Control::Stop => WireControl {
                 kind: CONTROL_STOP,
                 ..WireControl::default()
@@ -1375,6 +1381,7 @@ mod tests {
             )
             .unwrap();
         learner.send_control(1, Control::Heartbeat).unwrap();
+        learner.send_control(1, Control::EndRandomPhase).unwrap();
         assert_eq!(
             actor.recv_control(Duration::from_secs(5)).unwrap(),
             Control::Credits {
@@ -1384,6 +1391,10 @@ mod tests {
             }
         );
         assert_eq!(actor.try_recv_control().unwrap(), Some(Control::Heartbeat));
+        assert_eq!(
+            actor.try_recv_control().unwrap(),
+            Some(Control::EndRandomPhase)
+        );
         assert_eq!(actor.try_recv_control().unwrap(), None);
 
         let rows = vec![0.1, 0.2, 0.5, -1.0, 0.3, 0.4, 0.0, 1.0];

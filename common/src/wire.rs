@@ -217,6 +217,11 @@ pub enum Control {
     },
     /// The learner is alive but busy (a training burst); keep waiting.
     Heartbeat,
+    /// The run's uniform-random phase is over: act with the policy (plus exploration noise)
+    /// from the next step on. The learner decides for the whole run, as the reference's one
+    /// loop does: TD3 and DDPG from env step `start_steps` of the run (not of each actor), the
+    /// TD7 algorithms from the end of the first episode past it. Sent once to each actor.
+    EndRandomPhase,
     /// Finish: send what is pending and exit.
     Stop,
 }

@@ -510,6 +510,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         recent_lag: LagStats::default(),
         last_progress: Instant::now(),
         last_heartbeat: Instant::now(),
+        random_phase_ended: false,
         clock: PhaseClock::new(),
         stop: start.stop,
         config,
@@ -565,6 +566,8 @@ struct Learner<'a> {
     recent_lag: LagStats,
     last_progress: Instant,
     last_heartbeat: Instant,
+    /// [`Control::EndRandomPhase`] has gone out (and goes to every actor that joins).
+    random_phase_ended: bool,
     /// Where the loop's time goes.
     clock: PhaseClock,
     /// Set when the run must stop at the next safe point.
@@ -744,6 +747,31 @@ impl Learner<'_> {
         self.clock.switch(was);
     }
 
+    /// Ends the run's uniform-random phase once it is over, for every actor: TD3 and DDPG act
+    /// with the policy from step index `start_steps` of the run (`sfujim/TD3`'s
+    /// `t < start_timesteps`), the TD7 algorithms from the end of the first episode past it
+    /// (TD7.py's `allow_train`). The run's steps count, not each actor's: N actors take
+    /// `start_steps` random steps between them, as the reference's one loop does.
+    fn end_random_phase_if_due<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        let over = if self.config.algo.is_td7() {
+            self.limiter.train_from.is_some()
+        } else {
+            self.outcome.env_steps >= self.start_steps
+        };
+        if over && !self.random_phase_ended {
+            self.random_phase_ended = true;
+            for id in 0..transport.num_actors() as u32 {
+                if self.actors[id as usize].joined {
+                    transport.send_control(id, Control::EndRandomPhase)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// A heartbeat to every actor if [`HEARTBEAT_PERIOD`] has passed since the last one.
     fn heartbeat_if_due<T: LearnerTransport>(
         &mut self,
@@ -883,6 +911,9 @@ impl Learner<'_> {
                         outstanding: 0,
                     };
                     on_event(&LearnerEvent::Joined { actor_id });
+                    if self.random_phase_ended {
+                        transport.send_control(actor_id, Control::EndRandomPhase)?;
+                    }
                     if actor_id == EVAL_ACTOR {
                         self.send_pending_evaluation(transport)?;
                     }
@@ -1018,10 +1049,12 @@ impl Learner<'_> {
                 }
                 // TD7.py: training is allowed from the episode after the one that takes step
                 // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
-                // the same episode end at which the actor leaves its random phase. Without
+                // the same episode end at which the actors leave the random phase. Without
                 // policy checkpoints it trains once per step from the next step on.
                 if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
                     self.limiter.train_from = Some(self.outcome.env_steps + 1);
+                    // Before the credits of the next episode below: it is the policy's.
+                    self.end_random_phase_if_due(transport)?;
                 }
                 if self.episodic {
                     if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
@@ -1115,6 +1148,7 @@ impl Learner<'_> {
             self.await_evaluation(transport, on_event)?;
         }
         while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+            self.end_random_phase_if_due(transport)?;
             transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
             let episodes_before = self.outcome.episodes;
@@ -1187,6 +1221,7 @@ impl Learner<'_> {
         {
             // Episodic agents: one episode at a time per actor, granted when it joins and
             // when its previous episode (and the burst after it) is over.
+            self.end_random_phase_if_due(transport)?;
             if !self.episodic {
                 self.grant_ratio_credits(transport)?;
             }
@@ -1396,6 +1431,136 @@ fn fill_up(held: &[u64], extra: u64) -> Vec<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sqt_common::transport::{in_process, ActorTransport};
+    use sqt_common::{Algo, BatchHeader};
+
+    /// Runs a learner of `algo` for `steps` env steps against scripted actors that answer
+    /// every credit with one-row batches of 200-step episodes (and every evaluation with a
+    /// zero return); returns, per actor, the run's env steps when its `EndRandomPhase` came
+    /// (`None`: never).
+    fn random_phase_ends(
+        algo: Algo,
+        sync: bool,
+        actors: usize,
+        start_steps: u64,
+    ) -> Vec<Option<u64>> {
+        let config = RunConfig {
+            algo,
+            sync,
+            single_process: true,
+            actors,
+            steps: 800,
+            start_steps: Some(start_steps),
+            eval_every: 400,
+            batch_size: 8,
+            hidden_dim: 8,
+            zs_dim: 8,
+            torch_threads: 1,
+            ..RunConfig::default()
+        };
+        let rows = RowLayout {
+            obs_dim: 3,
+            act_dim: 1,
+        };
+        let mut agent = crate::build_agent(&config, rows.obs_dim, rows.act_dim).unwrap();
+        let (mut learner, actor_ends) = in_process(actors);
+        // The run's env steps so far, as every scripted actor counts them.
+        let run_steps = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let scripted: Vec<_> = actor_ends
+            .into_iter()
+            .enumerate()
+            .map(|(id, mut actor)| {
+                let run_steps = run_steps.clone();
+                std::thread::spawn(move || {
+                    let (mut own, mut ended_at) = (0u64, None);
+                    let mut row = Vec::new();
+                    rows.push(&mut row, &[0.1; 3], &[0.0], 0.0, &[0.1; 3], false, false);
+                    loop {
+                        match actor.recv_control(Duration::from_secs(60)) {
+                            Ok(Control::Credits { steps, .. }) => {
+                                for _ in 0..steps {
+                                    own += 1;
+                                    row[rows.truncated()] = f32::from(u8::from(own % 200 == 0));
+                                    let header = BatchHeader {
+                                        actor_id: id as u32,
+                                        sequence: own,
+                                        policy_version: 0,
+                                        obs_dim: 3,
+                                        act_dim: 1,
+                                        env_steps: own,
+                                    };
+                                    let sent =
+                                        actor.send_transitions(LentBatch { header, rows: &row });
+                                    if sent.is_err() {
+                                        return ended_at;
+                                    }
+                                    run_steps.fetch_add(1, Ordering::SeqCst);
+                                    if own % 200 == 0 {
+                                        let _ = actor.send_report(ActorReport::Episode(
+                                            EpisodeSummary {
+                                                actor_id: id as u32,
+                                                episode_return: 0.0,
+                                                length: 200,
+                                                policy_version: 0,
+                                                env_steps: own,
+                                            },
+                                        ));
+                                    }
+                                }
+                            }
+                            Ok(Control::Evaluate {
+                                request, env_steps, ..
+                            }) => {
+                                let _ =
+                                    actor.send_report(ActorReport::Evaluation(EvaluationReport {
+                                        request,
+                                        policy_version: 0,
+                                        env_steps,
+                                        returns: vec![0.0],
+                                    }));
+                            }
+                            Ok(Control::EndRandomPhase) => {
+                                assert_eq!(ended_at, None, "actor {id}: EndRandomPhase twice");
+                                ended_at = Some(run_steps.load(Ordering::SeqCst));
+                            }
+                            Ok(Control::Heartbeat) => {}
+                            Ok(Control::Stop) | Err(_) => return ended_at,
+                        }
+                    }
+                })
+            })
+            .collect();
+        run_learner(
+            &mut learner,
+            agent.as_mut(),
+            &config,
+            start_steps,
+            200,
+            &mut |_| {},
+        )
+        .unwrap();
+        drop(learner);
+        scripted.into_iter().map(|t| t.join().unwrap()).collect()
+    }
+
+    #[test]
+    fn the_learner_ends_the_random_phase_of_the_whole_run() {
+        // Step-locked, exactly: TD3 acts with the policy from step index start_steps (after 250
+        // rows), TD7 from the end of the first episode past it (after 400 rows).
+        assert_eq!(random_phase_ends(Algo::Td3, true, 1, 250), [Some(250)]);
+        assert_eq!(random_phase_ends(Algo::Td7, true, 1, 250), [Some(400)]);
+        assert_eq!(random_phase_ends(Algo::Td7, true, 1, 200), [Some(400)]);
+        // Free-running with 2 actors: both hear it once the run (not each actor) is past
+        // start_steps, give or take the rows in flight.
+        for algo in [Algo::Td3, Algo::Td7] {
+            let ends = random_phase_ends(algo, false, 2, 250);
+            assert_eq!(ends.len(), 2);
+            for end in ends {
+                let end = end.expect("every actor hears the end of the random phase");
+                assert!((250..=250 + 2 * 200 + 64).contains(&end), "{algo}: {end}");
+            }
+        }
+    }
 
     #[test]
     fn credits_go_to_the_actors_holding_fewest() {
