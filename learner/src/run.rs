@@ -763,10 +763,11 @@ impl Learner<'_> {
         };
         if over && !self.random_phase_ended {
             self.random_phase_ended = true;
+            // To every actor, joined or not yet seen to join (a resumed run's, whose join is
+            // still queued, must have it before its first credit); one that joins later gets
+            // it again then.
             for id in 0..transport.num_actors() as u32 {
-                if self.actors[id as usize].joined {
-                    transport.send_control(id, Control::EndRandomPhase)?;
-                }
+                transport.send_control(id, Control::EndRandomPhase)?;
             }
         }
         Ok(())
@@ -1436,8 +1437,8 @@ mod tests {
 
     /// Runs a learner of `algo` for `steps` env steps against scripted actors that answer
     /// every credit with one-row batches of 200-step episodes (and every evaluation with a
-    /// zero return); returns, per actor, the run's env steps when its `EndRandomPhase` came
-    /// (`None`: never).
+    /// zero return); returns, per actor, the run's env steps when its first `EndRandomPhase`
+    /// came (`None`: never).
     fn random_phase_ends(
         algo: Algo,
         sync: bool,
@@ -1520,8 +1521,7 @@ mod tests {
                                     }));
                             }
                             Ok(Control::EndRandomPhase) => {
-                                assert_eq!(ended_at, None, "actor {id}: EndRandomPhase twice");
-                                ended_at = Some(run_steps.load(Ordering::SeqCst));
+                                ended_at = ended_at.or(Some(run_steps.load(Ordering::SeqCst)));
                             }
                             Ok(Control::Heartbeat) => {}
                             Ok(Control::Stop) | Err(_) => return ended_at,
