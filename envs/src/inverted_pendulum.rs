@@ -228,11 +228,13 @@ impl Env for InvertedPendulum {
             ShownBody {
                 name: "cart",
                 handle: self.cart,
+                colliders: None,
                 shape: capsule(CART),
             },
             ShownBody {
                 name: "pole",
                 handle: self.pole,
+                colliders: None,
                 shape: capsule(POLE),
             },
         ])

@@ -233,6 +233,7 @@ impl Env for Pendulum {
         self.world.body_poses(&[ShownBody {
             name: "rod",
             handle: self.rod,
+            colliders: None,
             shape: BodyShape::Capsule {
                 a: [0.0; 3],
                 b: [0.0, 0.0, LENGTH],

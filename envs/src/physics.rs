@@ -157,6 +157,9 @@ pub(crate) struct ShownBody<'a> {
     pub name: &'a str,
     pub handle: RigidBodyHandle,
     pub shape: BodyShape,
+    /// The colliders shown for it; `None`: all of the body's. A rigid body that carries
+    /// several MJCF bodies (welded ones merged into their parent) is shown as each of them.
+    pub colliders: Option<&'a [ColliderHandle]>,
 }
 
 impl World {
@@ -168,7 +171,7 @@ impl World {
         for body in shown {
             let rb = &self.sets.bodies[body.handle];
             let mut from_colliders = 0;
-            for &ch in rb.colliders() {
+            for &ch in body.colliders.unwrap_or(rb.colliders()) {
                 let collider = &self.sets.colliders[ch];
                 let Some(shape) = primitive(collider.shape()) else {
                     continue;

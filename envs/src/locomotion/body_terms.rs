@@ -14,7 +14,10 @@
 //!
 //! Bodies are read from the multibody: a body's velocity is its link's Jacobian times the
 //! generalized velocity, so the terms are those of the state just reached (also right after
-//! a reset, before rapier has written velocities to the bodies). **Deviation:** after
+//! a reset, before rapier has written velocities to the bodies). A body welded to its parent
+//! may share its parent's link (`compact::merge_welded_bodies`): its `cinert` is of its own
+//! mass, placed by the link's pose; its `cvel` is the link's twist, which at `c` is the same
+//! for every body on the link. **Deviation:** after
 //! `mj_step`, MuJoCo's `cinert` and `cvel` are left from the last evaluation inside the step
 //! (up to one physics step older than qpos and qvel); ours are of the
 //! current state.
@@ -25,28 +28,29 @@ use rapier3d::prelude::*;
 #[derive(Clone, Debug)]
 pub(super) struct BodyTerms {
     /// Per MJCF body but the world, in MuJoCo's body order: the rapier body that carries its
-    /// mass and the multibody link of that body; `None` for a body without mass.
-    bodies: Vec<Option<(RigidBodyHandle, MultibodyLinkId)>>,
+    /// mass, the multibody link of that body, and the MJCF body's own mass properties in that
+    /// rapier body's frame; `None` for a body without mass.
+    bodies: Vec<Option<(RigidBodyHandle, MultibodyLinkId, MassProperties)>>,
     /// Per observed DoF (qvel order, a free root's left out): the motors on it as
     /// (index in the action, gear).
     dof_motors: Vec<Vec<(usize, f32)>>,
 }
 
 impl BodyTerms {
-    /// `bodies`: per MJCF body but the world, the rapier body carrying its mass (`None`
-    /// without mass); `dof_motors`: per non-root DoF, the motors driving it as (action
-    /// index, gear).
+    /// `bodies`: per MJCF body but the world, the rapier body carrying its mass and the
+    /// body's mass properties in that rapier body's frame (`None` without mass);
+    /// `dof_motors`: per non-root DoF, the motors driving it as (action index, gear).
     pub fn new(
-        bodies: Vec<Option<RigidBodyHandle>>,
+        bodies: Vec<Option<(RigidBodyHandle, MassProperties)>>,
         dof_motors: Vec<Vec<(usize, f32)>>,
         multibodies: &MultibodyJointSet,
     ) -> Self {
         let bodies = bodies
             .into_iter()
-            .map(|h| {
-                let h = h?;
+            .map(|b| {
+                let (h, mprops) = b?;
                 let link = *multibodies.rigid_body_link(h)?;
-                Some((h, link))
+                Some((h, link, mprops))
             })
             .collect();
         Self { bodies, dof_motors }
@@ -65,12 +69,11 @@ impl BodyTerms {
     /// Appends `cinert` (10 per body) about `c` to `out`.
     pub fn cinert(&self, bodies: &RigidBodySet, c: Vector, out: &mut Vec<f32>) {
         for b in &self.bodies {
-            let Some((h, _)) = *b else {
+            let Some((h, _, mp)) = *b else {
                 out.extend_from_slice(&[0.0; 10]);
                 continue;
             };
             let rb = &bodies[h];
-            let mp = rb.mass_properties().local_mprops;
             let m = mp.mass();
             let frame = *rb.rotation() * mp.principal_inertia_local_frame;
             let i = mp.principal_inertia();
@@ -79,7 +82,7 @@ impl BodyTerms {
             let inertia = |r: usize, s: usize| -> f32 {
                 (0..3).map(|k| i[k] * axes[k][r] * axes[k][s]).sum::<f32>()
             };
-            let d = rb.center_of_mass() - c;
+            let d = rb.position() * mp.local_com - c;
             let dd = d.dot(d);
             out.extend_from_slice(&[
                 inertia(0, 0) + m * (dd - d.x * d.x),
@@ -105,7 +108,7 @@ impl BodyTerms {
         out: &mut Vec<f32>,
     ) {
         for b in &self.bodies {
-            let Some((h, link)) = *b else {
+            let Some((h, link, _)) = *b else {
                 out.extend_from_slice(&[0.0; 6]);
                 continue;
             };

@@ -10,9 +10,15 @@
 //! generalized coordinates (the slides move the hinge's anchor, as MuJoCo's do), the same
 //! qpos/qvel layout. (HalfCheetah opts out with `merge_planar_root = false`: its random-policy
 //! return moved beyond the calibration band with the merge; see its task file.)
+//!
+//! A body without joints is welded to its parent (Ant's four leg roots, Humanoid's feet);
+//! the loader makes it a link of its own on a fixed joint. [`merge_welded_bodies`] moves its
+//! colliders and mass onto the parent's link instead and hangs its children's joints there:
+//! the same rigid assembly, one link fewer.
 
 use std::collections::HashMap;
 
+use rapier3d::dynamics::RigidBodyAdditionalMassProps;
 use rapier3d::prelude::*;
 use rapier3d_mjcf::{MjcfDofKind, MjcfRobot, SensorObjectRef};
 
@@ -207,13 +213,170 @@ fn merge_chain(robot: &mut MjcfRobot, chain: &Chain) {
     drop_items(
         robot,
         &[chain.bodies[1], chain.bodies[2]],
-        &[(j1, j3), (j2, j3)],
+        &[(j1, Some(j3)), (j2, Some(j3))],
     );
+}
+
+/// The mass of one MJCF body, wherever it ended up: the robot body that carries it (by its
+/// MJCF id, which merging does not renumber) and its mass properties in that body's frame.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct BodyMass {
+    pub carrier: usize,
+    pub mprops: MassProperties,
+}
+
+/// Merges every body welded to its parent (see the module docs) into the parent, unless
+/// `merge` is false, and returns, per MJCF body id (0: the world), where its mass is (`None`
+/// for a body without mass): MuJoCo's per-body terms (`cinert`) are of the MJCF body, not
+/// of the merged link. Call it after [`dof_axes`], which renumbers bodies.
+///
+/// A welded body is merged only when nothing refers to it as a body of its own: it is not
+/// `keep` (the task's torso, whose frame the task reads), no sensor, equality constraint or
+/// contact exclusion names it, it has no DoF, and it is a plain dynamic body like its
+/// parent (same gravity compensation, mass given as mass properties). The colliders keep
+/// their `user_data` (the caller's tag of their MJCF body), so contact forces can still be
+/// told apart per MJCF body.
+pub(super) fn merge_welded_bodies(
+    robot: &mut MjcfRobot,
+    merge: bool,
+    keep: &str,
+) -> Vec<Option<BodyMass>> {
+    let n_mjcf = robot
+        .bodies
+        .iter()
+        .map(|b| b.mjcf_body_id + 1)
+        .max()
+        .unwrap_or(1);
+    let mut masses = vec![None; n_mjcf];
+    for b in robot.bodies.iter().filter(|b| !b.is_intermediate) {
+        if let Some(mprops) = additional_mprops(&b.body).filter(|m| m.mass() > 0.0) {
+            masses[b.mjcf_body_id] = Some(BodyMass {
+                carrier: b.mjcf_body_id,
+                mprops,
+            });
+        }
+    }
+    while let Some(weld) = merge.then(|| find_weld(robot, keep)).flatten() {
+        let (parent, child) = (robot.joints[weld].link1, robot.joints[weld].link2);
+        let g = &robot.joints[weld].joint;
+        // The child's pose in the parent's frame (the joint holds it there).
+        let to_parent = g.local_frame1 * g.local_frame2.inverse();
+        let (parent_id, child_id) = (
+            robot.bodies[parent].mjcf_body_id,
+            robot.bodies[child].mjcf_body_id,
+        );
+        for m in masses.iter_mut().flatten() {
+            if m.carrier == child_id {
+                m.carrier = parent_id;
+                m.mprops = m.mprops.transform_by(&to_parent);
+            }
+        }
+        let moved = &mut robot.bodies[child];
+        let colliders = std::mem::take(&mut moved.colliders);
+        let visual_meshes = std::mem::take(&mut moved.visual_meshes);
+        let (child_mprops, child_mass, child_ccd) = (
+            additional_mprops(&moved.body),
+            moved.mass,
+            moved.body.soft_ccd_prediction(),
+        );
+        let n_parent_colliders = robot.bodies[parent].colliders.len();
+        let p = &mut robot.bodies[parent];
+        if let Some(child_mprops) = child_mprops {
+            let sum = additional_mprops(&p.body).unwrap_or_default()
+                + child_mprops.transform_by(&to_parent);
+            p.body.set_additional_mass_properties(sum, false);
+        }
+        p.mass += child_mass;
+        p.body
+            .set_soft_ccd_prediction(p.body.soft_ccd_prediction().max(child_ccd));
+        for mut c in colliders {
+            c.set_position(to_parent * *c.position());
+            p.colliders.push(c);
+        }
+        for mut v in visual_meshes {
+            v.local_pose = to_parent * v.local_pose;
+            p.visual_meshes.push(v);
+        }
+        for j in robot.joints.iter_mut().filter(|j| j.link1 == child) {
+            j.link1 = parent;
+            j.joint.local_frame1 = to_parent * j.joint.local_frame1;
+        }
+        for (b, k) in robot.geom_name_to_collider.values_mut() {
+            if *b == child {
+                *b = parent;
+                *k += n_parent_colliders;
+            }
+        }
+        for b in robot.body_name_to_idx.values_mut() {
+            if *b == child {
+                *b = parent;
+            }
+        }
+        drop_items(robot, &[child], &[(weld, None)]);
+    }
+    masses
+}
+
+/// A body's mass properties as the loader gave them (its colliders have density 0).
+fn additional_mprops(body: &RigidBody) -> Option<MassProperties> {
+    match body.mass_properties().additional_local_mprops.as_deref() {
+        Some(RigidBodyAdditionalMassProps::MassProps(m)) => Some(*m),
+        _ => None,
+    }
+}
+
+/// The first fixed joint whose child can be merged into its parent (see
+/// [`merge_welded_bodies`]).
+fn find_weld(robot: &MjcfRobot, keep: &str) -> Option<usize> {
+    robot.joints.iter().enumerate().find_map(|(j, mj)| {
+        let (parent, child) = (mj.link1, mj.link2);
+        let (p, c) = (&robot.bodies[parent], &robot.bodies[child]);
+        let g = &mj.joint;
+        let fixed = g.locked_axes == JointAxesMask::LOCKED_FIXED_AXES
+            && g.limit_axes.is_empty()
+            && g.motor_axes.is_empty()
+            && g.coupled_axes.is_empty()
+            && parent != 0
+            && !p.is_intermediate
+            && !c.is_intermediate;
+        let plain = |b: &rapier3d_mjcf::MjcfBody| {
+            b.body.body_type() == RigidBodyType::Dynamic
+                && !matches!(
+                    b.body.mass_properties().additional_local_mprops.as_deref(),
+                    Some(RigidBodyAdditionalMassProps::Mass(_))
+                )
+        };
+        let named = |name: &str| c.name.as_deref() == Some(name);
+        let referenced = named(keep)
+            || robot.qpos_dofs.iter().any(|d| d.body == child)
+            || robot.actuators.iter().any(|a| a.joint_index == Some(j))
+            || robot
+                .joint_couplings
+                .iter()
+                .any(|k| k.joint1 == j || k.joint2 == j)
+            || robot
+                .equality_joints
+                .iter()
+                .any(|e| e.link1 == child || e.link2 == child)
+            || robot.sensors.iter().any(|s| match s.object {
+                SensorObjectRef::Body(x) | SensorObjectRef::Site { body: x, .. } => x == child,
+                SensorObjectRef::Joint(x) => x == j,
+                SensorObjectRef::None => false,
+            })
+            || robot
+                .contact_excludes
+                .iter()
+                .any(|e| named(&e.body1) || named(&e.body2));
+        (fixed && plain(p) && plain(c) && p.gravcomp == c.gravcomp && !referenced).then_some(j)
+    })
 }
 
 /// Removes `bodies` and `joints` from `robot` and renumbers every index into them; a removed
 /// joint's references move to its replacement (`(removed, replacement)`).
-fn drop_items(robot: &mut MjcfRobot, bodies: &[usize], joints: &[(usize, usize)]) {
+///
+/// # Panics
+/// If something refers to a removed joint without a replacement (the callers check first).
+fn drop_items(robot: &mut MjcfRobot, bodies: &[usize], joints: &[(usize, Option<usize>)]) {
     let renumber = |n: usize, dropped: &dyn Fn(usize) -> bool| -> Vec<usize> {
         let mut next = 0;
         (0..n)
@@ -229,7 +392,10 @@ fn drop_items(robot: &mut MjcfRobot, bodies: &[usize], joints: &[(usize, usize)]
     let body_map = renumber(robot.bodies.len(), &|i| bodies.contains(&i));
     let joint_map_raw = renumber(robot.joints.len(), &|i| joints.iter().any(|&(j, _)| j == i));
     let joint_map = |j: usize| {
-        let j = joints.iter().find(|&&(d, _)| d == j).map_or(j, |&(_, r)| r);
+        let j = match joints.iter().find(|&&(d, _)| d == j) {
+            Some(&(_, r)) => r.expect("a removed joint without replacement is still referenced"),
+            None => j,
+        };
         joint_map_raw[j]
     };
     let mut i = 0;

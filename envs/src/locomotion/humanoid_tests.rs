@@ -334,9 +334,10 @@ fn humanoid_random_policy_calibration_matches_mujoco() {
     let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference;
     assert!(within(r.length.mean, 24.1, 0.2), "{r:?}");
     assert!(within(r.r#return.mean, 112.6, 0.2), "{r:?}");
-    // Ours, pinned closer so that a change to the physics settings shows: 24.2 / 112.9.
-    assert!(within(r.length.mean, 24.2, 0.05), "{r:?}");
-    assert!(within(r.r#return.mean, 112.9, 0.05), "{r:?}");
+    // Ours, pinned closer so that a change to the physics settings shows: 24.3 / 112.8 (the
+    // feet merged into the shins' links; kept as links: 24.2 / 112.9).
+    assert!(within(r.length.mean, 24.3, 0.05), "{r:?}");
+    assert!(within(r.r#return.mean, 112.8, 0.05), "{r:?}");
 }
 
 /// MuJoCo's parent filter: the pelvis's butt capsule overlaps both thighs and the lower
@@ -386,4 +387,36 @@ fn self_collisions_refuse_more_than_32_bodies() {
         .err()
         .expect("33 self-colliding bodies");
     assert!(err.to_string().contains("at most 32 bodies"), "{err}");
+}
+
+/// MuJoCo's parent filter compares weld bodies: a foot, welded to its shin, is part of the
+/// shin there, so it collides with neither the shin nor the shin's parent, the thigh (it
+/// still meets the other leg). The same with the feet merged into the shins' links or kept
+/// as links of their own.
+#[test]
+fn a_welded_foot_does_not_collide_with_its_thigh() {
+    let b = BUILTINS.iter().find(|b| b.name == "humanoid").unwrap();
+    for merge in [true, false] {
+        let mut task = TaskFile::parse(b.task, Path::new("humanoid.toml")).unwrap();
+        task.physics.merge_welded_bodies = merge;
+        let env = Locomotion::from_mjcf_str(task, b.model, Path::new(".")).unwrap();
+        let body = |name: &str| BODIES.iter().position(|b| *b == name).unwrap();
+        let groups = |name: &str| {
+            let c = env.contact_bodies[body(name)][0];
+            env.world.sets.colliders[c].collision_groups()
+        };
+        let meet = |a: &str, b: &str| groups(a).test(groups(b));
+        for other in ["right_shin", "right_thigh"] {
+            assert!(
+                !meet("right_foot", other),
+                "merge {merge}: right_foot, {other}"
+            );
+        }
+        for other in ["pelvis", "left_foot", "left_shin", "torso"] {
+            assert!(
+                meet("right_foot", other),
+                "merge {merge}: right_foot, {other}"
+            );
+        }
+    }
 }

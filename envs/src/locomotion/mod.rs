@@ -83,6 +83,16 @@ struct Limit {
     range: [f32; 2],
 }
 
+/// An MJCF body with colliders, as recordings show it.
+#[derive(Clone, Debug)]
+struct ShownMjcfBody {
+    /// Its MJCF name (`body{id}` when unnamed).
+    name: String,
+    /// The rigid body that carries it (its parent's, when welded and merged).
+    body: RigidBodyHandle,
+    colliders: Vec<ColliderHandle>,
+}
+
 /// A hinge motor: `gear·ctrl` about the joint axis.
 #[derive(Clone, Copy, Debug)]
 struct Motor {
@@ -155,8 +165,8 @@ pub struct Locomotion {
     driven: Vec<RigidBodyHandle>,
     fluid: Vec<fluid::FluidBody>,
     torso: RigidBodyHandle,
-    /// Every MJCF body with colliders, by name (`body{id}` when unnamed), for recordings.
-    shown: Vec<(String, RigidBodyHandle)>,
+    /// Every MJCF body with colliders, for recordings.
+    shown: Vec<ShownMjcfBody>,
     /// The colliders of every MJCF body but the world, in MuJoCo's body order (the rows of
     /// `cfrc_ext[1:]`).
     contact_bodies: Vec<Vec<ColliderHandle>>,
@@ -228,7 +238,21 @@ impl Locomotion {
             message: format!("{e:#}"),
         })?;
         apply_geom_margins(&mut robot, &model).map_err(mismatch)?;
+        // Each collider carries its MJCF body's id, which merging welded bodies keeps: the
+        // contact-force rows are per MJCF body, not per link.
+        for b in &mut robot.bodies {
+            for c in &mut b.colliders {
+                c.user_data = b.mjcf_body_id as u128;
+            }
+        }
         let dof_axes = compact::dof_axes(&mut robot, task.physics.merge_planar_root);
+        // Swimmer's fluid forces are per body, from its inertia box: a merged body would
+        // change them.
+        let body_masses = compact::merge_welded_bodies(
+            &mut robot,
+            task.physics.merge_welded_bodies && task.fluid.is_none(),
+            &task.torso,
+        );
         let timestep = task
             .physics
             .timestep
@@ -244,23 +268,22 @@ impl Locomotion {
         let joints_meta: Vec<_> = robot.joints.iter().map(|j| (j.link1, j.link2)).collect();
         let actuators = robot.actuators.clone();
         let mjcf_body_ids: Vec<usize> = robot.bodies.iter().map(|b| b.mjcf_body_id).collect();
-        let n_mjcf_bodies = mjcf_body_ids.iter().copied().max().unwrap_or(0) + 1;
+        let n_mjcf_bodies = body_masses.len();
         let mjcf_parents: Vec<usize> = (1..n_mjcf_bodies)
             .map(|id| model.bodies.get(id).and_then(|b| b.parent).unwrap_or(0))
+            .collect();
+        let mjcf_has_joints: Vec<bool> = (1..n_mjcf_bodies)
+            .map(|id| {
+                model
+                    .bodies
+                    .get(id)
+                    .is_some_and(|b| !b.body.joints.is_empty())
+            })
             .collect();
         let body_meta: Vec<_> = robot
             .bodies
             .iter()
             .map(|b| (b.is_intermediate, b.mass))
-            .collect();
-        let body_names: Vec<String> = robot
-            .bodies
-            .iter()
-            .map(|b| {
-                b.name
-                    .clone()
-                    .unwrap_or_else(|| format!("body{}", b.mjcf_body_id))
-            })
             .collect();
 
         let mut sets = Sets::new();
@@ -373,38 +396,57 @@ impl Locomotion {
             action_high.push(range[1] as f32);
         }
 
-        let shown: Vec<(String, RigidBodyHandle)> = handles
+        // Colliders per MJCF body (the world's first), by their tag: a merged body's sit on
+        // its parent's rigid body.
+        let mut colliders_of = vec![Vec::new(); n_mjcf_bodies];
+        for (bh, c) in handles
             .bodies
             .iter()
-            .zip(&body_names)
-            .filter_map(|(bh, name)| {
-                let bh = bh.as_ref()?;
-                (!bh.colliders.is_empty()).then(|| (name.clone(), bh.body))
+            .flatten()
+            .flat_map(|bh| bh.colliders.iter().map(move |c| (bh.body, c.handle)))
+        {
+            colliders_of[sets.colliders[c].user_data as usize].push((bh, c));
+        }
+        let shown: Vec<ShownMjcfBody> = colliders_of
+            .iter()
+            .enumerate()
+            .filter_map(|(id, cs)| {
+                let &(body, _) = cs.first()?;
+                let name = model.bodies.get(id).and_then(|b| b.body.name.clone());
+                Some(ShownMjcfBody {
+                    name: name.unwrap_or_else(|| format!("body{id}")),
+                    body,
+                    colliders: cs.iter().map(|&(_, c)| c).collect(),
+                })
             })
             .collect();
-        let mut contact_bodies = vec![Vec::new(); n_mjcf_bodies.saturating_sub(1)];
-        for (i, bh) in handles.bodies.iter().enumerate() {
-            if let (Some(bh), id) = (bh, mjcf_body_ids[i]) {
-                if id > 0 {
-                    contact_bodies[id - 1].extend(bh.colliders.iter().map(|c| c.handle));
-                }
-            }
-        }
+        let mut contact_bodies: Vec<Vec<ColliderHandle>> = colliders_of[1..]
+            .iter()
+            .map(|cs| cs.iter().map(|&(_, c)| c).collect())
+            .collect();
         if task.physics.self_collisions {
-            parent_filter::apply(&mut sets.colliders, &contact_bodies, &mjcf_parents).map_err(
-                |parent_filter::TooManyBodies(n)| {
-                    mismatch(format!(
-                        "self_collisions supports at most 32 bodies; the model has {n}"
-                    ))
-                },
-            )?;
+            parent_filter::apply(
+                &mut sets.colliders,
+                &contact_bodies,
+                &mjcf_parents,
+                &mjcf_has_joints,
+            )
+            .map_err(|parent_filter::TooManyBodies(n)| {
+                mismatch(format!(
+                    "self_collisions supports at most 32 bodies; the model has {n}"
+                ))
+            })?;
         }
-        let mut mass_carriers = vec![None; n_mjcf_bodies.saturating_sub(1)];
-        for (i, &(intermediate, mass)) in body_meta.iter().enumerate() {
-            if !intermediate && mass > 0.0 && mjcf_body_ids[i] > 0 {
-                mass_carriers[mjcf_body_ids[i] - 1] = body_handle(i);
-            }
-        }
+        // The robot body that is MJCF body `id` itself (not a joint chain's spacer).
+        let leaf_of =
+            |id: usize| (0..body_meta.len()).find(|&i| mjcf_body_ids[i] == id && !body_meta[i].0);
+        let mass_carriers: Vec<_> = body_masses[1..]
+            .iter()
+            .map(|m| {
+                let m = (*m)?;
+                Some((body_handle(leaf_of(m.carrier)?)?, m.mprops))
+            })
+            .collect();
         let dof_motors: Vec<Vec<(usize, f32)>> = qpos_dofs
             .iter()
             .filter(|d| d.kind != MjcfDofKind::Free)
@@ -991,11 +1033,12 @@ impl Env for Locomotion {
         let shown: Vec<ShownBody<'_>> = self
             .shown
             .iter()
-            .map(|(name, handle)| ShownBody {
-                name,
-                handle: *handle,
+            .map(|b| ShownBody {
+                name: &b.name,
+                handle: b.body,
                 // Only for a body whose colliders are all meshes: a marker at its frame.
                 shape: BodyShape::Sphere { radius: 0.02 },
+                colliders: Some(&b.colliders),
             })
             .collect();
         self.world.body_poses(&shown)
@@ -1062,3 +1105,5 @@ impl Env for Locomotion {
 mod humanoid_tests;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod weld_tests;

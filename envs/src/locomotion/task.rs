@@ -118,6 +118,12 @@ pub struct Physics {
     /// `locomotion/compact.rs`); default true.
     #[serde(default = "default_true")]
     pub merge_planar_root: bool,
+    /// Whether a body without joints (welded to its parent) is merged into its parent's
+    /// link rather than kept as a link on a fixed joint (faster; see
+    /// `locomotion/compact.rs`); default true. Never with a `[fluid]`, whose forces are per
+    /// body.
+    #[serde(default = "default_true")]
+    pub merge_welded_bodies: bool,
 }
 
 fn default_true() -> bool {

@@ -343,8 +343,9 @@ fn random_policy_calibration_matches_mujoco() {
     assert_eq!(swimmer.length.mean, 1000.0);
     // Ant: length 139, return −48. Lengths spread over 3–1000 (std ≈ 250 in both engines), so
     // a 200-episode mean moves by ±15 % with the seed (MuJoCo: 141 and 123 for two seeds).
-    // With the free root's reset noise kept, seeds 0 and 1000 give 159 / −56.6 and
-    // 157 / −53.0 (without it: 141 and 182).
+    // With the free root's reset noise kept, seeds 0 and 1000 give 156 / −54.1 and
+    // 155 / −52.5 (the welded leg segments merged into the torso; kept as links: 159 / −56.6
+    // and 157 / −53.0).
     assert!(within(ant.length.mean, 139.0, 0.2), "{ant:?}");
     assert!(within(ant.r#return.mean, -48.0, 0.2), "{ant:?}");
 }
