@@ -9,7 +9,9 @@
 //! normal to them, so the chain is replaced by that joint: two links fewer, the same
 //! generalized coordinates (the slides move the hinge's anchor, as MuJoCo's do), the same
 //! qpos/qvel layout. (HalfCheetah opts out with `merge_planar_root = false`: its random-policy
-//! return moved beyond the calibration band with the merge; see its task file.)
+//! return moved beyond the calibration band with the merge. Not through the joint, which
+//! moves as the chain to rounding, but through the floor box's noisy contacts, which any
+//! change of rounding re-rolls; see its task file.)
 //!
 //! A body without joints is welded to its parent (Ant's four leg roots, Humanoid's feet);
 //! the loader makes it a link of its own on a fixed joint. [`merge_welded_bodies`] moves its
