@@ -34,6 +34,30 @@ fn long_run_args(run: &str) -> Vec<&str> {
     ])
 }
 
+/// [`long_run_args`] cut to 3,000 env steps, with a peer timeout of `peer_timeout_s`: runs
+/// that are stopped for longer than their timeout, and must finish once continued.
+fn paused_run_args<'a>(run: &'a str, peer_timeout_s: &'a str) -> Vec<&'a str> {
+    let mut args = long_run_args(run);
+    let value_of = |flag: &str| args.iter().position(|a| *a == flag).unwrap() + 1;
+    let (steps, timeout) = (value_of("--steps"), value_of("--peer-timeout-s"));
+    args[steps] = "3000";
+    args[timeout] = peer_timeout_s;
+    args
+}
+
+/// Continues the stopped `train` and checks that it finishes [`paused_run_args`]' 3,000 steps
+/// normally; returns the summary.
+fn continued_run_finishes(train: &mut Child, run: &Path, log_path: &Path) -> serde_json::Value {
+    send(train, libc::SIGCONT);
+    let status = wait_exit(train, Duration::from_secs(120), "sqt after SIGCONT");
+    let log = std::fs::read_to_string(log_path).unwrap();
+    assert!(status.success(), "{log}");
+    let s = summary(run);
+    assert_eq!(s["env_steps"], 3000, "{s}");
+    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    s
+}
+
 /// [`long_run_args`], step-locked in one process with the replay in its checkpoints.
 fn sync_args(run: &str) -> Vec<&str> {
     let mut args = long_run_args(run);
@@ -182,21 +206,13 @@ fn a_single_process_run_stopped_longer_than_its_peer_timeout_goes_on() {
     let dir = fresh_dir("sigstop-single");
     let run = dir.join("run");
     let log_path = dir.join("log");
-    let mut args = long_run_args(run.to_str().unwrap());
-    args[4] = "3000";
-    args[14] = "2";
+    let mut args = paused_run_args(run.to_str().unwrap(), "2");
     args.push("--single-process");
     let mut train = spawn_logged(&args, &log_path);
     wait_for_training(&log_path, &mut train);
     send(&train, libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs(5));
-    send(&train, libc::SIGCONT);
-    let status = wait_exit(&mut train, Duration::from_secs(120), "sqt after SIGCONT");
-    let log = std::fs::read_to_string(&log_path).unwrap();
-    assert!(status.success(), "{log}");
-    let s = summary(&run);
-    assert_eq!(s["env_steps"], 3000, "{s}");
-    assert_eq!(s["stopped_by_signal"], false, "{s}");
+    continued_run_finishes(&mut train, &run, &log_path);
 }
 
 /// Ctrl-Z (SIGTSTP to `sqt train`) stops the learner and the actors with it, for longer than
@@ -207,9 +223,7 @@ fn ctrl_z_stops_a_multi_process_run_whole_and_fg_continues_it() {
     let dir = fresh_dir("sigtstp-multi");
     let run = dir.join("run");
     let log_path = dir.join("log");
-    let mut args = long_run_args(run.to_str().unwrap());
-    args[4] = "3000";
-    args[14] = "3";
+    let mut args = paused_run_args(run.to_str().unwrap(), "3");
     args.extend(["--actors", "2"]);
     let mut train = spawn_logged(&args, &log_path);
     wait_for_training(&log_path, &mut train);
@@ -229,13 +243,8 @@ fn ctrl_z_stops_a_multi_process_run_whole_and_fg_continues_it() {
         log_before,
         "stopped runs print nothing"
     );
-    send(&train, libc::SIGCONT);
-    let status = wait_exit(&mut train, Duration::from_secs(120), "sqt after SIGCONT");
-    let log = std::fs::read_to_string(&log_path).unwrap();
-    assert!(status.success(), "{log}");
-    let s = summary(&run);
-    assert_eq!(s["env_steps"], 3000, "{s}");
-    assert_eq!(s["actor_restarts"], serde_json::json!([0, 0]), "{log}");
+    let s = continued_run_finishes(&mut train, &run, &log_path);
+    assert_eq!(s["actor_restarts"], serde_json::json!([0, 0]), "{s}");
 }
 
 #[test]
