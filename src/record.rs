@@ -269,7 +269,7 @@ pub struct MetricsRecord<'a> {
     pub env_steps: u64,
     /// Updates done.
     pub updates: u64,
-    /// Updates per env step after the random start-up.
+    /// Updates per env step since training began (the learner's measured UTD; 0 before).
     pub utd: f64,
     /// Policy versions between the newest broadcast and the latest batch's.
     pub policy_lag: u64,
@@ -474,7 +474,6 @@ pub struct RunRecorder {
     env: Box<dyn Env>,
     policy: PolicyNet,
     seed: u64,
-    start_steps: u64,
     started: Instant,
     /// The first error; recording stops there and the run reports it at the end.
     error: Option<anyhow::Error>,
@@ -492,7 +491,6 @@ impl RunRecorder {
             env: make_env(&config.env)?,
             policy,
             seed: config.seed,
-            start_steps: config.start_steps.unwrap_or(0),
             started: Instant::now(),
             error: None,
         })
@@ -508,13 +506,14 @@ impl RunRecorder {
                 env_steps,
                 updates,
                 policy_lag,
+                utd,
                 metrics,
             } => {
                 let secs = self.started.elapsed().as_secs_f64().max(1e-9);
                 self.recorder.metrics(&MetricsRecord {
                     env_steps: *env_steps,
                     updates: *updates,
-                    utd: *updates as f64 / env_steps.saturating_sub(self.start_steps).max(1) as f64,
+                    utd: utd.unwrap_or(0.0),
                     policy_lag: *policy_lag,
                     env_steps_per_s: *env_steps as f64 / secs,
                     updates_per_s: *updates as f64 / secs,

@@ -100,6 +100,24 @@ fn run_mcap_holds_metrics_episodes_evaluations_and_one_pose_per_body_per_step() 
         .iter()
         .all(|m| m["critic_loss"].as_f64().unwrap().is_finite()));
     assert_eq!(metrics.last().unwrap()["updates"], 100 * (updates / 100));
+    // The recorded UTD is the learner's measured one: updates per env step from the step
+    // training began at, as in summary.json.
+    let train_from = s["training_from_step"].as_f64().unwrap();
+    for m in metrics {
+        let (steps, ups) = (
+            m["env_steps"].as_f64().unwrap(),
+            m["updates"].as_f64().unwrap(),
+        );
+        let utd = m["utd"].as_f64().unwrap();
+        assert!(
+            (utd - ups / (steps - (train_from - 1.0))).abs() < 1e-9,
+            "{m}"
+        );
+        assert!(
+            (0.9..=1.1).contains(&utd),
+            "a --sync run trains once per step: {m}"
+        );
+    }
 
     // One rollout per evaluation: its first episode, a scene after the reset and after every
     // step, each with the cart and the pole. The rollout replays evaluation episode 0, so

@@ -85,6 +85,8 @@ pub enum LearnerEvent<'a> {
         /// Policy versions between the newest broadcast and the one that collected the latest
         /// stored batch.
         policy_lag: u64,
+        /// Updates per env step since training began (as [`LearnerOutcome::measured_utd`]).
+        utd: Option<f64>,
         /// The latest update's metrics.
         metrics: &'a UpdateMetrics,
     },
@@ -333,10 +335,7 @@ impl LearnerOutcome {
     /// Measured updates per env step since training began (the rate limiter's target is
     /// `samples_per_insert / batch_size`); `None` before any step past start-up.
     pub fn measured_utd(&self) -> Option<f64> {
-        let learning_steps = self
-            .env_steps
-            .checked_sub(self.train_from?.saturating_sub(1))?;
-        (learning_steps > 0).then(|| self.updates as f64 / learning_steps as f64)
+        utd_since(self.train_from, self.env_steps, self.updates)
     }
 
     /// The best evaluation mean.
@@ -346,6 +345,12 @@ impl LearnerOutcome {
             .map(EvaluationReport::mean)
             .reduce(f64::max)
     }
+}
+
+/// Updates per env step counted from env step `train_from` (1-based) on; `None` before it.
+fn utd_since(train_from: Option<u64>, env_steps: u64, updates: u64) -> Option<f64> {
+    let learning_steps = env_steps.checked_sub(train_from?.saturating_sub(1))?;
+    (learning_steps > 0).then(|| updates as f64 / learning_steps as f64)
 }
 
 /// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). From `train_from`
@@ -834,6 +839,7 @@ impl Learner<'_> {
                 env_steps: self.outcome.env_steps,
                 updates,
                 policy_lag: self.policy_lag,
+                utd: utd_since(self.limiter.train_from, self.outcome.env_steps, updates),
                 metrics,
             });
         }
