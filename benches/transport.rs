@@ -86,9 +86,16 @@ impl Sink {
         }
     }
 
-    fn take(self, replay: &mut ReplayBuffer, rows: &[f32]) {
+    /// Where the group stores rows: a replay of the learner's default capacity for `Store`.
+    fn replay(self) -> Option<ReplayBuffer> {
+        let capacity = RunConfig::default().replay_capacity;
+        matches!(self, Sink::Store)
+            .then(|| ReplayBuffer::new(ROWS.obs_dim, ROWS.act_dim, capacity, 0))
+    }
+
+    fn take(replay: &mut Option<ReplayBuffer>, rows: &[f32]) {
         assert_eq!(check_rows(ROWS, rows), None, "the bench's rows are valid");
-        if let Sink::Store = self {
+        if let Some(replay) = replay {
             replay.push_rows(rows);
         }
     }
@@ -100,12 +107,6 @@ fn as_bytes_mut(rows: &mut [f32]) -> &mut [u8] {
     // SAFETY: u8 has alignment 1, the length covers exactly the floats' bytes, every bit
     // pattern is a valid f32, and the borrow of `rows` is held for the slice's lifetime.
     unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr().cast::<u8>(), size_of_val(rows)) }
-}
-
-/// A replay of the learner's default capacity.
-fn replay() -> ReplayBuffer {
-    let capacity = RunConfig::default().replay_capacity;
-    ReplayBuffer::new(ROWS.obs_dim, ROWS.act_dim, capacity, 0)
 }
 
 fn domain_dir(name: &str) -> PathBuf {
@@ -238,11 +239,11 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
     let mut children: Vec<Child> = (0..2)
         .map(|actor| spawn_child(&format!("ipc:{actor}:{batch_rows}:{}", dir.display())))
         .collect();
-    let mut stored = replay();
+    let mut stored = sink.replay();
     group.bench_function(id("iceoryx2_2_processes"), |b| {
         b.iter(|| loop {
             match learner.recv_lent(Duration::from_secs(10)).unwrap() {
-                Some(Lent::Transitions(t)) => break sink.take(&mut stored, t.rows),
+                Some(Lent::Transitions(t)) => break Sink::take(&mut stored, t.rows),
                 Some(_) => {}
                 None => panic!("no batch from the actor processes"),
             }
@@ -276,7 +277,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
                     if let Some(Lent::Transitions(t)) =
                         learner.recv_lent(Duration::from_secs(10)).unwrap()
                     {
-                        sink.take(&mut stored, t.rows);
+                        Sink::take(&mut stored, t.rows);
                         got += 1;
                     }
                 }
@@ -301,7 +302,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
             let stream = &mut streams[turn % 2];
             turn += 1;
             stream.read_exact(as_bytes_mut(&mut message)).unwrap();
-            sink.take(&mut stored, socket_payload(&message))
+            Sink::take(&mut stored, socket_payload(&message))
         })
     });
     drop(streams);
