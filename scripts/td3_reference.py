@@ -4,11 +4,12 @@ PyTorch, trained on either Gymnasium's MuJoCo task or sqt's rapier task through
 `envs/examples/env_server`: the same learner on both engines, to tell a gap in sqt's learner
 from a gap in its physics (README, "TD3 parity").
 
+    .venv/bin/pip install numpy "gymnasium[mujoco]"           # once, into the torch venv
+    cargo build --release -p sqt-envs --example env_server   # for sqt:
     .venv/bin/python scripts/td3_reference.py --env sqt:hopper --seed 0
-    /tmp/mjvenv/bin/python scripts/td3_reference.py --env gym:Hopper-v5 --seed 0
+    .venv/bin/python scripts/td3_reference.py --env gym:Hopper-v5 --seed 0
 
-(`gym:` needs `pip install gymnasium[mujoco] torch`; `sqt:` needs `numpy` in the venv and
-`cargo build --release -p sqt-envs --example env_server`.) The reference's settings: 25,000
+The reference's settings: 25,000
 uniform random steps, then one update per env step with batch 256, exploration noise 0.1,
 target noise 0.2 clipped at 0.5, policy delay 2, tau 0.005, Adam 3e-4, 256-256 networks;
 every 5,000 steps the deterministic policy is evaluated over 10 episodes. Prints one JSON line
