@@ -18,6 +18,9 @@ use std::io::{BufRead, Write};
 use std::path::Path;
 use std::process::ExitCode;
 
+mod common;
+
+use common::parse_action;
 use sqt_envs::{Env, Locomotion, TaskFile};
 
 fn run(task_path: &Path) -> Result<(), String> {
@@ -49,11 +52,7 @@ fn run(task_path: &Path) -> Result<(), String> {
         if line.trim().is_empty() {
             continue;
         }
-        let action: Vec<f32> = line
-            .split(',')
-            .map(|c| c.trim().parse::<f32>())
-            .collect::<Result<_, _>>()
-            .map_err(|e| format!("stdin line {}: {e}", i + 1))?;
+        let action = parse_action(&line, i + 1)?;
         if action.len() != act_dim {
             return Err(format!(
                 "stdin line {}: {} controls, the task has {act_dim} actuators",

@@ -19,6 +19,9 @@
 use std::io::{BufRead, Write};
 use std::process::ExitCode;
 
+mod common;
+
+use common::parse_action;
 use sqt_envs::make_env;
 
 fn join(values: impl IntoIterator<Item = f32>) -> String {
@@ -56,11 +59,7 @@ fn serve(name: &str) -> Result<(), String> {
             answer(join(env.reset(seed)))?;
             continue;
         }
-        let action: Vec<f32> = line
-            .split(',')
-            .map(|c| c.trim().parse::<f32>())
-            .collect::<Result<_, _>>()
-            .map_err(|e| format!("stdin line {}: {e}", i + 1))?;
+        let action = parse_action(line, i + 1)?;
         let step = env.step(&action).map_err(|e| e.to_string())?;
         let flags = [
             f32::from(u8::from(step.terminated)),
