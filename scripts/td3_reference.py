@@ -145,21 +145,38 @@ class ReplayBuffer:
                 torch.FloatTensor(self.not_done[ind]))
 
 
-class GymEnv:
+class SeededResets:
+    """The reset seeds of one env's stream of episodes, from its seed; `rewind` starts the
+    stream again (the reference makes and seeds a fresh evaluation env at every evaluation,
+    so each evaluation has the same start states)."""
+
+    def __init__(self, seed):
+        self.seed, self.resets = seed, 0
+
+    def next_reset(self):
+        self.resets += 1
+        return self.resets - 1
+
+    def rewind(self):
+        self.resets = 0
+
+
+class GymEnv(SeededResets):
     """Gymnasium's task; `terminated` is the reference's `done_bool` (a time limit is not
-    terminal)."""
+    terminal). Seeded once, at its first reset, as the reference seeds it."""
 
     def __init__(self, name, seed):
         import gymnasium as gym
+        super().__init__(seed)
         self.env = gym.make(name)
         self.obs_dim = self.env.observation_space.shape[0]
         self.act_dim = self.env.action_space.shape[0]
         self.max_action = float(self.env.action_space.high[0])
         self.env.action_space.seed(seed)
-        self.first_seed = seed
 
-    def reset(self, seed):
-        return self.env.reset(seed=seed)[0]
+    def reset(self):
+        first = self.next_reset() == 0
+        return self.env.reset(seed=self.seed if first else None)[0]
 
     def sample_action(self):
         return self.env.action_space.sample()
@@ -169,10 +186,12 @@ class GymEnv:
         return obs, reward, terminated, truncated
 
 
-class SqtEnv:
-    """sqt's task through `env_server` (one line per command)."""
+class SqtEnv(SeededResets):
+    """sqt's task through `env_server` (one line per command); sqt's resets take a seed
+    each, so reset k of the stream gets `seed * 100_000 + k`."""
 
     def __init__(self, name, seed, server):
+        super().__init__(seed)
         self.p = subprocess.Popen([server, name], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                   text=True, bufsize=1)
         head = self._read()
@@ -192,8 +211,8 @@ class SqtEnv:
         self.p.stdin.write(line + "\n")
         self.p.stdin.flush()
 
-    def reset(self, seed):
-        self._send(f"reset {seed}")
+    def reset(self):
+        self._send(f"reset {self.seed * 100_000 + self.next_reset()}")
         return self._read()
 
     def sample_action(self):
@@ -214,27 +233,11 @@ def make_env(spec, seed, server):
     raise SystemExit(f"--env {spec}: expected gym:NAME or sqt:NAME")
 
 
-class Episodes:
-    """Reset seeds: the reference seeds its env once (`seed`) and its evaluation env once
-    (`seed + 100`) and lets each reset draw from there; sqt's resets take a seed each, so
-    episode k of a stream gets `base + k`."""
-
-    def __init__(self, env, base, gym):
-        self.env, self.base, self.gym, self.count = env, base, gym, 0
-
-    def reset(self):
-        seed = (self.base if self.count == 0 else None) if self.gym else self.base * 100_000 + self.count
-        self.count += 1
-        return self.env.reset(seed)
-
-
-def evaluate(policy, env, episodes, eval_episodes=10):
-    # The reference makes and seeds a fresh evaluation env at every evaluation: the same
-    # 10 start states each time.
-    episodes.count = 0
+def evaluate(policy, env, eval_episodes=10):
+    env.rewind()
     total = 0.0
     for _ in range(eval_episodes):
-        state, done = episodes.reset(), False
+        state, done = env.reset(), False
         while not done:
             state, reward, terminated, truncated = env.step(policy.select_action(np.array(state)))
             total += reward
@@ -256,23 +259,20 @@ def main():
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    gym = args.env.startswith("gym:")
     env = make_env(args.env, args.seed, args.server)
     eval_env = make_env(args.env, args.seed + 100, args.server)
-    train_episodes = Episodes(env, args.seed, gym)
-    eval_episodes = Episodes(eval_env, args.seed + 100, gym)
     policy = TD3(env.obs_dim, env.act_dim, env.max_action,
                  policy_noise=0.2 * env.max_action, noise_clip=0.5 * env.max_action)
     replay = ReplayBuffer(env.obs_dim, env.act_dim)
     started = time.time()
 
     def report(t):
-        r = evaluate(policy, eval_env, eval_episodes)
+        r = evaluate(policy, eval_env)
         print(json.dumps({"env_steps": t, "eval_return": round(r, 2),
                           "wall_s": round(time.time() - started, 1)}), flush=True)
 
     report(0)
-    state = train_episodes.reset()
+    state = env.reset()
     for t in range(args.steps):
         if t < args.start_steps:
             action = env.sample_action()
@@ -286,7 +286,7 @@ def main():
         if t >= args.start_steps:
             policy.train(replay, 256)
         if terminated or truncated:
-            state = train_episodes.reset()
+            state = env.reset()
         if (t + 1) % args.eval_every == 0:
             report(t + 1)
 

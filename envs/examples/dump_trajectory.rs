@@ -20,7 +20,7 @@ use std::process::ExitCode;
 
 mod common;
 
-use common::parse_action;
+use common::{join_csv, parse_action};
 use sqt_envs::{Env, Locomotion, TaskFile};
 
 fn run(task_path: &Path) -> Result<(), String> {
@@ -36,11 +36,9 @@ fn run(task_path: &Path) -> Result<(), String> {
     env.reset_to(&vec![0.0; nq], &vec![0.0; env.nv()]);
     let mut out = std::io::stdout().lock();
     let mut row = |step: usize, env: &Locomotion, reward: f32| {
-        let cells: Vec<String> = std::iter::once(step.to_string())
-            .chain(env.qpos().iter().chain(env.qvel()).map(|v| v.to_string()))
-            .chain(std::iter::once(reward.to_string()))
-            .collect();
-        writeln!(out, "{}", cells.join(","))
+        let state = env.qpos().iter().chain(env.qvel()).copied();
+        let cells = join_csv(state.chain(std::iter::once(reward)));
+        writeln!(out, "{step},{cells}")
             .and_then(|()| out.flush())
             .map_err(|e| format!("writing stdout: {e}"))
     };

@@ -21,16 +21,8 @@ use std::process::ExitCode;
 
 mod common;
 
-use common::parse_action;
+use common::{join_csv, parse_action};
 use sqt_envs::make_env;
-
-fn join(values: impl IntoIterator<Item = f32>) -> String {
-    values
-        .into_iter()
-        .map(|v| v.to_string())
-        .collect::<Vec<_>>()
-        .join(",")
-}
 
 fn serve(name: &str) -> Result<(), String> {
     let mut env = make_env(name).map_err(|e| e.to_string())?;
@@ -45,8 +37,8 @@ fn serve(name: &str) -> Result<(), String> {
         "{},{},{},{}",
         spec.obs_dim,
         spec.act_dim,
-        join(spec.action_low.iter().copied()),
-        join(spec.action_high.iter().copied())
+        join_csv(spec.action_low.iter().copied()),
+        join_csv(spec.action_high.iter().copied())
     ))?;
     for (i, line) in std::io::stdin().lock().lines().enumerate() {
         let line = line.map_err(|e| format!("reading stdin: {e}"))?;
@@ -56,7 +48,7 @@ fn serve(name: &str) -> Result<(), String> {
                 .trim()
                 .parse()
                 .map_err(|e| format!("stdin line {}: `reset SEED` needs a u64 seed: {e}", i + 1))?;
-            answer(join(env.reset(seed)))?;
+            answer(join_csv(env.reset(seed)))?;
             continue;
         }
         let action = parse_action(line, i + 1)?;
@@ -65,7 +57,7 @@ fn serve(name: &str) -> Result<(), String> {
             f32::from(u8::from(step.terminated)),
             f32::from(u8::from(step.truncated)),
         ];
-        answer(join(
+        answer(join_csv(
             std::iter::once(step.reward)
                 .chain(flags)
                 .chain(step.obs.iter().copied()),
