@@ -293,6 +293,17 @@ fn a_killed_learner_stops_every_actor_and_a_new_run_starts_cleanly() {
     wait_line(&rx, &mut seen, Duration::from_secs(120), |l| {
         l.contains("eval return") && !l.contains("[       0 env steps")
     });
+    // Both actors must be running on the learner's policy: one that is still waiting for its
+    // first policy cannot yet tell a dead learner from one not started (they start in any
+    // order), and on a loaded machine the second actor can join after the first evaluation.
+    for id in 0..2 {
+        let joined = format!("actor {id} joined");
+        if !seen.iter().any(|l| l.contains(&joined)) {
+            wait_line(&rx, &mut seen, Duration::from_secs(60), |l| {
+                l.contains(&joined)
+            });
+        }
+    }
     let learner = children_named(train.id(), "sqt-learner");
     assert_eq!(learner.len(), 1);
     let killed = Instant::now();
