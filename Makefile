@@ -5,7 +5,8 @@
 
 TORCH_VERSION := 2.13.0
 VENV := .venv
-TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)
+# numpy: scripts/td3_reference.py, which learner/tests/td3_pytorch_parity.rs runs.
+TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)-numpy
 
 # tch's build script finds libtorch through the venv's python (LIBTORCH_USE_PYTORCH);
 # .cargo/config.toml sets the rpath to .venv/torch-lib so binaries need no LD_LIBRARY_PATH.
@@ -22,7 +23,7 @@ venv: $(TORCH_STAMP)
 
 $(TORCH_STAMP):
 	python3 -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check torch==$(TORCH_VERSION)
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check torch==$(TORCH_VERSION) numpy
 	ln -sfn "$$($(VENV)/bin/python -c 'import os, torch; print(os.path.relpath(os.path.join(os.path.dirname(torch.__file__), "lib"), "$(VENV)"))')" $(VENV)/torch-lib
 	touch $@
 

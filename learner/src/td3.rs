@@ -135,6 +135,8 @@ pub struct Td3 {
     batch: Batch,
     noise_rng: ChaCha8Rng,
     noise_buf: Vec<f32>,
+    /// ε of the last iteration's target (TD3, SQT-TD3), kept for cross-checks.
+    last_noise: Option<Tensor>,
     total_it: u64,
 }
 
@@ -232,6 +234,7 @@ impl Td3 {
             batch: Batch::new(obs_dim, act_dim, config.batch_size, device),
             noise_rng,
             noise_buf: vec![0.0; config.batch_size * act_dim],
+            last_noise: None,
             total_it: 0,
         })
     }
@@ -269,6 +272,13 @@ impl Td3 {
     /// The batch of the last iteration.
     pub fn last_batch(&self) -> &Batch {
         &self.batch
+    }
+
+    /// The target-policy noise ε `[B, A]` of the last iteration, before its clip (`None` for
+    /// OurDDPG and before the first iteration): with [`Td3::last_batch`], what a reference
+    /// implementation needs to repeat the iteration (`learner/tests/td3_pytorch_parity.rs`).
+    pub fn last_target_noise(&self) -> Option<&Tensor> {
+        self.last_noise.as_ref()
     }
 
     /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG (TD3, SQT-TD3).
@@ -314,6 +324,7 @@ impl Td3 {
         // Σ_i mean_b (Q_i − y)² = N · mean over [B, N].
         let loss = (&q - &target.y).square().mean(Kind::Float) * (self.heads as f64);
         self.critic_opt.backward_step(&loss);
+        self.last_noise = noise;
         (
             loss.detach(),
             q.detach().mean(Kind::Float),
