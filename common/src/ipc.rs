@@ -485,6 +485,10 @@ pub struct IpcActor {
     control: Sub<(), WireControl>,
     control_events: Listener<ipc::Service>,
     latest: Option<PolicyMessage>,
+    /// Whether the learner's policy publisher has been seen: from then on its absence means
+    /// the learner is gone (before, it may simply not have started: processes start in any
+    /// order).
+    learner_seen: bool,
     joined: bool,
     sent_batches: u64,
     last_liveness: Instant,
@@ -543,6 +547,7 @@ impl IpcActor {
             control,
             control_events,
             latest: None,
+            learner_seen: false,
             joined: false,
             sent_batches: 0,
             last_liveness: Instant::now(),
@@ -557,13 +562,19 @@ impl IpcActor {
 
     /// Whether the learner's policy publisher still exists, after removing dead nodes (a
     /// learner killed with `kill -9` keeps counting as a publisher until someone cleans up).
+    /// A learner counts as gone once its publisher was seen, by this check or through a
+    /// policy, and is no longer there: an actor still waiting for its first policy also
+    /// notices a learner that died while starting up.
     fn check_learner(&mut self, force: bool) -> Result<(), TransportError> {
-        if self.latest.is_none() || (!force && self.last_liveness.elapsed() < LIVENESS_PERIOD) {
+        if !force && self.last_liveness.elapsed() < LIVENESS_PERIOD {
             return Ok(());
         }
         self.last_liveness = Instant::now();
         let _ = self.node.try_cleanup_dead_nodes();
-        if self.policy_service.dynamic_config().number_of_publishers() == 0 {
+        let present = self.policy_service.dynamic_config().number_of_publishers() > 0;
+        if present {
+            self.learner_seen = true;
+        } else if self.learner_seen || self.latest.is_some() {
             return Err(Self::learner_gone());
         }
         Ok(())
@@ -1507,6 +1518,48 @@ mod tests {
         let err = actor.recv_control(Duration::from_secs(30)).unwrap_err();
         assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
         assert!(started.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn an_actor_waiting_for_its_first_policy_notices_a_learner_that_went_away() {
+        let t = TestDomain::new("gone-early");
+        // Up (its policy publisher exists) but gone before it published anything, as a
+        // learner killed while it builds its networks or loads a checkpoint.
+        let learner = t.learner();
+        let mut actor = t.actor(0, 0);
+        let err = actor
+            .wait_policy(0, Duration::from_millis(700))
+            .unwrap_err();
+        assert!(
+            matches!(err, TransportError::Timeout { .. }),
+            "a live learner that has not published yet is waited for: {err}"
+        );
+        drop(learner);
+        let started = Instant::now();
+        let err = actor.wait_policy(0, Duration::from_secs(30)).unwrap_err();
+        assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
+        assert!(started.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn an_actor_started_before_the_learner_waits_for_it() {
+        let t = TestDomain::new("early-actor");
+        let mut actor = t.actor(0, 0);
+        // No learner yet: not an error, however often the actor looks.
+        let err = actor
+            .wait_policy(0, Duration::from_millis(1200))
+            .unwrap_err();
+        assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
+        let mut learner = t.learner();
+        learner.publish_policy(policy(1, false));
+        tick(&mut learner);
+        assert_eq!(
+            actor
+                .wait_policy(1, Duration::from_secs(5))
+                .unwrap()
+                .version,
+            1
+        );
     }
 
     #[test]
