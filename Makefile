@@ -5,7 +5,7 @@
 
 TORCH_VERSION := 2.13.0
 VENV := .venv
-# numpy: scripts/td3_reference.py, which learner/tests/td3_pytorch_parity.rs runs.
+# numpy: scripts/td3_reference.py, which learner/tests/pytorch_parity.rs runs.
 TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)-numpy
 
 # tch's build script finds libtorch through the venv's python (LIBTORCH_USE_PYTORCH);

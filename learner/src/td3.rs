@@ -276,7 +276,7 @@ impl Td3 {
 
     /// The target-policy noise ε `[B, A]` of the last iteration, before its clip (`None` for
     /// OurDDPG and before the first iteration): with [`Td3::last_batch`], what a reference
-    /// implementation needs to repeat the iteration (`learner/tests/td3_pytorch_parity.rs`).
+    /// implementation needs to repeat the iteration (`learner/tests/pytorch_parity.rs`).
     pub fn last_target_noise(&self) -> Option<&Tensor> {
         self.last_noise.as_ref()
     }

@@ -218,6 +218,8 @@ pub struct Td7 {
     batch: Batch,
     noise_rng: ChaCha8Rng,
     noise_buf: Vec<f32>,
+    /// ε of the last update's target, kept for cross-checks.
+    last_noise: Option<Tensor>,
     training_steps: u64,
     checkpoints: Option<Checkpoints>,
 }
@@ -329,6 +331,7 @@ impl Td7 {
             batch: Batch::new(obs_dim, act_dim, config.batch_size, device),
             noise_rng: stream(1),
             noise_buf: vec![0.0; config.batch_size * act_dim],
+            last_noise: None,
             training_steps: 0,
             checkpoints,
         })
@@ -387,6 +390,13 @@ impl Td7 {
     /// The batch of the last iteration.
     pub fn last_batch(&self) -> &Batch {
         &self.batch
+    }
+
+    /// The target-policy noise ε `[B, A]` of the last update, before its clip (`None` before
+    /// the first): with [`Td7::last_batch`], what a reference implementation needs to repeat
+    /// the update (`learner/tests/pytorch_parity.rs`).
+    pub fn last_target_noise(&self) -> Option<&Tensor> {
+        self.last_noise.as_ref()
     }
 
     /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG.
@@ -535,6 +545,7 @@ impl Agent for Td7 {
             let encoder_loss = sale();
             (critic_inputs(), encoder_loss)
         };
+        self.last_noise = Some(noise);
 
         // ---- Critic ----
         let q = self
