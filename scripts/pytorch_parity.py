@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
-"""Repeats a trace of sqt's TD3 or TD7 updates with the reference agent in PyTorch and compares.
+"""Repeats a trace of sqt's DDPG, TD3 or TD7 updates with the reference agent in PyTorch and
+compares.
 
     .venv/bin/python scripts/pytorch_parity.py TRACE_DIR
 
 TRACE_DIR is written by `learner/tests/pytorch_parity.rs`: `manifest.json` (the algorithm, its
 settings, sqt's losses per update, tensor shapes) and one raw little-endian f32 file per
-tensor. The initial parameters are loaded into the reference agent (`td3_reference.TD3`,
-sfujim's `TD3.py`; `td7_pytorch_reference.TD7`, sfujim's `TD7.py`), which then trains on the
-trace's batches with the trace's target noise in place of `torch.randn_like`. Prints one JSON
+tensor. The initial parameters are loaded into the reference agent (`td3_reference.TD3` and
+`td3_reference.OurDDPG`, sfujim's `TD3.py` and `OurDDPG.py`; `td7_pytorch_reference.TD7`,
+sfujim's `TD7.py`), which then trains on the trace's batches with the trace's target noise in
+place of `torch.randn_like`. Prints one JSON
 line with the worst relative errors of the losses, of TD7's new priorities and of the
 parameter updates (final minus initial, per tensor, as a norm ratio), and exits 1 if one is
 over its bound. The bound of a parameter update allows for the spread that float rounding
@@ -102,10 +104,16 @@ class LossRecorder:
 
 def one_update(agent_train, recorder, noise, policy_noise):
     """Runs one reference update with `noise` (sqt's ε, before the clip) as its draw: the
-    reference computes randn_like(action) · policy_noise."""
+    reference computes randn_like(action) · policy_noise. Without noise (OurDDPG) a draw is an
+    error."""
+
+    def draw(a):
+        if noise is None:
+            raise AssertionError("the reference drew target noise where sqt draws none")
+        return noise / policy_noise
+
     recorder.losses.clear()
-    drawn = noise / policy_noise
-    with mock.patch.object(torch, "randn_like", lambda a: drawn), \
+    with mock.patch.object(torch, "randn_like", draw), \
             mock.patch.object(torch.Tensor, "backward", recorder.backward):
         agent_train()
     return list(recorder.losses)
@@ -183,15 +191,21 @@ def td3_critic_as_sqt(critic):
 
 
 class TraceBatches:
-    """A replay buffer whose `sample` returns the trace's batches in order."""
+    """A replay buffer whose `sample` returns the trace's batches in order; with `perturb`,
+    their states and rewards are perturbed like `perturbed` (a rounding's worth at every
+    update)."""
 
-    def __init__(self, trace):
+    def __init__(self, trace, perturb):
         self.trace = trace
+        self.perturb = perturb
         self.k = 0
         self.priorities = None
 
     def sample(self, batch_size=None):
-        return self.trace.batch(self.k)
+        state, action, next_state, reward, not_done = self.trace.batch(self.k)
+        state, next_state, reward = perturbed([state, next_state, reward], self.perturb,
+                                              1000 + self.k)
+        return state, action, next_state, reward, not_done
 
     def update_priority(self, priority):
         self.priorities = priority.reshape(-1).detach().clone()
@@ -202,11 +216,17 @@ class TraceBatches:
 
 
 def check_td3(trace, perturb):
+    """TD3 (`TD3.py`) or, for algo `ddpg`, OurDDPG (`OurDDPG.py`)."""
     m = trace.manifest
     torch.set_num_threads(1)
-    agent = td3_reference.TD3(m["obs_dim"], m["act_dim"], 1.0, discount=m["discount"],
-                              tau=m["tau"], policy_noise=m["policy_noise"],
-                              noise_clip=m["noise_clip"], policy_freq=m["policy_freq"])
+    ddpg = m["algo"] == "ddpg"
+    if ddpg:
+        agent = td3_reference.OurDDPG(m["obs_dim"], m["act_dim"], 1.0, discount=m["discount"],
+                                      tau=m["tau"])
+    else:
+        agent = td3_reference.TD3(m["obs_dim"], m["act_dim"], 1.0, discount=m["discount"],
+                                  tau=m["tau"], policy_noise=m["policy_noise"],
+                                  noise_clip=m["noise_clip"], policy_freq=m["policy_freq"])
     for opt, lr in ((agent.actor_optimizer, m["actor_lr"]),
                     (agent.critic_optimizer, m["critic_lr"])):
         for group in opt.param_groups:
@@ -217,24 +237,43 @@ def check_td3(trace, perturb):
     start_critic = perturbed(init_critic, perturb, 2)
     load(mlp_params(agent.actor, layers), start_actor)
     load(mlp_params(agent.actor_target, layers), start_actor)
-    td3_load_critic(agent.critic, start_critic)
-    td3_load_critic(agent.critic_target, start_critic)
+    critic_of = ddpg_critic_as_sqt if ddpg else td3_critic_as_sqt
+    load_critic = ddpg_load_critic if ddpg else td3_load_critic
+    load_critic(agent.critic, start_critic)
+    load_critic(agent.critic_target, start_critic)
 
-    buffer, recorder = TraceBatches(trace), LossRecorder()
+    buffer, recorder = TraceBatches(trace, perturb), LossRecorder()
     series = {"critic_loss": [], "actor_loss": []}
     for k in range(m["updates"]):
         buffer.k = k
-        losses = one_update(lambda: agent.train(buffer, m["batch_size"]), recorder,
-                            trace.tensor(f"it{k}.noise"), m["policy_noise"])
+        noise = trace.tensor(f"it{k}.noise") if not ddpg else None
+        losses = one_update(lambda: agent.train(buffer, m["batch_size"]), recorder, noise,
+                            m["policy_noise"])
         expect_actor(k, m["actor_losses"][k], len(losses) == 2)
         series["critic_loss"].append(losses[0])
         series["actor_loss"].append(losses[1] if len(losses) == 2 else None)
     return series, [
         ("final.actor", init_actor, mlp_params(agent.actor, layers)),
         ("final.actor_target", init_actor, mlp_params(agent.actor_target, layers)),
-        ("final.critic", init_critic, td3_critic_as_sqt(agent.critic)),
-        ("final.critic_target", init_critic, td3_critic_as_sqt(agent.critic_target)),
+        ("final.critic", init_critic, critic_of(agent.critic)),
+        ("final.critic_target", init_critic, critic_of(agent.critic_target)),
     ]
+
+
+def ddpg_load_critic(critic, params):
+    """OurDDPG's one head is sqt's ensemble of one."""
+    with torch.no_grad():
+        for i, layer in enumerate((critic.l1, critic.l2, critic.l3)):
+            layer.weight.copy_(params[2 * i][0].t())
+            layer.bias.copy_(params[2 * i + 1][0, 0])
+
+
+def ddpg_critic_as_sqt(critic):
+    out = []
+    for layer in (critic.l1, critic.l2, critic.l3):
+        out.append(layer.weight.detach().t().unsqueeze(0))
+        out.append(layer.bias.detach().view(1, 1, -1))
+    return out
 
 
 # ---- TD7 ----
@@ -290,7 +329,7 @@ def check_td7(trace, perturb):
         "zs_dim": 256, "actor_lr": 3e-4, "critic_lr": 3e-4, "encoder_lr": 3e-4,
     })
     h, zs = m["hidden_dim"], m["zs_dim"]
-    buffer = TraceBatches(trace)
+    buffer = TraceBatches(trace, perturb)
     agent = td7_pytorch_reference.TD7(m["obs_dim"], m["act_dim"], buffer)
     init_encoder = trace.tensors("init.encoder")
     init_actor = trace.tensors("init.actor")
@@ -329,9 +368,9 @@ def check_td7(trace, perturb):
 def main():
     trace = Trace(sys.argv[1])
     algo = trace.manifest["algo"]
-    checks = {"td3": check_td3, "td7": check_td7}
+    checks = {"ddpg": check_td3, "td3": check_td3, "td7": check_td7}
     if algo not in checks:
-        fail(f"no reference for algo {algo!r}: this script checks td3 and td7")
+        fail(f"no reference for algo {algo!r}: this script checks ddpg, td3 and td7")
     series, pairs = checks[algo](trace, 0.0)
     # The reference against itself from initial weights one rounding apart: how far float
     # rounding alone carries two runs apart over these updates (Adam's normalised steps

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""sfujim/TD3 (`TD3.py`, `utils.py` and `main.py` of the reference code), line for line in
-PyTorch, trained on either Gymnasium's MuJoCo task or sqt's rapier task through
+"""sfujim/TD3 (`TD3.py`, `OurDDPG.py`, `utils.py` and `main.py` of the reference code), line
+for line in PyTorch, trained on either Gymnasium's MuJoCo task or sqt's rapier task through
 `envs/examples/env_server`: the same learner on both engines, to tell a gap in sqt's learner
 from a gap in its physics (README, "TD3 parity").
 
@@ -116,6 +116,58 @@ class TD3:
             for param, target_param in zip(self.actor.parameters(),
                                            self.actor_target.parameters()):
                 target_param.data.copy_(self.tau * param.data + (1 - self.tau) * target_param.data)
+
+
+class DDPGCritic(nn.Module):
+    """OurDDPG.py's critic: one head, concat(s, a) -> 256 -> 256 -> 1."""
+
+    def __init__(self, state_dim, action_dim):
+        super().__init__()
+        self.l1 = nn.Linear(state_dim + action_dim, 256)
+        self.l2 = nn.Linear(256, 256)
+        self.l3 = nn.Linear(256, 1)
+
+    def forward(self, state, action):
+        q = F.relu(self.l1(torch.cat([state, action], 1)))
+        q = F.relu(self.l2(q))
+        return self.l3(q)
+
+
+class OurDDPG:
+    """sfujim/TD3's OurDDPG.py (the TD3 paper's "Our DDPG", 2021 settings): TD3's actor, one
+    critic, no target smoothing, actor and targets updated every iteration."""
+
+    def __init__(self, state_dim, action_dim, max_action, discount=0.99, tau=0.005):
+        self.actor = Actor(state_dim, action_dim, max_action)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic = DDPGCritic(state_dim, action_dim)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=3e-4)
+        self.discount = discount
+        self.tau = tau
+
+    def select_action(self, state):
+        state = torch.FloatTensor(state.reshape(1, -1))
+        return self.actor(state).cpu().data.numpy().flatten()
+
+    def train(self, replay_buffer, batch_size=256):
+        state, action, next_state, reward, not_done = replay_buffer.sample(batch_size)
+        target_q = self.critic_target(next_state, self.actor_target(next_state))
+        target_q = reward + (not_done * self.discount * target_q).detach()
+        current_q = self.critic(state, action)
+        critic_loss = F.mse_loss(current_q, target_q)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        actor_loss = -self.critic(state, self.actor(state)).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        for param, target_param in zip(self.critic.parameters(), self.critic_target.parameters()):
+            target_param.data.copy_(self.tau * param.data + (1 - self.tau) * target_param.data)
+        for param, target_param in zip(self.actor.parameters(), self.actor_target.parameters()):
+            target_param.data.copy_(self.tau * param.data + (1 - self.tau) * target_param.data)
 
 
 class ReplayBuffer:
@@ -254,6 +306,7 @@ def main():
     p.add_argument("--eval-every", type=int, default=5_000)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--server", default="target/release/examples/env_server")
+    p.add_argument("--policy", choices=("TD3", "OurDDPG"), default="TD3")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -261,8 +314,11 @@ def main():
     np.random.seed(args.seed)
     env = make_env(args.env, args.seed, args.server)
     eval_env = make_env(args.env, args.seed + 100, args.server)
-    policy = TD3(env.obs_dim, env.act_dim, env.max_action,
-                 policy_noise=0.2 * env.max_action, noise_clip=0.5 * env.max_action)
+    if args.policy == "TD3":
+        policy = TD3(env.obs_dim, env.act_dim, env.max_action,
+                     policy_noise=0.2 * env.max_action, noise_clip=0.5 * env.max_action)
+    else:
+        policy = OurDDPG(env.obs_dim, env.act_dim, env.max_action)
     replay = ReplayBuffer(env.obs_dim, env.act_dim)
     started = time.time()
 

@@ -1,13 +1,13 @@
-//! sqt's TD3 and TD7 updates against the reference code's own, run in PyTorch: the same
+//! sqt's DDPG, TD3 and TD7 updates against the reference code's own, run in PyTorch: the same
 //! initial networks, batches and target noise, update for update.
 //!
 //! Each test trains an sqt agent for a few hundred updates on a random replay and writes a
 //! trace: the initial parameters, each update's batch, target noise and losses (TD7: and the
 //! new priorities of the sampled rows), and the final parameters of every network copy.
 //! `scripts/pytorch_parity.py` loads the initial parameters into the reference agent
-//! (`scripts/td3_reference.py`'s TD3, sfujim's `TD3.py`; `scripts/td7_pytorch_reference.py`'s
-//! TD7, sfujim's `TD7.py`: `nn.Linear`, the reference losses, `torch.optim.Adam`), repeats every
-//! update from the trace and compares. It needs the venv's python with torch and numpy, which
+//! (`scripts/td3_reference.py`'s TD3 and OurDDPG, sfujim's `TD3.py` and `OurDDPG.py`;
+//! `scripts/td7_pytorch_reference.py`'s TD7, sfujim's `TD7.py`: `nn.Linear`, the reference
+//! losses, `torch.optim.Adam`), repeats every update from the trace and compares. It needs the venv's python with torch and numpy, which
 //! `make test` installs.
 
 use std::path::{Path, PathBuf};
@@ -100,17 +100,19 @@ impl Trace {
         }
     }
 
-    /// Update `k`'s batch and target noise.
-    fn update(&mut self, k: usize, b: &Batch, noise: &Tensor) {
+    /// Update `k`'s batch and target noise (none for OurDDPG).
+    fn update(&mut self, k: usize, b: &Batch, noise: Option<&Tensor>) {
         for (name, t) in [
             ("state", &b.state),
             ("action", &b.action),
             ("next_state", &b.next_state),
             ("reward", &b.reward),
             ("not_done", &b.not_done),
-            ("noise", noise),
         ] {
             self.tensor(&format!("it{k}.{name}"), t);
+        }
+        if let Some(noise) = noise {
+            self.tensor(&format!("it{k}.noise"), noise);
         }
     }
 
@@ -185,19 +187,23 @@ fn config(algo: Algo) -> RunConfig {
     }
 }
 
-#[test]
-fn td3_updates_match_sfujim_td3_in_pytorch() {
-    let config = config(Algo::Td3);
-    let mut agent = Td3::new(&config, Td3Mode::Td3, OBS, ACT, Device::Cpu).unwrap();
+/// TD3 or OurDDPG for `updates` updates, checked against `TD3.py` or `OurDDPG.py`.
+fn check_td3_family(algo: Algo, mode: Td3Mode, updates: usize) {
+    let config = config(algo);
+    let mut agent = Td3::new(&config, mode, OBS, ACT, Device::Cpu).unwrap();
     let mut replay = random_replay(5_000);
-    let mut trace = Trace::new("parity-td3", &config);
+    let mut trace = Trace::new(&format!("parity-{}", algo.name()), &config);
     trace.tensors("init.actor", agent.actor().params());
     trace.tensors("init.critic", &agent.critic().params());
-    let updates = 300;
     let (mut critic_losses, mut actor_losses) = (Vec::new(), Vec::new());
     for k in 0..updates {
         let metrics = agent.train(&mut replay);
-        let noise = agent.last_target_noise().expect("TD3 draws target noise");
+        let noise = agent.last_target_noise();
+        assert_eq!(
+            noise.is_some(),
+            mode == Td3Mode::Td3,
+            "target noise of {mode:?}"
+        );
         trace.update(k, agent.last_batch(), noise);
         critic_losses.push(metrics.critic_loss);
         actor_losses.push(metrics.actor_loss);
@@ -221,6 +227,20 @@ fn td3_updates_match_sfujim_td3_in_pytorch() {
 }
 
 #[test]
+fn td3_updates_match_sfujim_td3_in_pytorch() {
+    check_td3_family(Algo::Td3, Td3Mode::Td3, 300);
+}
+
+#[test]
+fn ddpg_updates_match_sfujim_our_ddpg_in_pytorch() {
+    // OurDDPG steps its actor at every update, with no delay or target smoothing to damp it:
+    // two runs a rounding apart separate about three times as fast as TD3's (at 30 updates
+    // sqt and the reference agree to 1e-7; by 300 the actor's weight updates differ by a few
+    // percent in either, reference against reference too), so the check stops at 100.
+    check_td3_family(Algo::Ddpg, Td3Mode::OurDdpg, 100);
+}
+
+#[test]
 fn td7_updates_match_sfujim_td7_in_pytorch() {
     let config = RunConfig {
         ensemble: 2,
@@ -239,7 +259,7 @@ fn td7_updates_match_sfujim_td7_in_pytorch() {
     for k in 0..updates {
         let metrics = agent.train(&mut replay);
         let noise = agent.last_target_noise().expect("TD7 draws target noise");
-        trace.update(k, agent.last_batch(), noise);
+        trace.update(k, agent.last_batch(), Some(noise));
         // The priorities just written for the sampled slots, in batch order.
         let indices = agent.last_batch().indices();
         let priorities: Vec<f32> = indices
