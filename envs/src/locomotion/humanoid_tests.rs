@@ -1,9 +1,6 @@
 //! Humanoid-v5: its observation terms (`cinert`, `cvel`, `qfrc_actuator`, unclipped contact
 //! forces), reward, health rule and calibration.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
 use super::*;
 use crate::check::{run, CheckPolicy};
 
@@ -296,30 +293,6 @@ fn humanoid_reset_noise_is_uniform_001() {
         any |= env.qvel().iter().any(|v| v.abs() > 0.005);
     }
     assert!(any);
-}
-
-/// Many random steps, episodes reset as they end: finite, bounded state.
-#[test]
-#[ignore = "slow (100k humanoid steps, about a minute); run with --ignored"]
-fn humanoid_survives_100k_random_steps() {
-    let mut env = humanoid();
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let mut seed = 0;
-    env.reset(seed);
-    let mut max_v = 0.0f32;
-    for _ in 0..100_000 {
-        let a: Vec<f32> = (0..17).map(|_| rng.random_range(-0.4..=0.4)).collect();
-        let s = env.step(&a).unwrap();
-        assert!(s.obs.iter().all(|v| v.is_finite()) && s.reward.is_finite());
-        assert!(env.qpos().iter().chain(env.qvel()).all(|v| v.is_finite()));
-        max_v = env.qvel().iter().fold(max_v, |m, v| m.max(v.abs()));
-        if s.terminated || s.truncated {
-            seed += 1;
-            env.reset(seed);
-        }
-    }
-    eprintln!("humanoid: 100k random steps, max |qvel| {max_v:.1}");
-    assert!(max_v < 200.0, "|qvel| reached {max_v}");
 }
 
 /// Random-policy figures against MuJoCo 4.0.1 + Gymnasium 1.4 (environments.md §2.2:

@@ -176,16 +176,34 @@ fn reset_noise_has_the_gymnasium_scale() {
 }
 
 /// Many random steps (episodes reset as they end): the state stays finite and bounded, and
-/// the hinges respect their limits within a small overshoot.
+/// the hinges respect their limits within a small overshoot. Shortened for the slower tasks;
+/// `every_task_survives_100k_random_steps` runs the full 100k for each.
 #[test]
 fn no_nan_or_explosion_under_random_actions() {
-    for (name, steps) in [
+    survives_random_steps(&[
         ("hopper", 100_000),
         ("swimmer", 100_000),
         ("walker2d", 40_000),
         ("half-cheetah", 30_000),
         ("ant", 10_000),
-    ] {
+    ]);
+}
+
+#[test]
+#[ignore = "slow (100k random steps of each task, a few minutes); run with --ignored"]
+fn every_task_survives_100k_random_steps() {
+    survives_random_steps(&[
+        ("hopper", 100_000),
+        ("swimmer", 100_000),
+        ("walker2d", 100_000),
+        ("half-cheetah", 100_000),
+        ("ant", 100_000),
+        ("humanoid", 100_000),
+    ]);
+}
+
+fn survives_random_steps(tasks: &[(&str, usize)]) {
+    for &(name, steps) in tasks {
         let mut env = Locomotion::builtin(name).unwrap();
         let spec = env.spec().clone();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -194,7 +212,7 @@ fn no_nan_or_explosion_under_random_actions() {
         let (mut max_q, mut max_v, mut spikes) = (0.0f32, 0.0f32, 0usize);
         for _ in 0..steps {
             let a: Vec<f32> = (0..spec.act_dim)
-                .map(|_| rng.random_range(-1.0..=1.0))
+                .map(|i| rng.random_range(spec.action_low[i]..=spec.action_high[i]))
                 .collect();
             let s = env.step(&a).unwrap();
             assert!(
