@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""Gymnasium + MuJoCo env steps/s on one thread, measured the way `benches/envs.rs` measures
+sqt's tasks: uniform random actions, a reset with a fresh seed whenever an episode ends, the
+env as `gymnasium.make` returns it (its wrappers included). For the same-machine speed ratio
+of the locomotion tasks (README, Benchmarks).
+
+    .venv/bin/pip install numpy "gymnasium[mujoco]"   # once
+    .venv/bin/python scripts/gym_env_speed.py [--seconds 5] [--tasks hopper ant]
+
+Prints one JSON line per task: {"task", "gym_id", "steps_per_s", "steps"}.
+"""
+
+import argparse
+import json
+import time
+
+import gymnasium as gym
+
+TASKS = {
+    "hopper": "Hopper-v5",
+    "walker2d": "Walker2d-v5",
+    "half-cheetah": "HalfCheetah-v5",
+    "swimmer": "Swimmer-v5",
+    "ant": "Ant-v5",
+    "humanoid": "Humanoid-v5",
+}
+
+
+def steps_per_s(gym_id, seconds):
+    env = gym.make(gym_id)
+    env.action_space.seed(0)
+    seed = 0
+    env.reset(seed=seed)
+
+    def run(n):
+        nonlocal seed
+        for _ in range(n):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                seed += 1
+                env.reset(seed=seed)
+
+    run(1000)  # warm-up, as criterion warms up
+    steps, started = 0, time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        run(1000)
+        steps += 1000
+    return steps / (time.perf_counter() - started), steps
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=list(TASKS))
+    args = p.parse_args()
+    for task in args.tasks:
+        rate, steps = steps_per_s(TASKS[task], args.seconds)
+        print(json.dumps({"task": task, "gym_id": TASKS[task], "steps_per_s": round(rate),
+                          "steps": steps}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
