@@ -132,7 +132,8 @@ def expect_actor(k, sqt_actor_loss, reference_stepped):
 def sqt_series(trace, names):
     """sqt's side of the series the reference run records."""
     m = trace.manifest
-    out = {n: m[n + "es"] for n in names if n.endswith("_loss")}  # manifest: "critic_losses"
+    # The manifest holds each loss series under its plural ("critic_losses").
+    out = {n: m[n + "es"] for n in names if n.endswith("_loss")}
     if "priority" in names:
         out["priority"] = [trace.tensor(f"it{k}.priority") for k in range(m["updates"])]
     return out
