@@ -1556,15 +1556,25 @@ mod tests {
         assert_eq!(random_phase_ends(Algo::Td3, true, 1, 250), [Some(250)]);
         assert_eq!(random_phase_ends(Algo::Td7, true, 1, 250), [Some(400)]);
         assert_eq!(random_phase_ends(Algo::Td7, true, 1, 200), [Some(400)]);
-        // Free-running with 2 actors: both hear it once the run (not each actor) is past
-        // start_steps, give or take the rows in flight.
+        // Free-running with 2 actors: both hear it, and it is sent once the run (not each
+        // actor) is past start_steps, give or take the rows in flight. The first actor to hear
+        // it bounds when it was sent: the run's steps advance only while an actor steps, and a
+        // stepping actor reads its commands between grants. A second actor whose thread is
+        // not scheduled for a while (a loaded machine) can hear it later, after the first has
+        // taken the rest of the run's steps, so only its hearing it is checked.
         for algo in [Algo::Td3, Algo::Td7] {
             let ends = random_phase_ends(algo, false, 2, 250);
             assert_eq!(ends.len(), 2);
-            for end in ends {
-                let end = end.expect("every actor hears the end of the random phase");
-                assert!((250..=250 + 2 * 200 + 64).contains(&end), "{algo}: {end}");
-            }
+            let ends: Vec<u64> = ends
+                .into_iter()
+                .map(|e| e.expect("every actor hears the end of the random phase"))
+                .collect();
+            let first = *ends.iter().min().unwrap();
+            assert!(
+                (250..=250 + 2 * 200 + 64).contains(&first),
+                "{algo}: {ends:?}"
+            );
+            assert!(ends.iter().all(|&e| e >= 250), "{algo}: {ends:?}");
         }
     }
 
