@@ -6,14 +6,15 @@
 //! `IpcActor`/`IpcLearner` (lossless, event wake-ups, rows lent straight from shared memory by
 //! `recv_lent`), the crossbeam in-process transport from 2 threads (`recv_lent`, the batch
 //! moved, not copied), and a Unix-domain-socket baseline from 2 processes (the kernel copies
-//! each batch into the learner's buffer, which `read_exact` fills in place). Two groups:
+//! each batch into the learner's buffer, which `read_exact` fills in place). Groups:
 //! - `transport/read_11obs_3act`: the learner reads every value of every batch, validating it
-//!   with `check_rows` (finite, actions in [−1, 1], flags 0 or 1), and keeps nothing: what the
+//!   with `RowCheck` (finite, actions in [−1, 1], flags 0 or 1), and keeps nothing: what the
 //!   transport itself delivers.
 //! - `transport/transitions_11obs_3act`: each batch validated and then stored with
 //!   `ReplayBuffer::push_rows` into a replay of the learner's default capacity, as the learner
 //!   loop does: the figure a run sees, where the store's memory traffic is shared by every
 //!   transport.
+//! - `transport/row_check_11obs_3act`: that validation alone, on a batch in the learner's cache.
 //! - After criterion: policy broadcast latency of a 1 MB weight vector (262,144 f32) to 4
 //!   subscriber processes, from before the learner writes the sample to after each subscriber
 //!   has copied it out, p50 and p99 over 200 broadcasts.
@@ -31,7 +32,7 @@ use criterion::{criterion_group, BenchmarkGroup, BenchmarkId, Criterion, Through
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::transport::{in_process, ActorTransport, LearnerTransport, Lent};
 use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
-use sqt_learner::{check_rows, ReplayBuffer};
+use sqt_learner::{ReplayBuffer, RowCheck};
 
 const ROWS: RowLayout = RowLayout {
     obs_dim: 11,
@@ -93,8 +94,8 @@ impl Sink {
             .then(|| ReplayBuffer::new(ROWS.obs_dim, ROWS.act_dim, capacity, 0))
     }
 
-    fn take(replay: &mut Option<ReplayBuffer>, rows: &[f32]) {
-        assert_eq!(check_rows(ROWS, rows), None, "the bench's rows are valid");
+    fn take(check: &RowCheck, replay: &mut Option<ReplayBuffer>, rows: &[f32]) {
+        assert_eq!(check.check(rows), None, "the bench's rows are valid");
         if let Some(replay) = replay {
             replay.push_rows(rows);
         }
@@ -240,10 +241,11 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
         .map(|actor| spawn_child(&format!("ipc:{actor}:{batch_rows}:{}", dir.display())))
         .collect();
     let mut stored = sink.replay();
+    let check = RowCheck::new(ROWS);
     group.bench_function(id("iceoryx2_2_processes"), |b| {
         b.iter(|| loop {
             match learner.recv_lent(Duration::from_secs(10)).unwrap() {
-                Some(Lent::Transitions(t)) => break Sink::take(&mut stored, t.rows),
+                Some(Lent::Transitions(t)) => break Sink::take(&check, &mut stored, t.rows),
                 Some(_) => {}
                 None => panic!("no batch from the actor processes"),
             }
@@ -277,7 +279,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
                     if let Some(Lent::Transitions(t)) =
                         learner.recv_lent(Duration::from_secs(10)).unwrap()
                     {
-                        Sink::take(&mut stored, t.rows);
+                        Sink::take(&check, &mut stored, t.rows);
                         got += 1;
                     }
                 }
@@ -302,7 +304,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
             let stream = &mut streams[turn % 2];
             turn += 1;
             stream.read_exact(as_bytes_mut(&mut message)).unwrap();
-            Sink::take(&mut stored, socket_payload(&message))
+            Sink::take(&check, &mut stored, socket_payload(&message))
         })
     });
     drop(streams);
@@ -378,7 +380,22 @@ fn policy_latency() {
     );
 }
 
-criterion_group!(benches, transitions);
+/// The learner's own work on each batch, without a transport: `RowCheck::check` of a batch
+/// already in its cache.
+fn row_check(c: &mut Criterion) {
+    let mut group = c.benchmark_group("transport/row_check_11obs_3act");
+    let check = RowCheck::new(ROWS);
+    for batch_rows in batch_sizes() {
+        let rows = batch(0, batch_rows).rows;
+        group.throughput(Throughput::Elements(batch_rows as u64));
+        group.bench_function(BenchmarkId::from_parameter(batch_rows), |b| {
+            b.iter(|| check.check(std::hint::black_box(&rows)))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, transitions, row_check);
 
 fn main() {
     if let Ok(role) = std::env::var(CHILD_ENV) {

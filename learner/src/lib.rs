@@ -39,7 +39,7 @@ pub use nets::{
     compute_kind, detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init,
     set_requires_grad, uniform_tensor, MlpActor,
 };
-pub use replay::{check_rows, Batch, ReplayBuffer};
+pub use replay::{Batch, ReplayBuffer, RowCheck};
 pub use sale::{avg_l1_norm, flatten_params, num_params, Linear, SaleEncoder, Td7Actor};
 pub use sqt::{sqt_target, SqtRule, SqtTarget};
 pub use sum_tree::SumTree;

@@ -14,7 +14,7 @@ use sqt_common::{
 };
 
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
-use crate::{check_rows, Agent, ReplayBuffer, UpdateMetrics};
+use crate::{Agent, ReplayBuffer, RowCheck, UpdateMetrics};
 
 const REPLAY_SEED_STREAM: u64 = 0x5e91a;
 
@@ -497,6 +497,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         ),
         layout_hash: layout.layout_hash(),
         rows,
+        row_check: RowCheck::new(rows),
         limiter: RateLimiter::new(
             config,
             (!config.algo.is_td7()).then_some(start_steps),
@@ -547,6 +548,7 @@ struct Learner<'a> {
     config: &'a RunConfig,
     replay: ReplayBuffer,
     rows: RowLayout,
+    row_check: RowCheck,
     layout_hash: u64,
     limiter: RateLimiter,
     outcome: LearnerOutcome,
@@ -1013,7 +1015,7 @@ impl Learner<'_> {
                     batch.rows.len()
                 ))
             } else {
-                check_rows(self.rows, batch.rows)
+                self.row_check.check(batch.rows)
             };
         if let Some(reason) = reason {
             self.outcome.rejected_batches += 1;
