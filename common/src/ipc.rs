@@ -25,7 +25,7 @@
 //! Signals are left to the application (iceoryx2's handler is disabled): `sqt train` owns
 //! SIGINT/SIGTERM and cleans up its children's shared memory.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -78,6 +78,11 @@ const CENSUS_PERIOD: Duration = Duration::from_secs(1);
 
 /// How often the learner re-offers the latest policy to subscribers that joined since.
 const POLICY_REOFFER: Duration = Duration::from_millis(50);
+
+/// While batches keep arriving, the learner looks at the clock for a re-offer only every this
+/// many polls, not at each batch (a clock read costs as much as taking a small batch's header);
+/// whenever nothing is waiting it looks every time.
+const REOFFER_POLLS: u64 = 64;
 
 /// Header of a transition batch in shared memory.
 #[repr(C)]
@@ -574,7 +579,7 @@ impl IpcActor {
         let present = self.policy_service.dynamic_config().number_of_publishers() > 0;
         if present {
             self.learner_seen = true;
-        } else if self.learner_seen || self.latest.is_some() {
+        } else if self.learner_seen {
             return Err(Self::learner_gone());
         }
         Ok(())
@@ -598,6 +603,7 @@ impl IpcActor {
                 weights: Arc::new(payload[..n].to_vec()),
                 eval_weights: (!eval.is_empty()).then(|| Arc::new(eval.to_vec())),
             });
+            self.learner_seen = true;
             self.last_liveness = Instant::now();
         }
         if self.latest.is_some() && !self.joined {
@@ -692,7 +698,8 @@ impl ActorTransport for IpcActor {
             env_steps: h.env_steps,
             layout_hash: self.layout_hash,
         };
-        let deadline = Instant::now() + self.endpoint.peer_timeout;
+        // Read the clock only if the first try reaches nobody.
+        let mut deadline = None;
         loop {
             let mut sample = self
                 .transitions
@@ -710,6 +717,8 @@ impl ActorTransport for IpcActor {
                 break;
             }
             self.check_learner(true)?;
+            let deadline =
+                *deadline.get_or_insert_with(|| Instant::now() + self.endpoint.peer_timeout);
             if Instant::now() >= deadline {
                 return Err(TransportError::Timeout {
                     what: "a connection to deliver transitions",
@@ -859,11 +868,15 @@ pub struct IpcLearner {
     policy: Pub<WirePolicyHeader>,
     policy_events: Notifier<ipc::Service>,
     control: Vec<(Pub<(), WireControl>, Notifier<ipc::Service>)>,
-    /// Batches received per (actor, incarnation), to release reports in order.
-    received: HashMap<(u32, u64), u64>,
+    /// Batches received per (actor, incarnation), to release reports in order. Counted for
+    /// every batch, so a B-tree: with a run's few keys it finds one by a few integer
+    /// compares, where a `HashMap` would hash the key with SipHash each time.
+    received: BTreeMap<(u32, u64), u64>,
     held: Vec<(WireReportHeader, Vec<u8>)>,
     ready: VecDeque<Incoming>,
     last_reoffer: Instant,
+    /// Calls of `poll`: while batches keep coming, every [`REOFFER_POLLS`]th looks at the clock.
+    polls: u64,
     config: Config,
     /// Actors that joined and whose process was alive at the last census.
     joined: HashSet<u32>,
@@ -926,10 +939,11 @@ impl IpcLearner {
             policy,
             policy_events,
             control,
-            received: HashMap::new(),
+            received: BTreeMap::new(),
             held: Vec::new(),
             ready: VecDeque::new(),
             last_reoffer: Instant::now(),
+            polls: 0,
             config,
             joined: HashSet::new(),
             last_census: Instant::now(),
@@ -970,18 +984,27 @@ impl IpcLearner {
         }
     }
 
+    /// Re-offers the latest policy if [`POLICY_REOFFER`] has passed since it was last offered.
+    fn reoffer_if_due(&mut self) {
+        if self.last_reoffer.elapsed() >= POLICY_REOFFER {
+            let _ = self.policy.update_connections();
+            self.last_reoffer = Instant::now();
+        }
+    }
+
     /// Whether a message can be taken now: one is ready, a batch is waiting, or reports whose
     /// batches are all in were released. Reports are read (and the census taken) only once no
     /// batch is waiting, so a report never overtakes a batch sent before it and a `Left` never
     /// overtakes the last batches of the process that is gone.
     fn poll(&mut self) -> bool {
-        if self.last_reoffer.elapsed() >= POLICY_REOFFER {
-            let _ = self.policy.update_connections();
-            self.last_reoffer = Instant::now();
+        self.polls = self.polls.wrapping_add(1);
+        if self.polls.is_multiple_of(REOFFER_POLLS) {
+            self.reoffer_if_due();
         }
         if !self.ready.is_empty() || self.transitions.has_samples().unwrap_or(false) {
             return true;
         }
+        self.reoffer_if_due();
         while let Ok(Some(sample)) = self.reports.receive() {
             self.held
                 .push((*sample.user_header(), sample.payload().to_vec()));
@@ -1141,16 +1164,20 @@ impl LearnerTransport for IpcLearner {
     }
 
     fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError> {
+        // The clock is read only once nothing is waiting.
+        if self.poll() {
+            return Ok(self.next_lent());
+        }
         let deadline = Instant::now() + timeout;
         loop {
-            if self.poll() {
-                return Ok(self.next_lent());
-            }
             let now = Instant::now();
             if now >= deadline {
                 return Ok(None);
             }
             sleep_on(&self.wake, (deadline - now).min(POLICY_REOFFER));
+            if self.poll() {
+                return Ok(self.next_lent());
+            }
         }
     }
 
