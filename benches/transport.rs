@@ -14,21 +14,27 @@
 //!   `ReplayBuffer::push_rows` into a replay of the learner's default capacity, as the learner
 //!   loop does: the figure a run sees, where the store's memory traffic is shared by every
 //!   transport.
+//! - In both groups, a fourth line for reference: a bare ring of batch slots between one
+//!   producer thread and the learner's thread (`bare_ring`), without iceoryx2 or syscalls.
 //! - `transport/row_check_11obs_3act`: that validation alone, on a batch in the learner's cache.
 //! - After criterion: policy broadcast latency of a 1 MB weight vector (262,144 f32) to 4
 //!   subscriber processes, from before the learner writes the sample to after each subscriber
-//!   has copied it out, p50 and p99 over 200 broadcasts.
+//!   has copied it out, p50 and p99 over 200 broadcasts; then a cache line's round trip
+//!   between two cores, which tells which placement a VM's vCPUs had during the run.
 //!
 //! The actor processes are this bench binary re-run with `SQT_TRANSPORT_BENCH_CHILD` set.
 
+use std::cell::UnsafeCell;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use criterion::measurement::WallTime;
 use criterion::{criterion_group, BenchmarkGroup, BenchmarkId, Criterion, Throughput};
+use crossbeam::utils::CachePadded;
 use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::transport::{in_process, ActorTransport, LearnerTransport, Lent};
 use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
@@ -288,6 +294,15 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
         })
     });
 
+    // A bare ring from 1 producer thread: the cost of moving rows between two cores alone.
+    group.bench_function(id("bare_ring_1_producer_thread"), |b| {
+        b.iter_custom(|iters| {
+            bare_ring(iters, batch_rows, |rows| {
+                Sink::take(&check, &mut stored, rows)
+            })
+        })
+    });
+
     // Unix-domain sockets: 2 processes -> this process, one length-prefixed message per
     // batch.
     let dir = domain_dir(&format!("socket-{sink:?}-{batch_rows}"));
@@ -313,6 +328,100 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
         let _ = c.wait();
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Slots of the bare ring: as many batches as the learner's iceoryx2 buffer holds per actor.
+const RING_SLOTS: usize = 1024;
+
+/// A ring of batch slots shared by one producer thread and one consumer thread.
+struct Ring {
+    slots: Vec<UnsafeCell<Vec<f32>>>,
+    /// Batches published (the producer's count); the slot of batch `i` is `i % RING_SLOTS`.
+    published: CachePadded<AtomicU64>,
+    /// Batches handed back (the consumer's count).
+    released: CachePadded<AtomicU64>,
+}
+
+// SAFETY: a slot is written only by the producer while `published <= i < released +
+// RING_SLOTS` says the consumer is done with it, and read only by the consumer while
+// `released <= i < published` says the producer is; the Release stores and Acquire loads of
+// the two counters order those accesses.
+unsafe impl Sync for Ring {}
+
+impl Ring {
+    /// The slot of batch `i`.
+    fn slot(&self, i: u64) -> *mut Vec<f32> {
+        self.slots[(i % RING_SLOTS as u64) as usize].get()
+    }
+}
+
+/// What moving rows between two cores costs, and nothing else: one producer thread copies
+/// each batch into the next slot of a ring and publishes it with one atomic store; this
+/// thread spins until it is there, hands the rows to `take` and gives the slot back. No
+/// iceoryx2, no syscalls, no allocation, no second producer sharing a core. (Like a lossless
+/// transport's buffer, a ring whose producer outruns its consumer fills up, and the consumer
+/// then reads rows written a whole ring earlier, no longer in either core's cache.) Returns
+/// the time for `iters` batches.
+fn bare_ring(iters: u64, batch_rows: usize, mut take: impl FnMut(&[f32])) -> Duration {
+    let rows = batch(0, batch_rows).rows;
+    let ring = Ring {
+        slots: (0..RING_SLOTS)
+            .map(|_| UnsafeCell::new(rows.clone()))
+            .collect(),
+        published: CachePadded::new(AtomicU64::new(0)),
+        released: CachePadded::new(AtomicU64::new(0)),
+    };
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            for i in 0..iters {
+                while i >= ring.released.load(Ordering::Acquire) + RING_SLOTS as u64 {
+                    std::hint::spin_loop();
+                }
+                // SAFETY: the consumer has released slot `i` (see `Ring`).
+                unsafe { (*ring.slot(i)).copy_from_slice(&rows) };
+                ring.published.store(i + 1, Ordering::Release);
+            }
+        });
+        let started = Instant::now();
+        for i in 0..iters {
+            while ring.published.load(Ordering::Acquire) <= i {
+                std::hint::spin_loop();
+            }
+            // SAFETY: the producer has published slot `i` (see `Ring`).
+            take(unsafe { &*ring.slot(i) });
+            ring.released.store(i + 1, Ordering::Release);
+        }
+        started.elapsed()
+    })
+}
+
+/// Round trips of one cache line between two spinning threads: what a transfer between the
+/// two cores costs right now (on a VM it moves with where the vCPUs are placed).
+fn core_round_trip() {
+    const TRIPS: u64 = 200_000;
+    let line = CachePadded::new(AtomicU64::new(0));
+    let started = std::thread::scope(|s| {
+        s.spawn(|| {
+            for i in 0..TRIPS {
+                while line.load(Ordering::Acquire) != 2 * i + 1 {
+                    std::hint::spin_loop();
+                }
+                line.store(2 * i + 2, Ordering::Release);
+            }
+        });
+        let started = Instant::now();
+        for i in 0..TRIPS {
+            line.store(2 * i + 1, Ordering::Release);
+            while line.load(Ordering::Acquire) != 2 * i + 2 {
+                std::hint::spin_loop();
+            }
+        }
+        started
+    });
+    println!(
+        "transport/core_to_core_round_trip: {:.0} ns",
+        started.elapsed().as_nanos() as f64 / TRIPS as f64
+    );
 }
 
 /// 1 MB policy broadcasts to 4 subscriber processes; prints p50 and p99.
@@ -406,5 +515,6 @@ fn main() {
     Criterion::default().configure_from_args().final_summary();
     if !std::env::args().any(|a| a == "--list") {
         policy_latency();
+        core_round_trip();
     }
 }
