@@ -371,6 +371,8 @@ fn bare_ring(iters: u64, batch_rows: usize, mut take: impl FnMut(&[f32])) -> Dur
         published: CachePadded::new(AtomicU64::new(0)),
         released: CachePadded::new(AtomicU64::new(0)),
     };
+    // Started before the producer, which would otherwise fill the ring untimed.
+    let started = Instant::now();
     std::thread::scope(|s| {
         s.spawn(|| {
             for i in 0..iters {
@@ -382,7 +384,6 @@ fn bare_ring(iters: u64, batch_rows: usize, mut take: impl FnMut(&[f32])) -> Dur
                 ring.published.store(i + 1, Ordering::Release);
             }
         });
-        let started = Instant::now();
         for i in 0..iters {
             while ring.published.load(Ordering::Acquire) <= i {
                 std::hint::spin_loop();
