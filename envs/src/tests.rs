@@ -330,3 +330,79 @@ fn inverted_pendulum_poses_match_the_observation() {
     let up = rotate(poses[1].orientation, [0.0, 0.0, 1.0]);
     assert!((up[0].atan2(up[2]) - obs[1]).abs() < 1e-5, "{up:?} {obs:?}");
 }
+
+/// Friction on a multibody link that cannot move along one of the contact's tangents: a
+/// capsule on the planar robots' root chain (slide X, slide Z, hinge Y) on each kind of floor,
+/// pushed along X with twice its friction force for 1 s, moves ½·μg·t² = 2.453 m (4.905 m
+/// without friction). rapier 0.36.1 as published moved it 4.736 m on a half-space and 3.845 m
+/// on a box: its per-tangent solve gave the Y tangent, whose effective mass is rounding
+/// noise, the whole friction cone (vendor/README.md).
+#[test]
+fn a_planar_link_keeps_its_friction() {
+    use crate::physics::{Sets, World};
+    use rapier3d::prelude::*;
+    let (mu, g) = (0.5, 9.81);
+    for half_space in [true, false] {
+        let mut sets = Sets::new();
+        let floor = sets.bodies.insert(RigidBodyBuilder::fixed());
+        let shape = if half_space {
+            ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z))
+        } else {
+            ColliderBuilder::cuboid(500.0, 500.0, 0.5).translation(Vector::new(0.0, 0.0, -0.5))
+        };
+        sets.colliders
+            .insert_with_parent(shape.friction(mu), floor, &mut sets.bodies);
+        let dynamic = || {
+            RigidBodyBuilder::dynamic()
+                .can_sleep(false)
+                .translation(Vector::new(0.0, 0.0, 0.1))
+        };
+        let anchor = sets.bodies.insert(RigidBodyBuilder::fixed());
+        let slide_x = sets.bodies.insert(dynamic().additional_mass(1e-3));
+        let slide_z = sets.bodies.insert(dynamic().additional_mass(1e-3));
+        let link = sets.bodies.insert(dynamic());
+        let capsule = ColliderBuilder::capsule_x(0.1, 0.05)
+            .density(1000.0)
+            .friction(mu);
+        sets.colliders
+            .insert_with_parent(capsule, link, &mut sets.bodies);
+        let slide = |axis| {
+            PrismaticJointBuilder::new(axis)
+                .contacts_enabled(false)
+                .build()
+        };
+        let hinge = RevoluteJointBuilder::new(Vector::Y).contacts_enabled(false);
+        let chain: [(_, _, GenericJoint); 3] = [
+            (anchor, slide_x, slide(Vector::X).into()),
+            (slide_x, slide_z, slide(Vector::Z).into()),
+            (slide_z, link, hinge.build().into()),
+        ];
+        for (parent, child, joint) in chain {
+            sets.multibody_joints
+                .insert(parent, child, joint, true)
+                .unwrap();
+        }
+        let params = IntegrationParameters {
+            dt: 0.01,
+            ..IntegrationParameters::default()
+        };
+        let mut world = World::new(sets, params, Vector::new(0.0, 0.0, -g));
+        for _ in 0..50 {
+            world.step();
+        }
+        let mass = world.sets.bodies[link].mass();
+        let x0 = world.sets.bodies[link].translation().x;
+        for _ in 0..100 {
+            let body = &mut world.sets.bodies[link];
+            body.reset_forces(true);
+            body.add_force(Vector::new(2.0 * mu * mass * g, 0.0, 0.0), true);
+            world.step();
+        }
+        let moved = world.sets.bodies[link].translation().x - x0;
+        let want = 0.5 * mu * g;
+        assert!(
+            (moved - want).abs() < 0.01 * want,
+            "half-space {half_space}: moved {moved} m, {want} m with friction"
+        );
+    }
+}

@@ -239,29 +239,36 @@ fn merged_welds_move_as_the_welded_robot() {
 
 /// The contact force on a merged leg is its own MJCF body's row: the tripod standing on its
 /// three welded legs has the torso's row at zero and each leg's pushing up, together
-/// carrying its weight, as when the legs are links of their own.
+/// carrying its weight, as when the legs are links of their own. The rows are averaged over
+/// 80 steps at rest: with the legs as links, their normal impulses rise to 107 % of the
+/// weight for about 10 steps (steps 36–50, the torso still to 1e-4 m) and go back.
 #[test]
 fn a_merged_body_keeps_its_contact_force_row() {
     for merge in [true, false] {
         let mut env = tripod(merge, "", "torso");
         env.reset_to(&vec![0.0; env.nq], &vec![0.0; env.nv]);
-        let mut s = None;
-        for _ in 0..40 {
-            s = Some(env.step(&[0.0]).unwrap());
+        for _ in 0..30 {
+            env.step(&[0.0]).unwrap();
         }
-        let s = s.unwrap();
-        // Rows: torso, leg1, leg2, leg3, tail.
-        let cf = &s.obs[env.spec().obs_dim - 30..];
+        let window = 80;
+        let mut up = vec![0.0f32; 3];
+        for _ in 0..window {
+            let s = env.step(&[0.0]).unwrap();
+            // Rows: torso, leg1, leg2, leg3, tail.
+            let cf = &s.obs[env.spec().obs_dim - 30..];
+            assert!(
+                cf[..6].iter().all(|&f| f == 0.0),
+                "merge {merge}: torso {cf:?}"
+            );
+            assert!(
+                cf[24..].iter().all(|&f| f == 0.0),
+                "merge {merge}: tail {cf:?}"
+            );
+            for (b, u) in up.iter_mut().enumerate() {
+                *u += cf[6 * (b + 1) + 5] / window as f32;
+            }
+        }
         let weight = env.total_mass() * 9.81;
-        assert!(
-            cf[..6].iter().all(|&f| f == 0.0),
-            "merge {merge}: torso {cf:?}"
-        );
-        assert!(
-            cf[24..].iter().all(|&f| f == 0.0),
-            "merge {merge}: tail {cf:?}"
-        );
-        let up: Vec<f32> = (1..4).map(|b| cf[6 * b + 5]).collect();
         assert!(
             up.iter().all(|&f| f > 0.1 * weight),
             "merge {merge}: {up:?}"
