@@ -241,7 +241,7 @@ fn merged_welds_move_as_the_welded_robot() {
 /// three welded legs has the torso's row at zero and each leg's pushing up, together
 /// carrying its weight, as when the legs are links of their own. The rows are averaged over
 /// 80 steps at rest: with the legs as links, their normal impulses rise to 107 % of the
-/// weight for about 10 steps (steps 36–50, the torso still to 1e-4 m) and go back.
+/// weight for about steps 36–50 while the torso moves less than 1e-4 m, then go back.
 #[test]
 fn a_merged_body_keeps_its_contact_force_row() {
     for merge in [true, false] {
