@@ -4,9 +4,13 @@
 # Both create the git-ignored .venv with PyTorch's libtorch when it is missing.
 
 TORCH_VERSION := 2.13.0
+# The `mujoco` wheel carries MuJoCo's C library, which sqt-envs links through mujoco-rs
+# (`--physics mujoco`); mujoco-rs 7.0.0+mj-3.17.0 is built for exactly this version.
+MUJOCO_VERSION := 3.17.0
 VENV := .venv
-# numpy: scripts/td3_reference.py, which learner/tests/pytorch_parity.rs runs.
-TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)-numpy
+# numpy: scripts/td3_reference.py, which learner/tests/pytorch_parity.rs runs. gymnasium: the
+# MuJoCo parity tests (envs/tests/mujoco_gymnasium_parity.rs) and scripts/gym_env_speed.py.
+TORCH_STAMP := $(VENV)/.torch-$(TORCH_VERSION)-mujoco-$(MUJOCO_VERSION)-numpy-gymnasium
 
 # tch's build script finds libtorch through the venv's python (LIBTORCH_USE_PYTORCH);
 # .cargo/config.toml sets the rpath to .venv/torch-lib so binaries need no LD_LIBRARY_PATH.
@@ -21,10 +25,16 @@ RUN_ARGS ?=
 
 venv: $(TORCH_STAMP)
 
+# mujoco-rs links `libmujoco.so` from MUJOCO_DYNAMIC_LINK_DIR (.cargo/config.toml); the wheel
+# ships only the versioned file, which is also the library's soname: `.venv/mujoco-lib` holds both
+# names.
 $(TORCH_STAMP):
 	python3 -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check torch==$(TORCH_VERSION) numpy
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check torch==$(TORCH_VERSION) mujoco==$(MUJOCO_VERSION) numpy "gymnasium[mujoco]==1.4.0"
 	ln -sfn "$$($(VENV)/bin/python -c 'import os, torch; print(os.path.relpath(os.path.join(os.path.dirname(torch.__file__), "lib"), "$(VENV)"))')" $(VENV)/torch-lib
+	mkdir -p $(VENV)/mujoco-lib
+	ln -sfn "$$($(VENV)/bin/python -c 'import os, mujoco; print(os.path.relpath(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so.$(MUJOCO_VERSION)"), "$(VENV)/mujoco-lib"))')" $(VENV)/mujoco-lib/libmujoco.so.$(MUJOCO_VERSION)
+	ln -sfn libmujoco.so.$(MUJOCO_VERSION) $(VENV)/mujoco-lib/libmujoco.so
 	touch $@
 
 build: $(TORCH_STAMP)

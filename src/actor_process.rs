@@ -32,7 +32,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
             config.actors - 1
         );
     }
-    let spec = make_env(&config.env)?.spec().clone();
+    let spec = make_env(&config.env, config.physics)?.spec().clone();
     let settings = ActorSettings {
         first_episode: args.first_episode,
         first_env_step: args.first_env_step,

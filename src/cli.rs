@@ -49,6 +49,9 @@ pub struct EnvCheckArgs {
     /// A registered task, or `mjcf:PATH` for a task file.
     #[arg(long)]
     pub env: String,
+    /// Physics engine: `rapier` or `mujoco`.
+    #[arg(long, value_enum, default_value_t = sqt_common::PhysicsEngine::Rapier)]
+    pub physics: sqt_common::PhysicsEngine,
     /// `random` (uniform over the action box) or `zero`.
     #[arg(long, default_value = "random")]
     pub policy: String,

@@ -15,7 +15,7 @@ pub fn env_check(args: &EnvCheckArgs) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes 0: run at least one episode");
     }
-    let report = check_env(&args.env, policy, args.episodes, args.seed)?;
+    let report = check_env(&args.env, args.physics, policy, args.episodes, args.seed)?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

@@ -22,7 +22,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     if let Some(e) = passed_over {
         eprintln!("warning: {e}; evaluating {}", path.display());
     }
-    let mut env = make_env(&config.env)?;
+    let mut env = make_env(&config.env, config.physics)?;
     let spec = env.spec().clone();
     let mut agent = build_agent(&config, spec.obs_dim, spec.act_dim)?;
     agent

@@ -492,7 +492,7 @@ impl RunRecorder {
         let policy = PolicyNet::new(layout.clone(), vec![0.0; layout.num_params()])?;
         Ok(RunRecorder {
             recorder: Recorder::create(path)?,
-            env: make_env(&config.env)?,
+            env: make_env(&config.env, config.physics)?,
             policy,
             seed: config.seed,
             started: Instant::now(),

@@ -34,7 +34,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         force: args.force,
     };
     let (config, run) = RunDir::open_for_training(&request, |config| resolve(config).map(drop))?;
-    let spec = make_env(&config.env)?.spec().clone();
+    let spec = make_env(&config.env, config.physics)?.spec().clone();
     println!(
         "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, {}, run dir {}",
         config.algo,
@@ -73,7 +73,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
 /// Validates `config`, resolves its start-up steps from the env, and returns the env's spec.
 pub(crate) fn resolve(config: &mut RunConfig) -> Result<EnvSpec> {
     config.validate()?;
-    let spec = make_env(&config.env)?.spec().clone();
+    let spec = make_env(&config.env, config.physics)?.spec().clone();
     config.start_steps = Some(config.resolved_start_steps(spec.default_start_steps));
     Ok(spec)
 }

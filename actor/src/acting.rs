@@ -8,7 +8,7 @@ use rand_distr::{Distribution, Normal};
 use sqt_common::transport::{ActorTransport, LentBatch, PeerWait, TransportError};
 use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
-    PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig,
+    PhysicsEngine, PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig,
 };
 use sqt_envs::{make_env, Env, MakeEnvError, StepError, VecEnv, VecEnvError};
 
@@ -27,6 +27,8 @@ pub struct ActorSettings {
     pub restart: u64,
     /// Task name.
     pub env: String,
+    /// Physics engine of the task.
+    pub physics: PhysicsEngine,
     /// Envs stepped together, each with its own seed stream (`envs_per_actor`, default 1).
     pub envs_per_actor: usize,
     /// Run seed.
@@ -59,6 +61,7 @@ impl ActorSettings {
             actor_id,
             restart,
             env: config.env.clone(),
+            physics: config.physics,
             envs_per_actor: config.envs_per_actor,
             seed: config.seed,
             exploration_noise: config.exploration_noise,
@@ -182,8 +185,8 @@ struct Actor<'t, T> {
 
 impl<'t, T: ActorTransport> Actor<'t, T> {
     fn new(transport: &'t mut T, settings: &'t ActorSettings) -> Result<Self, ActorError> {
-        let envs = VecEnv::new(&settings.env, settings.envs_per_actor)?;
-        let eval_env = make_env(&settings.env)?;
+        let envs = VecEnv::new(&settings.env, settings.physics, settings.envs_per_actor)?;
+        let eval_env = make_env(&settings.env, settings.physics)?;
         let spec = envs.spec().clone();
         let id = settings.actor_id;
         let first = PeerWait::run(settings.peer_timeout, |slice| {
@@ -586,7 +589,10 @@ mod tests {
         JoinHandle<Result<ActorStats, ActorError>>,
         EnvSpec,
     ) {
-        let spec = make_env("pendulum").unwrap().spec().clone();
+        let spec = make_env("pendulum", PhysicsEngine::Rapier)
+            .unwrap()
+            .spec()
+            .clone();
         let settings = ActorSettings::from_config(config, &spec, 0, 0);
         let (mut learner, mut actors) = in_process(1);
         let layout = &settings.policy_layout;
@@ -681,7 +687,7 @@ mod tests {
             act_dim: spec.act_dim,
         };
         let reset_obs = |env: u64, episode: u64| {
-            make_env("pendulum")
+            make_env("pendulum", PhysicsEngine::Rapier)
                 .unwrap()
                 .reset(derive_seed(0, &[EPISODE_SEED_STREAM, 0, env, 0, episode]))
         };

@@ -126,6 +126,26 @@ impl std::fmt::Display for ClipOrder {
     }
 }
 
+/// The physics engine of the locomotion tasks (`--physics`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PhysicsEngine {
+    /// rapier3d multibodies, with stand-ins for MuJoCo's solver calibrated on random-policy
+    /// statistics (the task file's `[physics]`).
+    Rapier,
+    /// MuJoCo 3.17 itself: the task is Gymnasium v5's, step for step.
+    Mujoco,
+}
+
+impl std::fmt::Display for PhysicsEngine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PhysicsEngine::Rapier => "rapier",
+            PhysicsEngine::Mujoco => "mujoco",
+        })
+    }
+}
+
 /// Number format of the learner's matrix products (`--precision`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -211,6 +231,8 @@ run_config! {
     // ---- run ----
     /// Task name from the env registry (default `pendulum`).
     env: String = "pendulum".to_owned();
+    /// Physics engine of the locomotion tasks: `rapier` or `mujoco` (default `rapier`).
+    physics: PhysicsEngine = PhysicsEngine::Rapier;
     /// Learning algorithm: `ddpg`, `td3`, `td7`, `sqt-td3` or `sqt-td7` (default `td3`).
     algo: Algo = Algo::Td3;
     /// Total env steps of the run (default 20,000: enough for TD3 on `pendulum`).

@@ -14,8 +14,8 @@ pub mod transport;
 mod wire;
 
 pub use config::{
-    Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, Precision, RunConfig,
-    RunConfigOverrides,
+    Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, PhysicsEngine,
+    Precision, RunConfig, RunConfigOverrides,
 };
 pub use config_diff::{config_changes, ConfigChange, RESUMABLE_FIELDS};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};

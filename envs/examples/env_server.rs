@@ -5,7 +5,8 @@
 //!
 //! ```text
 //! cargo build --release -p sqt-envs --example env_server
-//! target/release/examples/env_server hopper
+//! target/release/examples/env_server hopper          # rapier
+//! target/release/examples/env_server hopper mujoco   # MuJoCo
 //! ```
 //!
 //! One command per line, one answer per line, comma separated, flushed at once:
@@ -22,10 +23,11 @@ use std::process::ExitCode;
 mod common;
 
 use common::{join_csv, parse_action};
+use sqt_common::PhysicsEngine;
 use sqt_envs::make_env;
 
-fn serve(name: &str) -> Result<(), String> {
-    let mut env = make_env(name).map_err(|e| e.to_string())?;
+fn serve(name: &str, physics: PhysicsEngine) -> Result<(), String> {
+    let mut env = make_env(name, physics).map_err(|e| e.to_string())?;
     let spec = env.spec().clone();
     let mut out = std::io::stdout().lock();
     let mut answer = |line: String| {
@@ -68,11 +70,18 @@ fn serve(name: &str) -> Result<(), String> {
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let [name] = args.as_slice() else {
-        eprintln!("usage: env_server ENV  (commands on stdin: `reset SEED` or an action)");
-        return ExitCode::from(2);
+    let usage = "usage: env_server ENV [rapier|mujoco]  (commands on stdin: `reset SEED` or an \
+                 action)";
+    let (name, physics) = match args.as_slice() {
+        [name] => (name, PhysicsEngine::Rapier),
+        [name, p] if p == "rapier" => (name, PhysicsEngine::Rapier),
+        [name, p] if p == "mujoco" => (name, PhysicsEngine::Mujoco),
+        _ => {
+            eprintln!("{usage}");
+            return ExitCode::from(2);
+        }
     };
-    match serve(name) {
+    match serve(name, physics) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("env_server: {e}");

@@ -4,12 +4,15 @@
      Each leg's first segment is welded to the torso. -->
 <mujoco model="sqt-ant">
   <compiler angle="degree" inertiafromgeom="true"/>
-  <option timestep="0.01"/>
+  <option integrator="RK4" timestep="0.01"/>
   <default>
     <joint limited="true" damping="1" armature="1"/>
-    <geom type="capsule" size="0.08" contype="1" conaffinity="0" density="5" friction="1" margin="0.01"/>
+    <geom type="capsule" size="0.08" contype="1" conaffinity="0" condim="3" density="5" friction="1 0.5 0.5" margin="0.01"/>
   </default>
   <worldbody>
+    <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no
+         collider for a plane). -->
+    <geom name="floor" type="plane" size="40 40 40" conaffinity="1"/>
     <body name="torso" pos="0 0 0.75">
       <joint name="root" type="free" limited="false" damping="0" armature="0"/>
       <geom name="torso_geom" type="sphere" size="0.25"/>

@@ -6,10 +6,13 @@
   <compiler angle="radian" inertiafromgeom="true" settotalmass="14"/>
   <option timestep="0.01"/>
   <default>
-    <joint limited="true" armature="0.1"/>
-    <geom type="capsule" contype="1" conaffinity="0" friction="0.4" size="0.046"/>
+    <joint limited="true" armature="0.1" solimplimit="0 .8 .03" solreflimit=".02 1"/>
+    <geom type="capsule" contype="1" conaffinity="0" condim="3" friction="0.4 0.1 0.1" size="0.046" solimp="0.0 0.8 0.01" solref="0.02 1"/>
   </default>
   <worldbody>
+    <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no
+         collider for a plane). -->
+    <geom name="floor" type="plane" size="40 40 40" conaffinity="1"/>
     <body name="torso" pos="0 0 0.7">
       <joint name="rootx" type="slide" axis="1 0 0" limited="false" damping="0" armature="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" limited="false" damping="0" armature="0"/>

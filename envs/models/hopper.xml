@@ -3,12 +3,15 @@
      three hinges about -y with damping 1 and armature 1, motors of gear 200). -->
 <mujoco model="sqt-hopper">
   <compiler angle="degree" inertiafromgeom="true"/>
-  <option timestep="0.002"/>
+  <option integrator="RK4" timestep="0.002"/>
   <default>
     <joint limited="true" damping="1" armature="1"/>
-    <geom type="capsule" contype="1" conaffinity="1" density="1000" friction="0.9"/>
+    <geom type="capsule" contype="1" conaffinity="1" condim="1" density="1000" friction="0.9" solimp=".8 .8 .01" solref=".02 1"/>
   </default>
   <worldbody>
+    <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no
+         collider for a plane). -->
+    <geom name="floor" type="plane" size="20 20 .125" condim="3" friction="1"/>
     <body name="torso" pos="0 0 1.25">
       <joint name="rootx" type="slide" axis="1 0 0" pos="0 0 -1.25" limited="false" damping="0" armature="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" pos="0 0 -1.25" ref="1.25" limited="false" damping="0" armature="0"/>

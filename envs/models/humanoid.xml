@@ -7,13 +7,16 @@
      Left out: Gymnasium's two fixed tendons (hip_y + knee), used only for its `info`. -->
 <mujoco model="sqt-humanoid">
   <compiler angle="degree" inertiafromgeom="true"/>
-  <option timestep="0.003"/>
+  <option integrator="RK4" iterations="50" solver="PGS" timestep="0.003"/>
   <default>
     <joint type="hinge" limited="true" damping="1" armature="1"/>
     <geom type="capsule" contype="1" conaffinity="1" condim="1" density="1000" friction="1" margin="0.001"/>
     <motor ctrllimited="true" ctrlrange="-0.4 0.4"/>
   </default>
   <worldbody>
+    <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no
+         collider for a plane). -->
+    <geom name="floor" type="plane" size="20 20 0.125" condim="3" friction="1 .1 .1"/>
     <!-- The torso frame starts 1.4 m up; the episode ends once it leaves z in (1, 2). -->
     <body name="torso" pos="0 0 1.4">
       <joint name="root" type="free" limited="false" damping="0" armature="0" stiffness="0"/>

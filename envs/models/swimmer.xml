@@ -5,7 +5,7 @@
      <option density viscosity>. -->
 <mujoco model="sqt-swimmer">
   <compiler angle="degree" inertiafromgeom="true"/>
-  <option timestep="0.01"/>
+  <option integrator="RK4" timestep="0.01"/>
   <default>
     <joint armature="0.1"/>
     <geom type="capsule" contype="0" conaffinity="0" density="1000" size="0.1"/>

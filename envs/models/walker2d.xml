@@ -4,12 +4,15 @@
      self-collision). -->
 <mujoco model="sqt-walker2d">
   <compiler angle="degree" inertiafromgeom="true"/>
-  <option timestep="0.002"/>
+  <option integrator="RK4" timestep="0.002"/>
   <default>
     <joint limited="true" damping="0.1" armature="0.01"/>
-    <geom type="capsule" contype="1" conaffinity="0" density="1000" friction="0.7"/>
+    <geom type="capsule" contype="1" conaffinity="0" condim="3" density="1000" friction="0.7 0.1 0.1"/>
   </default>
   <worldbody>
+    <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no
+         collider for a plane). -->
+    <geom name="floor" type="plane" size="40 40 40" conaffinity="1"/>
     <body name="torso" pos="0 0 1.25">
       <joint name="rootx" type="slide" axis="1 0 0" pos="0 0 -1.25" limited="false" damping="0" armature="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" pos="0 0 -1.25" ref="1.25" limited="false" damping="0" armature="0"/>

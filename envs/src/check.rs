@@ -7,6 +7,9 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use sqt_common::PhysicsEngine;
+
+use crate::locomotion::mujoco::MujocoLocomotion;
 use crate::{make_env, Env, Locomotion, MakeEnvError, MJCF_PREFIX};
 
 /// Which actions the check takes.
@@ -60,16 +63,30 @@ pub struct CheckReport {
 }
 
 /// Runs `episodes` episodes of `policy` on the task `name` (a registered name or
-/// `mjcf:PATH`): episode `i` resets with seed `seed + i`, random actions come from `seed`.
+/// `mjcf:PATH`) on `physics`: episode `i` resets with seed `seed + i`, random actions come
+/// from `seed`.
 ///
 /// # Errors
 /// [`MakeEnvError`] if the task cannot be built.
 pub fn check_env(
     name: &str,
+    physics: PhysicsEngine,
     policy: CheckPolicy,
     episodes: usize,
     seed: u64,
 ) -> Result<CheckReport, MakeEnvError> {
+    if physics == PhysicsEngine::Mujoco {
+        let mut env = match name.strip_prefix(MJCF_PREFIX) {
+            Some(path) => MujocoLocomotion::from_task_file(std::path::Path::new(path))?,
+            None => match MujocoLocomotion::builtin(name) {
+                Some(env) => env,
+                None => return Err(make_env(name, physics).err().expect("not on MuJoCo")),
+            },
+        };
+        return Ok(run(&mut env, policy, episodes, seed, |e| {
+            Some(e.torso_up_z() < 0.0)
+        }));
+    }
     let builtin = Locomotion::builtin(name);
     let is_locomotion = builtin.is_some() || name.starts_with(MJCF_PREFIX);
     if is_locomotion {
@@ -81,7 +98,7 @@ pub fn check_env(
             Some(e.torso_up_z() < 0.0)
         }))
     } else {
-        let mut env = make_env(name)?;
+        let mut env = make_env(name, physics)?;
         Ok(run(env.as_mut(), policy, episodes, seed, |_| None))
     }
 }

@@ -1,4 +1,4 @@
-//! sqt-envs: continuous-control tasks simulated with rapier3d multibody joints, behind one
+//! sqt-envs: continuous-control tasks simulated with rapier3d multibody joints or MuJoCo, behind one
 //! [`Env`] trait, and a registry that builds them by name.
 #![warn(missing_docs)]
 
@@ -15,6 +15,7 @@ mod vec_env;
 
 pub use env::{check_action, BodyPose, BodyShape, Env, Step, StepError};
 pub use inverted_pendulum::InvertedPendulum;
+pub use locomotion::mujoco::MujocoLocomotion;
 pub use locomotion::{Locomotion, TaskFile, TaskFileError};
 pub use pendulum::Pendulum;
 pub use registry::{make_env, MakeEnvError, UnknownEnv, ENV_NAMES, MJCF_PREFIX};

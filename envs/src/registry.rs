@@ -2,6 +2,9 @@
 
 use std::path::Path;
 
+use sqt_common::PhysicsEngine;
+
+use crate::locomotion::mujoco::MujocoLocomotion;
 use crate::locomotion::{Locomotion, TaskFileError};
 use crate::{Env, InvertedPendulum, Pendulum};
 
@@ -37,14 +40,24 @@ pub enum MakeEnvError {
     /// `mjcf:PATH`: the task file or its model cannot be used.
     #[error(transparent)]
     TaskFile(#[from] TaskFileError),
+    /// The task exists only on rapier.
+    #[error("`{name}` has no MuJoCo model: `--physics mujoco` runs the locomotion tasks ({}) and mjcf:PATH task files; run `{name}` with `--physics rapier`", crate::locomotion::builtin_names().collect::<Vec<_>>().join(", "))]
+    NotOnMujoco {
+        /// The task asked for.
+        name: String,
+    },
 }
 
-/// Builds the task called `name`, or the task of the task file `PATH` for `mjcf:PATH`.
+/// Builds the task called `name`, or the task of the task file `PATH` for `mjcf:PATH`, on
+/// the physics engine `physics`.
 ///
 /// # Errors
 /// [`MakeEnvError::Unknown`] if no task has that name, [`MakeEnvError::TaskFile`] if a task
-/// file cannot be used.
-pub fn make_env(name: &str) -> Result<Box<dyn Env>, MakeEnvError> {
+/// file cannot be used, [`MakeEnvError::NotOnMujoco`] for a task that only rapier runs.
+pub fn make_env(name: &str, physics: PhysicsEngine) -> Result<Box<dyn Env>, MakeEnvError> {
+    if physics == PhysicsEngine::Mujoco {
+        return make_mujoco_env(name);
+    }
     if let Some(path) = name.strip_prefix(MJCF_PREFIX) {
         return Ok(Box::new(Locomotion::from_task_file(Path::new(path))?));
     }
@@ -58,5 +71,21 @@ pub fn make_env(name: &str) -> Result<Box<dyn Env>, MakeEnvError> {
             }
             .into()),
         },
+    }
+}
+
+fn make_mujoco_env(name: &str) -> Result<Box<dyn Env>, MakeEnvError> {
+    if let Some(path) = name.strip_prefix(MJCF_PREFIX) {
+        return Ok(Box::new(MujocoLocomotion::from_task_file(Path::new(path))?));
+    }
+    match MujocoLocomotion::builtin(name) {
+        Some(env) => Ok(Box::new(env)),
+        None if ENV_NAMES.contains(&name) => Err(MakeEnvError::NotOnMujoco {
+            name: name.to_owned(),
+        }),
+        None => Err(UnknownEnv {
+            name: name.to_owned(),
+        }
+        .into()),
     }
 }

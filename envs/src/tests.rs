@@ -3,6 +3,8 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use sqt_common::PhysicsEngine;
+
 use crate::{make_env, Env, Step, StepError, ENV_NAMES};
 
 fn random_action(env: &dyn Env, rng: &mut ChaCha8Rng) -> Vec<f32> {
@@ -49,7 +51,7 @@ fn bits(steps: &[Step]) -> Vec<u32> {
 
 #[test]
 fn specs_have_the_gymnasium_dims_and_bounds() {
-    let p = make_env("pendulum").unwrap();
+    let p = make_env("pendulum", PhysicsEngine::Rapier).unwrap();
     let s = p.spec();
     assert_eq!((s.name.as_str(), s.obs_dim, s.act_dim), ("pendulum", 3, 1));
     assert_eq!(
@@ -61,7 +63,7 @@ fn specs_have_the_gymnasium_dims_and_bounds() {
         (200, 0.05, 1000)
     );
 
-    let ip = make_env("inverted-pendulum").unwrap();
+    let ip = make_env("inverted-pendulum", PhysicsEngine::Rapier).unwrap();
     let s = ip.spec();
     assert_eq!(
         (s.name.as_str(), s.obs_dim, s.act_dim),
@@ -75,7 +77,7 @@ fn specs_have_the_gymnasium_dims_and_bounds() {
     assert!((s.dt - 0.04).abs() < 1e-7, "{}", s.dt);
 
     for name in ENV_NAMES {
-        let mut env = make_env(name).unwrap();
+        let mut env = make_env(name, PhysicsEngine::Rapier).unwrap();
         assert_eq!(env.spec().name, *name);
         assert_eq!(env.reset(0).len(), env.spec().obs_dim);
     }
@@ -83,7 +85,9 @@ fn specs_have_the_gymnasium_dims_and_bounds() {
 
 #[test]
 fn unknown_env_lists_the_known_ones() {
-    let err = make_env("hoppr").err().expect("hoppr is not registered");
+    let err = make_env("hoppr", PhysicsEngine::Rapier)
+        .err()
+        .expect("hoppr is not registered");
     let crate::MakeEnvError::Unknown(unknown) = &err else {
         panic!("{err:?}");
     };
@@ -101,7 +105,7 @@ fn unknown_env_lists_the_known_ones() {
 fn envs_are_send() {
     fn assert_send<T: Send>(_: &T) {}
     for name in ENV_NAMES {
-        let env = make_env(name).unwrap();
+        let env = make_env(name, PhysicsEngine::Rapier).unwrap();
         assert_send(&env);
         // And really usable from another thread.
         let len = std::thread::spawn(move || {
@@ -117,8 +121,8 @@ fn envs_are_send() {
 #[test]
 fn same_seed_is_bit_identical_and_seeds_differ() {
     for name in ENV_NAMES {
-        let mut a = make_env(name).unwrap();
-        let mut b = make_env(name).unwrap();
+        let mut a = make_env(name, PhysicsEngine::Rapier).unwrap();
+        let mut b = make_env(name, PhysicsEngine::Rapier).unwrap();
         let max = a.spec().max_episode_steps as usize;
         // `a` runs another episode first: a reset must not depend on history.
         rollout(a.as_mut(), 77, 5, max);
@@ -147,7 +151,7 @@ fn same_seed_is_bit_identical_and_seeds_differ() {
 #[test]
 fn no_nan_over_20k_random_steps() {
     for name in ENV_NAMES {
-        let mut env = make_env(name).unwrap();
+        let mut env = make_env(name, PhysicsEngine::Rapier).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut seed = 0;
         let mut obs = env.reset(seed);
@@ -179,8 +183,8 @@ fn no_nan_over_20k_random_steps() {
 #[test]
 fn bad_actions_are_refused_and_leave_state_alone() {
     for name in ENV_NAMES {
-        let mut a = make_env(name).unwrap();
-        let mut b = make_env(name).unwrap();
+        let mut a = make_env(name, PhysicsEngine::Rapier).unwrap();
+        let mut b = make_env(name, PhysicsEngine::Rapier).unwrap();
         let n = a.spec().act_dim;
         assert_eq!(a.reset(3), b.reset(3));
 
@@ -228,7 +232,7 @@ fn bad_actions_are_refused_and_leave_state_alone() {
 #[test]
 fn stepping_needs_a_live_episode() {
     for name in ENV_NAMES {
-        let mut env = make_env(name).unwrap();
+        let mut env = make_env(name, PhysicsEngine::Rapier).unwrap();
         let zero = vec![0.0; env.spec().act_dim];
         let err = env.step(&zero).unwrap_err();
         assert!(matches!(err, StepError::NeedsReset { .. }), "{err:?}");
@@ -240,7 +244,7 @@ fn stepping_needs_a_live_episode() {
 
 #[test]
 fn pendulum_truncates_at_200_and_never_terminates() {
-    let mut env = make_env("pendulum").unwrap();
+    let mut env = make_env("pendulum", PhysicsEngine::Rapier).unwrap();
     for seed in 0..3 {
         let steps = rollout(env.as_mut(), seed, seed, 1000);
         assert_eq!(steps.len(), 201, "reset obs + 200 steps");
@@ -260,7 +264,7 @@ fn pendulum_truncates_at_200_and_never_terminates() {
 #[test]
 fn inverted_pendulum_truncates_at_1000_when_balanced() {
     // A hand-tuned PD balancer keeps the pole up for the whole episode.
-    let mut env = make_env("inverted-pendulum").unwrap();
+    let mut env = make_env("inverted-pendulum", PhysicsEngine::Rapier).unwrap();
     let mut obs = env.reset(0);
     for t in 1..=1000 {
         let a = (10.0 * obs[1] + 2.0 * obs[3] + 0.5 * obs[0] + 1.0 * obs[2]).clamp(-3.0, 3.0);
@@ -314,7 +318,7 @@ fn pendulum_rod_pose_follows_the_angle() {
 
 #[test]
 fn inverted_pendulum_poses_match_the_observation() {
-    let mut env = make_env("inverted-pendulum").unwrap();
+    let mut env = make_env("inverted-pendulum", PhysicsEngine::Rapier).unwrap();
     let mut obs = env.reset(3);
     for _ in 0..5 {
         obs = env.step(&[0.2]).unwrap().obs;

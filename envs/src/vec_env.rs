@@ -6,7 +6,7 @@
 //! thread: parallelism comes from running several actors, not from rapier's `parallel`
 //! feature (environments.md §1.8).
 
-use sqt_common::EnvSpec;
+use sqt_common::{EnvSpec, PhysicsEngine};
 
 use crate::{check_action, make_env, Env, MakeEnvError, Step, StepError};
 
@@ -30,16 +30,17 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// Builds `n` envs of the task `name` (as [`make_env`] names it). None is reset yet.
+    /// Builds `n` envs of the task `name` (as [`make_env`] names it) on `physics`. None is
+    /// reset yet.
     ///
     /// # Errors
     /// [`VecEnvError::Make`] if the task cannot be built, [`VecEnvError::Empty`] for `n = 0`.
-    pub fn new(name: &str, n: usize) -> Result<Self, VecEnvError> {
+    pub fn new(name: &str, physics: PhysicsEngine, n: usize) -> Result<Self, VecEnvError> {
         if n == 0 {
             return Err(VecEnvError::Empty);
         }
         let envs = (0..n)
-            .map(|_| make_env(name))
+            .map(|_| make_env(name, physics))
             .collect::<Result<Vec<_>, _>>()?;
         let spec = envs[0].spec().clone();
         Ok(Self {
@@ -141,8 +142,10 @@ mod tests {
 
     #[test]
     fn steps_like_separate_envs_each_with_its_own_seed() {
-        let mut v = VecEnv::new("hopper", 3).unwrap();
-        let mut solo: Vec<_> = (0..3).map(|_| make_env("hopper").unwrap()).collect();
+        let mut v = VecEnv::new("hopper", PhysicsEngine::Rapier, 3).unwrap();
+        let mut solo: Vec<_> = (0..3)
+            .map(|_| make_env("hopper", PhysicsEngine::Rapier).unwrap())
+            .collect();
         for (i, env) in solo.iter_mut().enumerate() {
             let first = v.reset(i, 10 + i as u64).to_vec();
             assert_eq!(first, env.reset(10 + i as u64));
@@ -165,9 +168,15 @@ mod tests {
 
     #[test]
     fn refuses_bad_input_without_stepping_any_env() {
-        assert!(matches!(VecEnv::new("hopper", 0), Err(VecEnvError::Empty)));
-        assert!(matches!(VecEnv::new("hoppr", 2), Err(VecEnvError::Make(_))));
-        let mut v = VecEnv::new("pendulum", 2).unwrap();
+        assert!(matches!(
+            VecEnv::new("hopper", PhysicsEngine::Rapier, 0),
+            Err(VecEnvError::Empty)
+        ));
+        assert!(matches!(
+            VecEnv::new("hoppr", PhysicsEngine::Rapier, 2),
+            Err(VecEnvError::Make(_))
+        ));
+        let mut v = VecEnv::new("pendulum", PhysicsEngine::Rapier, 2).unwrap();
         assert!(matches!(
             v.step(&[0.0, 0.0]),
             Err(StepError::NeedsReset { .. })

@@ -39,7 +39,7 @@ fn env_server_serves_the_registry_env_step_for_step() {
         stdout.read_line(&mut line).unwrap();
         floats(&line)
     };
-    let mut env = make_env("hopper").unwrap();
+    let mut env = make_env("hopper", sqt_common::PhysicsEngine::Rapier).unwrap();
     let spec = env.spec().clone();
 
     // Before any command: obs_dim, act_dim, the action bounds.

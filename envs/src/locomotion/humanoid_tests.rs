@@ -295,22 +295,38 @@ fn humanoid_reset_noise_is_uniform_001() {
     assert!(any);
 }
 
-/// Random-policy figures against MuJoCo 4.0.1 + Gymnasium 1.4 (environments.md §2.2:
-/// length 24.1, return 112.6); ours are pinned here and listed in the README.
+/// Random-policy and zero-action figures against the MuJoCo backend, live (random policy:
+/// length 24.4, return 114.1; no control: 40.2 steps); ours are pinned closer here and
+/// listed in docs/calibration.md.
 #[test]
 fn humanoid_random_policy_calibration_matches_mujoco() {
+    let mut mujoco = super::mujoco::MujocoLocomotion::builtin("humanoid").unwrap();
+    let m = super::mujoco_tests::mujoco_stats(&mut mujoco, CheckPolicy::Random, 200, 1000);
     let mut env = humanoid();
     let r = run(&mut env, CheckPolicy::Random, 200, 1000, |e| {
         Some(e.torso_up_z() < 0.0)
     });
-    eprintln!("{}", serde_json::to_string(&r).unwrap());
+    eprintln!(
+        "rapier {}\nmujoco {}",
+        serde_json::to_string(&r).unwrap(),
+        serde_json::to_string(&m).unwrap()
+    );
     let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference;
-    assert!(within(r.length.mean, 24.1, 0.2), "{r:?}");
-    assert!(within(r.r#return.mean, 112.6, 0.2), "{r:?}");
+    assert!(within(r.length.mean, m.length.mean, 0.2), "{r:?} vs {m:?}");
+    assert!(
+        within(r.r#return.mean, m.r#return.mean, 0.2),
+        "{r:?} vs {m:?}"
+    );
     // Ours, pinned closer so that a change to the physics settings shows: 24.3 / 112.8 (the
     // feet merged into the shins' links; kept as links: 24.2 / 112.9).
     assert!(within(r.length.mean, 24.3, 0.05), "{r:?}");
     assert!(within(r.r#return.mean, 112.8, 0.05), "{r:?}");
+    let m0 = super::mujoco_tests::mujoco_stats(&mut mujoco, CheckPolicy::Zero, 20, 1000);
+    let r0 = run(&mut env, CheckPolicy::Zero, 20, 1000, |_| None);
+    assert!(
+        within(r0.length.mean, m0.length.mean, 0.2),
+        "{r0:?} vs {m0:?}"
+    );
 }
 
 /// MuJoCo's parent filter: the pelvis's butt capsule overlaps both thighs and the lower
@@ -356,6 +372,8 @@ fn self_collisions_refuse_more_than_32_bodies() {
     let b = BUILTINS.iter().find(|b| b.name == "humanoid").unwrap();
     let mut task = TaskFile::parse(b.task, Path::new("humanoid.toml")).unwrap();
     task.healthy = None;
+    // The model's default timestep, which humanoid's own rapier steps do not fit.
+    (task.physics.timestep, task.physics.frame_skip) = (None, None);
     let err = Locomotion::from_mjcf_str(task, &xml, Path::new("."))
         .err()
         .expect("33 self-colliding bodies");
@@ -392,4 +410,23 @@ fn a_welded_foot_does_not_collide_with_its_thigh() {
             );
         }
     }
+}
+
+/// Rapier's own steps must add up to the task's env step: Humanoid's 2 × 0.0075 s are MuJoCo's
+/// 5 × 0.003 s; 3 × 0.0075 s would silently be another task.
+#[test]
+fn rapier_steps_must_keep_the_env_step() {
+    let b = BUILTINS.iter().find(|b| b.name == "humanoid").unwrap();
+    let mut task = TaskFile::parse(b.task, Path::new("humanoid.toml")).unwrap();
+    let env = Locomotion::from_mjcf_str(task.clone(), b.model, Path::new(".")).unwrap();
+    assert!((env.spec().dt - 0.015).abs() < 1e-7);
+    task.physics.frame_skip = Some(3);
+    let err = Locomotion::from_mjcf_str(task, b.model, Path::new("."))
+        .err()
+        .expect("3 × 0.0075 s is not 5 × 0.003 s")
+        .to_string();
+    assert!(
+        err.contains("[physics] frame_skip") && err.contains("0.015"),
+        "{err}"
+    );
 }

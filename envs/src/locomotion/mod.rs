@@ -38,6 +38,7 @@
 mod body_terms;
 mod compact;
 mod fluid;
+pub mod mujoco;
 mod parent_filter;
 mod task;
 
@@ -148,6 +149,42 @@ pub fn builtin_names() -> impl Iterator<Item = &'static str> {
     BUILTINS.iter().map(|b| b.name)
 }
 
+/// The built-in task `name`'s parsed task file and model text, or `None` if there is none.
+///
+/// # Panics
+/// If the embedded task file does not parse (a test loads every one).
+fn builtin_files(name: &str) -> Option<(TaskFile, &'static str)> {
+    let b = BUILTINS.iter().find(|b| b.name == name)?;
+    let path = PathBuf::from(format!("envs/models/{}.toml", b.name.replace('-', "_")));
+    let task = TaskFile::parse(b.task, &path).expect("embedded task file parses");
+    Some((task, b.model))
+}
+
+/// The reset noise of an episode drawn from `seed` alone: `nq` offsets of qpos and `nv`
+/// velocities, by the task's rule (both backends draw the same numbers).
+fn reset_noise(task: &TaskFile, nq: usize, nv: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let s = task.reset_qpos_noise;
+    let dq: Vec<f32> = (0..nq)
+        .map(|_| {
+            if s > 0.0 {
+                rng.random_range(-s..s)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let s = task.reset_qvel_noise;
+    let v: Vec<f32> = (0..nv)
+        .map(|_| match task.reset_qvel_noise_kind {
+            _ if s == 0.0 => 0.0,
+            Noise::Uniform => rng.random_range(-s..s),
+            Noise::Normal => s * rng.sample::<f32, _>(StandardNormal),
+        })
+        .collect();
+    (dq, v)
+}
+
 /// A locomotion task on a rapier multibody loaded from MJCF.
 pub struct Locomotion {
     spec: EnvSpec,
@@ -157,6 +194,8 @@ pub struct Locomotion {
     nq: usize,
     nv: usize,
     motors: Vec<Motor>,
+    /// Rapier physics steps per env step ([`Physics::frame_skip`], default the task's).
+    physics_steps: usize,
     /// The joint limits switched per physics step (empty with several substeps).
     limits: Vec<Limit>,
     /// Every body of the robot with mass, and its mass (centre of mass, fluid).
@@ -189,10 +228,8 @@ impl Locomotion {
     /// # Panics
     /// If an embedded model or task file is broken (a test loads every one).
     pub fn builtin(name: &str) -> Option<Self> {
-        let b = BUILTINS.iter().find(|b| b.name == name)?;
-        let path = PathBuf::from(format!("envs/models/{}.toml", b.name.replace('-', "_")));
-        let task = TaskFile::parse(b.task, &path).expect("embedded task file parses");
-        Some(Self::from_mjcf_str(task, b.model, Path::new(".")).expect("embedded model loads"))
+        let (task, model) = builtin_files(name)?;
+        Some(Self::from_mjcf_str(task, model, Path::new(".")).expect("embedded model loads"))
     }
 
     /// Builds the task of the task file at `path` (`--env mjcf:PATH`); its `model` is read
@@ -253,10 +290,21 @@ impl Locomotion {
             task.physics.merge_welded_bodies && task.fluid.is_none(),
             &task.torso,
         );
-        let timestep = task
-            .physics
-            .timestep
-            .unwrap_or(model.option.timestep as f32);
+        let model_timestep = model.option.timestep as f32;
+        let timestep = task.physics.timestep.unwrap_or(model_timestep);
+        let physics_steps = task.physics.frame_skip.unwrap_or(task.frame_skip);
+        let (env_dt, model_env_dt) = (
+            f64::from(timestep) * physics_steps as f64,
+            f64::from(model_timestep) * task.frame_skip as f64,
+        );
+        if physics_steps == 0 || (env_dt - model_env_dt).abs() > 1e-6 * model_env_dt {
+            return Err(mismatch(format!(
+                "[physics] timestep {timestep} × frame_skip {physics_steps} = {env_dt:.6} s per env \
+                 step, but the task's env step is {model_env_dt:.6} s (the model's timestep \
+                 {model_timestep} × frame_skip {}): set [physics] frame_skip so that both agree",
+                task.frame_skip
+            )));
+        }
         let torso_idx = *robot.body_name_to_idx.get(&task.torso).ok_or_else(|| {
             mismatch(format!(
                 "the model has no body `{}` (the task file's `torso`)",
@@ -607,7 +655,7 @@ impl Locomotion {
             action_low,
             action_high,
             max_episode_steps: task.max_episode_steps,
-            dt: timestep * task.frame_skip as f32,
+            dt: timestep * physics_steps as f32,
             default_start_steps: task.start_steps,
         };
         let motors_len = motors.len();
@@ -620,6 +668,7 @@ impl Locomotion {
             nq,
             nv,
             motors,
+            physics_steps,
             limits,
             massive,
             driven,
@@ -877,6 +926,7 @@ impl Locomotion {
         match self.task.forward {
             Forward::Qpos0 => self.qpos[0],
             Forward::Com => self.com().x,
+            Forward::Torso => self.world.sets.bodies[self.torso].translation().x,
         }
     }
 
@@ -1014,25 +1064,7 @@ impl Env for Locomotion {
     }
 
     fn reset(&mut self, seed: u64) -> Vec<f32> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let s = self.task.reset_qpos_noise;
-        let dq: Vec<f32> = (0..self.nq)
-            .map(|_| {
-                if s > 0.0 {
-                    rng.random_range(-s..s)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let s = self.task.reset_qvel_noise;
-        let v: Vec<f32> = (0..self.nv)
-            .map(|_| match self.task.reset_qvel_noise_kind {
-                _ if s == 0.0 => 0.0,
-                Noise::Uniform => rng.random_range(-s..s),
-                Noise::Normal => s * rng.sample::<f32, _>(StandardNormal),
-            })
-            .collect();
+        let (dq, v) = reset_noise(&self.task, self.nq, self.nv, seed);
         self.reset_to(&dq, &v)
     }
 
@@ -1065,7 +1097,7 @@ impl Env for Locomotion {
             .collect();
         let x_before = self.forward_x();
         self.ctrl.copy_from_slice(&ctrl);
-        for _ in 0..self.task.frame_skip {
+        for _ in 0..self.physics_steps {
             self.apply_forces(&ctrl);
             self.arm_limits();
             self.world.step();
@@ -1110,6 +1142,8 @@ impl Env for Locomotion {
 
 #[cfg(test)]
 mod humanoid_tests;
+#[cfg(test)]
+mod mujoco_tests;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]

@@ -17,6 +17,11 @@ pub enum Forward {
     /// Finite difference of the x of the mass-weighted centre of mass of all bodies
     /// (Humanoid).
     Com,
+    /// Finite difference of the x of the torso body's frame (Ant-v5, which reads
+    /// `data.body(main_body).xpos`). On rapier that is the free root's `qpos[0]`; on MuJoCo it
+    /// is `xpos` as the last physics step's kinematics left it, one physics step behind
+    /// `qpos`, which is what Gymnasium reads.
+    Torso,
 }
 
 /// Noise distribution for the initial generalized velocities.
@@ -75,16 +80,23 @@ pub struct Fluid {
     pub viscosity: f32,
 }
 
-/// Rapier settings that stand in for MuJoCo's solver.
+/// Rapier settings that stand in for MuJoCo's solver; the MuJoCo backend
+/// (`--physics mujoco`) ignores them and runs the model as its file says.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Physics {
     /// Rapier substeps per physics step (`num_solver_iterations`); default 4.
     #[serde(default = "default_substeps")]
     pub substeps: usize,
-    /// Physics timestep (s); default: the model's `<option timestep>`.
+    /// Physics timestep (s); default: the model's `<option timestep>`. With it, `frame_skip`
+    /// below must keep the env step's length (timestep × frame_skip = the model's timestep
+    /// × the task's `frame_skip`).
     #[serde(default)]
     pub timestep: Option<f32>,
+    /// Rapier physics steps per env step; default: the task's `frame_skip`. Only with
+    /// `timestep`: fewer, longer rapier steps for the same env step (Humanoid).
+    #[serde(default)]
+    pub frame_skip: Option<usize>,
     /// Friction of the floor added at z = 0 (MuJoCo combines frictions by max); no floor if
     /// absent.
     #[serde(default)]
@@ -156,7 +168,8 @@ pub struct TaskFile {
     pub model: PathBuf,
     /// Name of the torso body.
     pub torso: String,
-    /// Physics steps per env step.
+    /// Physics steps of the model's timestep per env step (Gymnasium's `frame_skip`; rapier
+    /// may take other steps of the same total length, see [`Physics::frame_skip`]).
     pub frame_skip: usize,
     /// Episode length (truncation); default 1000.
     #[serde(default = "default_max_steps")]
@@ -202,7 +215,8 @@ pub struct TaskFile {
     pub reset_qvel_noise: f32,
     /// Distribution of the qvel noise.
     pub reset_qvel_noise_kind: Noise,
-    /// Inertia-box fluid; absent: none.
+    /// Inertia-box fluid; absent: none. On MuJoCo it sets the model's `<option density
+    /// viscosity>`, whose inertia-box model it is.
     #[serde(default)]
     pub fluid: Option<Fluid>,
     /// Rapier settings.

@@ -4,14 +4,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
-use crate::check::{run, CheckPolicy};
-
-fn stats(name: &str, episodes: usize) -> crate::check::CheckReport {
-    let mut env = Locomotion::builtin(name).unwrap();
-    run(&mut env, CheckPolicy::Random, episodes, 1000, |e| {
-        Some(e.torso_up_z() < 0.0)
-    })
-}
+use crate::check::{run, CheckPolicy, CheckReport};
 
 /// Gymnasium's own model file of a task, from the shared reference folder.
 fn reference_asset(file: &str) -> PathBuf {
@@ -318,57 +311,103 @@ fn moving_forward_is_rewarded() {
     }
 }
 
-/// Random-policy figures against MuJoCo 4.0.1 + Gymnasium 1.4 (environments.md §2.2); the
-/// README's calibration table lists both. Our figures are pinned here so a change to the
-/// physics settings that moves them shows up.
+/// The rapier tasks against MuJoCo, live: random-policy and zero-action (no control)
+/// statistics of the same task file on both engines, same seeds, same episodes (the MuJoCo
+/// side is Gymnasium's task, see `mujoco_tests.rs`); docs/calibration.md lists both.
 #[test]
 fn random_policy_calibration_matches_mujoco() {
-    let hopper = stats("hopper", 300);
-    let walker = stats("walker2d", 300);
-    let cheetah = stats("half-cheetah", 100);
-    let swimmer = stats("swimmer", 8);
-    // Ant with the README's seeds (`sqt env-check --env ant --episodes 200 --seed 0`, and
-    // `--seed 1000`).
-    let ants = [0, 1000].map(|seed| {
-        run(
-            &mut Locomotion::builtin("ant").unwrap(),
-            CheckPolicy::Random,
-            200,
+    let both = |name: &str, policy, episodes, seed| {
+        let rapier = run(
+            &mut Locomotion::builtin(name).unwrap(),
+            policy,
+            episodes,
             seed,
             |e| Some(e.torso_up_z() < 0.0),
-        )
-    });
-    for r in [&hopper, &walker, &cheetah, &swimmer, &ants[0], &ants[1]] {
-        eprintln!("{}", serde_json::to_string(r).unwrap());
-    }
+        );
+        let mujoco = super::mujoco_tests::mujoco_stats(
+            &mut super::mujoco::MujocoLocomotion::builtin(name).unwrap(),
+            policy,
+            episodes,
+            seed,
+        );
+        eprintln!(
+            "{name} {policy:?}: rapier {}\n  mujoco {}",
+            serde_json::to_string(&rapier).unwrap(),
+            serde_json::to_string(&mujoco).unwrap()
+        );
+        (rapier, mujoco)
+    };
     let within = |x: f64, reference: f64, tol: f64| (x - reference).abs() <= tol * reference.abs();
-    // Hopper: length 22.0, return 16.7.
-    assert!(within(hopper.length.mean, 22.0, 0.2), "{hopper:?}");
-    assert!(within(hopper.r#return.mean, 16.7, 0.2), "{hopper:?}");
-    // Walker2d: length 22.0; the return (1.77) is the small difference of the healthy reward
-    // and a backwards drift, so it is compared as that drift: Σvx·dt = (return − length)·dt.
-    assert!(within(walker.length.mean, 22.0, 0.2), "{walker:?}");
-    let drift = |r: &crate::check::CheckReport| (r.r#return.mean - r.length.mean) * 0.008;
+    let (hopper, hopper_mj) = both("hopper", CheckPolicy::Random, 300, 1000);
+    let (walker, walker_mj) = both("walker2d", CheckPolicy::Random, 300, 1000);
+    let (cheetah, cheetah_mj) = both("half-cheetah", CheckPolicy::Random, 100, 1000);
+    let (swimmer, swimmer_mj) = both("swimmer", CheckPolicy::Random, 8, 1000);
+    // Ant with the README's seeds (`sqt env-check --env ant --episodes 200 --seed 0`, and
+    // `--seed 1000`).
+    let ants = [0, 1000].map(|seed| both("ant", CheckPolicy::Random, 200, seed));
+    // Hopper (MuJoCo: length 22.9, return 17.8).
     assert!(
-        (drift(&walker) - (1.77 - 22.0) * 0.008).abs() < 0.05,
+        within(hopper.length.mean, hopper_mj.length.mean, 0.2),
+        "{hopper:?}"
+    );
+    assert!(
+        within(hopper.r#return.mean, hopper_mj.r#return.mean, 0.2),
+        "{hopper:?}"
+    );
+    // Walker2d (21.7; 2.1): the return is the small difference of the healthy reward and a
+    // backwards drift, so it is compared as that drift: Σvx·dt = (return − length)·dt.
+    assert!(
+        within(walker.length.mean, walker_mj.length.mean, 0.2),
         "{walker:?}"
     );
-    // HalfCheetah: −282 ± 72, flipped 5.6 % of the steps. Flips come in whole episodes (a
-    // cheetah on its back stays there), so the share is only bounded from above (2× MuJoCo's);
-    // with working friction (vendor/README.md) ours flips 0.6 % and returns −326 ± 68.
+    let drift = |r: &CheckReport| (r.r#return.mean - r.length.mean) * 0.008;
+    assert!(
+        (drift(&walker) - drift(&walker_mj)).abs() < 0.05,
+        "{walker:?}"
+    );
+    // HalfCheetah (−292 ± 82, 17 % of the steps flipped). Flips come in whole episodes (a
+    // cheetah on its back stays there), so the share is only bounded from above (2×
+    // MuJoCo's; ours flips 0.6 %).
     let flipped = cheetah.flipped_share.unwrap();
-    assert!(flipped <= 0.112, "{cheetah:?}");
-    assert!(within(cheetah.r#return.mean, -282.0, 0.2), "{cheetah:?}");
-    // Swimmer: 0.8 ± 9 per episode.
-    assert!(swimmer.r#return.mean.abs() < 9.0, "{swimmer:?}");
+    assert!(
+        flipped <= 2.0 * cheetah_mj.flipped_share.unwrap(),
+        "{cheetah:?}"
+    );
+    assert!(
+        within(cheetah.r#return.mean, cheetah_mj.r#return.mean, 0.2),
+        "{cheetah:?}"
+    );
+    // Swimmer (2.7 ± 7.7 per episode): within one episode's spread.
+    assert!(
+        (swimmer.r#return.mean - swimmer_mj.r#return.mean).abs() < 9.0,
+        "{swimmer:?}"
+    );
     assert_eq!(swimmer.length.mean, 1000.0);
-    // Ant: length 139, return −48. Lengths spread over 3–1000 (std ≈ 250 in both engines), so
-    // a 200-episode mean moves by ±15 % with the seed (MuJoCo: 141 and 123 for two seeds;
-    // ours 172 / −60.0 and 114 / −38.0), and the two seeds' mean is compared.
-    let ant_mean = |f: fn(&crate::check::CheckReport) -> f64| (f(&ants[0]) + f(&ants[1])) / 2.0;
-    let (ant_length, ant_return) = (ant_mean(|r| r.length.mean), ant_mean(|r| r.r#return.mean));
-    assert!(within(ant_length, 139.0, 0.2), "{ants:?}");
-    assert!(within(ant_return, -48.0, 0.2), "{ants:?}");
+    // Ant (the two seeds' mean: length 166, return −55). Lengths spread over 3–1000 (std ≈
+    // 270 in both engines), so a 200-episode mean moves by ±15 % with the seed, and the two
+    // seeds' mean is compared.
+    let ant_mean = |f: fn(&CheckReport) -> f64, k: usize| {
+        let pick = |(r, m): &(CheckReport, CheckReport)| if k == 0 { f(r) } else { f(m) };
+        (pick(&ants[0]) + pick(&ants[1])) / 2.0
+    };
+    let length = |r: &CheckReport| r.length.mean;
+    let ret = |r: &CheckReport| r.r#return.mean;
+    assert!(
+        within(ant_mean(length, 0), ant_mean(length, 1), 0.2),
+        "{ants:?}"
+    );
+    assert!(within(ant_mean(ret, 0), ant_mean(ret, 1), 0.2), "{ants:?}");
+
+    // With no control at all, how long each robot stays healthy (MuJoCo: hopper 144,
+    // walker2d 118, ant 1000 steps; the others never terminate): within 20 % (walker2d
+    // stands 18 % shorter on rapier).
+    for name in ["hopper", "walker2d", "half-cheetah", "swimmer", "ant"] {
+        let (r, m) = both(name, CheckPolicy::Zero, 20, 1000);
+        assert!(
+            within(r.length.mean, m.length.mean, 0.2),
+            "{name}: {r:?} vs {m:?}"
+        );
+    }
 }
 
 /// Ant's contact-force rows: a resting ant carries its weight (8.9 N) on its four feet (the
@@ -427,7 +466,7 @@ fn task_files_load_from_disk_and_report_errors() {
     )
     .unwrap();
     let name = format!("mjcf:{}", dir.join("task.toml").display());
-    let mut env = crate::make_env(&name).unwrap();
+    let mut env = crate::make_env(&name, sqt_common::PhysicsEngine::Rapier).unwrap();
     assert_eq!(env.spec().name, "my-hopper");
     let mut builtin = Locomotion::builtin("hopper").unwrap();
     assert_eq!(env.reset(4), builtin.reset(4));
