@@ -354,7 +354,7 @@ impl Locomotion {
             }
             sets.bodies[bh.body].enable_ccd(false);
         }
-        if let Some(friction) = task.physics.floor_friction {
+        if let Some((friction, margin)) = floor(&task, &model).map_err(mismatch)? {
             // A separate fixed body: a floor collider on the world body, which anchors the
             // root joints, would lose its contacts with the torso (environments.md §1.7).
             let floor = sets.bodies.insert(RigidBodyBuilder::fixed());
@@ -364,7 +364,7 @@ impl Locomotion {
                     .collision_groups(InteractionGroups::all())
                     .friction(friction)
                     .friction_combine_rule(CoefficientCombineRule::Max)
-                    .contact_skin(task.physics.floor_margin),
+                    .contact_skin(margin),
                 floor,
                 &mut sets.bodies,
             );
@@ -979,6 +979,38 @@ impl Locomotion {
                 fb.apply(&mut bodies[fb.body], f);
             }
         }
+    }
+}
+
+/// The floor's friction and margin: the model's floor plane's (a `type="plane"` geom of the
+/// world body, at z = 0), which rapier's loader makes no collider for; or, for a model
+/// without one, the task file's `[physics] floor_friction` and `floor_margin`; `None`: no
+/// floor. Both at once would be two sources for one floor, and are refused.
+fn floor(
+    task: &TaskFile,
+    model: &rapier3d_mjcf::mjcf_rs::Model,
+) -> Result<Option<(f32, f32)>, String> {
+    use rapier3d_mjcf::mjcf_rs::body::GeomType;
+    let plane = model
+        .bodies
+        .first()
+        .and_then(|world| world.body.geoms.iter().find(|g| g.type_ == GeomType::Plane));
+    let from_task = task.physics.floor_friction.is_some() || task.physics.floor_margin != 0.0;
+    match plane {
+        Some(_) if from_task => Err(
+            "the model has a floor plane, whose friction and margin are the floor's: drop \
+             floor_friction and floor_margin from the task file's [physics]"
+                .into(),
+        ),
+        Some(p) if p.pose.translation.z != 0.0 => Err(format!(
+            "the model's floor plane is at z = {}; rapier's floor lies at z = 0",
+            p.pose.translation.z
+        )),
+        Some(p) => Ok(Some((p.friction[0] as f32, p.margin as f32))),
+        None => Ok(task
+            .physics
+            .floor_friction
+            .map(|f| (f, task.physics.floor_margin))),
     }
 }
 

@@ -1,8 +1,6 @@
 //! The MuJoCo backend's own checks; its step-for-step equality with Gymnasium is
 //! `envs/tests/mujoco_gymnasium_parity.rs`.
 
-use std::path::{Path, PathBuf};
-
 use sqt_common::PhysicsEngine;
 
 use super::mujoco::MujocoLocomotion;
@@ -19,18 +17,6 @@ const GYMNASIUM_MODELS: [(&str, &str); 6] = [
     ("ant", "ant.xml"),
     ("humanoid", "humanoid.xml"),
 ];
-
-fn gymnasium_model(file: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/reference/gymnasium-mujoco-assets")
-        .join(file);
-    assert!(
-        p.exists(),
-        "{} is missing: the check needs Gymnasium's assets in ../shared/reference",
-        p.display()
-    );
-    p
-}
 
 /// Random-policy statistics on MuJoCo (`episodes` episodes, reset seeds from `seed`).
 pub(super) fn mujoco_stats(
@@ -83,7 +69,7 @@ fn own_models_give_gymnasiums_statistics_on_mujoco() {
         };
         let mut ours = MujocoLocomotion::builtin(name).unwrap();
         let (task, _) = builtin_files(name).unwrap();
-        let xml = std::fs::read_to_string(gymnasium_model(file)).unwrap();
+        let xml = std::fs::read_to_string(super::tests::reference_asset(file)).unwrap();
         let mut theirs = MujocoLocomotion::from_mjcf_str(task, &xml).unwrap();
         let a = mujoco_stats(&mut ours, CheckPolicy::Random, episodes, 1000);
         let b = mujoco_stats(&mut theirs, CheckPolicy::Random, episodes, 1000);

@@ -97,13 +97,15 @@ pub struct Physics {
     /// `timestep`: fewer, longer rapier steps for the same env step (Humanoid).
     #[serde(default)]
     pub frame_skip: Option<usize>,
-    /// Friction of the floor added at z = 0 (MuJoCo combines frictions by max); no floor if
-    /// absent.
+    /// For a model without a floor plane: friction of a floor added at z = 0 (MuJoCo
+    /// combines frictions by max); no floor if absent. A model's own `<geom type="plane">` on
+    /// the world body is the floor, with its friction and margin (the built-in models), and
+    /// then this is refused.
     #[serde(default)]
     pub floor_friction: Option<f32>,
-    /// MuJoCo `margin` of the floor (m): contacts with it act from the sum of its and the
-    /// robot geom's margins on (rapier's contact skin); default 0. Gymnasium's floors inherit
-    /// the model's default geom margin (Ant: 0.01).
+    /// For a model without a floor plane: MuJoCo `margin` of that floor (m): contacts with it
+    /// act from the sum of its and the robot geom's margins on (rapier's contact skin);
+    /// default 0.
     #[serde(default)]
     pub floor_margin: f32,
     /// Rapier contact softness (robot-robot and robot-floor): natural frequency (Hz) of the

@@ -6,8 +6,19 @@ use rand_chacha::ChaCha8Rng;
 use super::*;
 use crate::check::{run, CheckPolicy, CheckReport};
 
+/// A built-in model without its floor plane (the floor rapier builds, see `floor`).
+pub(super) fn without_floor(xml: &str) -> String {
+    let out: String = xml
+        .lines()
+        .filter(|l| !l.contains(r#"type="plane""#))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert_ne!(out.len(), xml.len() + 1, "the model had a floor plane");
+    out
+}
+
 /// Gymnasium's own model file of a task, from the shared reference folder.
-fn reference_asset(file: &str) -> PathBuf {
+pub(super) fn reference_asset(file: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/reference/gymnasium-mujoco-assets")
         .join(file);
@@ -579,12 +590,16 @@ fn a_merged_planar_root_moves_as_the_chain() {
         let b = BUILTINS.iter().find(|b| b.name == name).unwrap();
         let limited = first_slide.replace(r#" limited="false""#, "")
             + r#" limited="true" range="-1000 1000""#;
-        let chain_xml = b.model.replace(first_slide, &limited);
-        assert_ne!(chain_xml, b.model, "{name}");
+        let model = if name == "swimmer" {
+            b.model.to_owned()
+        } else {
+            without_floor(b.model)
+        };
+        let chain_xml = model.replace(first_slide, &limited);
+        assert_ne!(chain_xml, model, "{name}");
         let mut task = TaskFile::parse(b.task, Path::new("task.toml")).unwrap();
-        task.physics.floor_friction = None;
         task.physics.merge_planar_root = true;
-        let mut merged = Locomotion::from_mjcf_str(task.clone(), b.model, Path::new(".")).unwrap();
+        let mut merged = Locomotion::from_mjcf_str(task.clone(), &model, Path::new(".")).unwrap();
         let mut chain = Locomotion::from_mjcf_str(task, &chain_xml, Path::new(".")).unwrap();
         assert_eq!(links(&merged) + 2, links(&chain), "{name}");
         assert_eq!(merged.reset(7), chain.reset(7), "{name}: reset");
@@ -647,4 +662,42 @@ fn limits_switched_off_inside_their_range_change_nothing() {
         }
         assert!(hit > 0, "{name}: no limit was ever reached");
     }
+}
+
+/// The floor has one source: a model's floor plane (with its friction and margin), or, for a
+/// model without one, the task file's `floor_friction`; both at once are refused.
+#[test]
+fn the_floor_comes_from_the_model_or_the_task_file() {
+    let b = BUILTINS.iter().find(|b| b.name == "walker2d").unwrap();
+    let task = TaskFile::parse(b.task, Path::new("walker2d.toml")).unwrap();
+    // The plane's friction is the default class's 0.7, as on MuJoCo.
+    let from_model = Locomotion::from_mjcf_str(task.clone(), b.model, Path::new(".")).unwrap();
+    let mut old_style = task.clone();
+    old_style.physics.floor_friction = Some(0.7);
+    let from_task =
+        Locomotion::from_mjcf_str(old_style.clone(), &without_floor(b.model), Path::new("."))
+            .unwrap();
+    let episode = |mut env: Locomotion| {
+        let mut obs = vec![env.reset(3)];
+        for t in 0..30 {
+            let a: Vec<f32> = (0..6).map(|i| ((t * 6 + i) as f32 * 0.3).sin()).collect();
+            let s = env.step(&a).unwrap();
+            obs.push(s.obs);
+            if s.terminated {
+                break;
+            }
+        }
+        obs
+    };
+    let a = episode(from_model);
+    assert!(a.len() > 5, "long enough to touch the floor: {}", a.len());
+    assert_eq!(a, episode(from_task));
+    let err = Locomotion::from_mjcf_str(old_style, b.model, Path::new("."))
+        .err()
+        .expect("two floors")
+        .to_string();
+    assert!(
+        err.contains("floor plane") && err.contains("floor_friction"),
+        "{err}"
+    );
 }

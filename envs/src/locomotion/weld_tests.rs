@@ -150,7 +150,7 @@ fn in_the_air(name: &str, merge: bool, substeps: Option<usize>) -> Locomotion {
     let (mut task, xml) = match BUILTINS.iter().find(|b| b.name == name) {
         Some(b) => (
             TaskFile::parse(b.task, Path::new("task.toml")).unwrap(),
-            b.model.to_string(),
+            super::tests::without_floor(b.model),
         ),
         None => (
             TaskFile::parse(TRIPOD_TASK, Path::new("tripod.toml")).unwrap(),
