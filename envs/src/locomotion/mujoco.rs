@@ -193,6 +193,12 @@ impl MujocoLocomotion {
                     "[healthy] qpos_ranges names qpos[{i}], but the model has {nq} qpos"
                 )));
             }
+            if rule.state_from > nq {
+                return Err(mismatch(format!(
+                    "[healthy] state_from {} is beyond the model's {nq} qpos",
+                    rule.state_from
+                )));
+            }
         }
         if nu == 0 {
             return Err(mismatch(
