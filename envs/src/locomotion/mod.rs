@@ -616,19 +616,7 @@ impl Locomotion {
             params.contact_softness.damping_ratio = z;
             params.static_contact_softness.damping_ratio = z;
         }
-        for &(index, ..) in task.healthy.iter().flat_map(|h| &h.qpos_ranges) {
-            if index >= nq {
-                return Err(mismatch(format!(
-                    "healthy.qpos_ranges names qpos[{index}] but the model has {nq} qpos"
-                )));
-            }
-        }
-        if task.obs_skip_qpos > nq {
-            return Err(mismatch(format!(
-                "obs_skip_qpos is {} but the model has {nq} qpos",
-                task.obs_skip_qpos
-            )));
-        }
+        task.check_qpos_indices(nq).map_err(mismatch)?;
         if motors.is_empty() {
             return Err(mismatch(format!(
                 "the model {} has no actuators, so there is nothing to act on: add <motor> \

@@ -181,25 +181,7 @@ impl MujocoLocomotion {
                     task.torso
                 ))
             })?;
-        if task.obs_skip_qpos > nq {
-            return Err(mismatch(format!(
-                "obs_skip_qpos {} is more than the model's {nq} qpos",
-                task.obs_skip_qpos
-            )));
-        }
-        if let Some(rule) = &task.healthy {
-            if let Some(&(i, ..)) = rule.qpos_ranges.iter().find(|r| r.0 >= nq) {
-                return Err(mismatch(format!(
-                    "[healthy] qpos_ranges names qpos[{i}], but the model has {nq} qpos"
-                )));
-            }
-            if rule.state_from > nq {
-                return Err(mismatch(format!(
-                    "[healthy] state_from {} is beyond the model's {nq} qpos",
-                    rule.state_from
-                )));
-            }
-        }
+        task.check_qpos_indices(nq).map_err(mismatch)?;
         if nu == 0 {
             return Err(mismatch(
                 "the model has no actuators, so there is nothing to act on".into(),

@@ -282,6 +282,34 @@ impl TaskFile {
         })
     }
 
+    /// Checks the task's qpos indices against a model with `nq` generalized coordinates (the
+    /// same for either engine).
+    ///
+    /// # Errors
+    /// What does not fit, as [`TaskFileError::Mismatch`]'s message.
+    pub(crate) fn check_qpos_indices(&self, nq: usize) -> Result<(), String> {
+        if self.obs_skip_qpos > nq {
+            return Err(format!(
+                "obs_skip_qpos is {} but the model has {nq} qpos",
+                self.obs_skip_qpos
+            ));
+        }
+        if let Some(rule) = &self.healthy {
+            if let Some(&(i, ..)) = rule.qpos_ranges.iter().find(|r| r.0 >= nq) {
+                return Err(format!(
+                    "healthy.qpos_ranges names qpos[{i}] but the model has {nq} qpos"
+                ));
+            }
+            if rule.state_from > nq {
+                return Err(format!(
+                    "healthy.state_from is {} but the model has {nq} qpos",
+                    rule.state_from
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Reads and parses the task file at `path`.
     ///
     /// # Errors
