@@ -491,6 +491,8 @@ impl Env for MujocoLocomotion {
         let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
         let (dq, v) = reset_noise(&self.task, nq, nv, seed);
         let qpos: Vec<f64> = self
+            .data
+            .model()
             .qpos0()
             .iter()
             .zip(&dq)
