@@ -57,7 +57,7 @@ test-learning: $(TORCH_STAMP)
 bench: $(TORCH_STAMP)
 	$(CARGO) bench --bench envs --bench learner --bench transport
 
-# Learner updates/s inside `sqt train --actors 2` against `sqt bench learner` (README, Benchmarks).
+# Learner updates/s inside `sqt train --actors 2` against `sqt bench learner` (docs/benchmarks.md).
 bench-e2e: build
 	scripts/bench-e2e.sh
 

@@ -2,7 +2,7 @@
 """sfujim/TD3 (`TD3.py`, `OurDDPG.py`, `utils.py` and `main.py` of the reference code), line
 for line in PyTorch, trained on either Gymnasium's MuJoCo task or sqt's rapier task through
 `envs/examples/env_server`: the same learner on both engines, to tell a gap in sqt's learner
-from a gap in its physics (README, "TD3 parity").
+from a gap in its physics (docs/parity.md, "TD3 on sqt's rapier hopper").
 
     .venv/bin/pip install numpy "gymnasium[mujoco]"           # once, into the torch venv
     cargo build --release -p sqt-envs --example env_server   # for sqt:

@@ -83,7 +83,7 @@ pub struct TaskReference {
 
 /// The default (random, reference) returns of sqt's tasks. Random-policy returns:
 /// `sqt env-check --env NAME --policy random --seed 0 --episodes N`, run on this code (the
-/// locomotion figures are the README's calibration table's; pendulum −1216.4 ± 292.5 and
+/// locomotion figures are the table of docs/calibration.md; pendulum −1216.4 ± 292.5 and
 /// inverted-pendulum 5.03 ± 2.96 over 100 episodes; ant's mean moves with the seed, −38 at
 /// seed 1000). Reference returns:
 /// - MuJoCo locomotion: TD7 at 1M env steps, TD7 paper (Fujimoto et al. 2023, "For SALE",

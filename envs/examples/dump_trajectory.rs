@@ -1,5 +1,5 @@
 //! Dumps one open-loop trajectory of a locomotion task as CSV, for step-by-step comparison
-//! against MuJoCo under the same actions (see README "Comparing a task with MuJoCo").
+//! against MuJoCo under the same actions (see docs/calibration.md, "Step by step under control").
 //!
 //! ```text
 //! cargo run --release -p sqt-envs --example dump_trajectory -- TASK.toml < ACTIONS.csv > out.csv

@@ -1,7 +1,7 @@
 //! Serves one registered task over standard input and output, so that a program in another
 //! language can train on exactly the env `sqt train` uses (reset noise, health rule and time
 //! limit included). `scripts/td3_reference.py --env sqt:NAME` drives it to run sfujim's TD3 on
-//! our physics, the other half of a comparison with Gymnasium + MuJoCo (README, "TD3 parity").
+//! our physics, the other half of a comparison with Gymnasium + MuJoCo (docs/parity.md).
 //!
 //! ```text
 //! cargo build --release -p sqt-envs --example env_server

@@ -353,7 +353,7 @@ fn random_policy_calibration_matches_mujoco() {
     let (walker, walker_mj) = both("walker2d", CheckPolicy::Random, 300, 1000);
     let (cheetah, cheetah_mj) = both("half-cheetah", CheckPolicy::Random, 100, 1000);
     let (swimmer, swimmer_mj) = both("swimmer", CheckPolicy::Random, 8, 1000);
-    // Ant with the README's seeds (`sqt env-check --env ant --episodes 200 --seed 0`, and
+    // Ant with docs/calibration.md's seeds (`sqt env-check --env ant --episodes 200 --seed 0`, and
     // `--seed 1000`).
     let ants = [0, 1000].map(|seed| both("ant", CheckPolicy::Random, 200, seed));
     // Hopper (MuJoCo: length 22.9, return 17.8).
