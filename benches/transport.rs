@@ -35,10 +35,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use criterion::measurement::WallTime;
 use criterion::{criterion_group, BenchmarkGroup, BenchmarkId, Criterion, Throughput};
 use crossbeam::utils::CachePadded;
-use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
-use sqt_common::transport::{in_process, ActorTransport, LearnerTransport, Lent};
 use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
 use sqt_learner::{ReplayBuffer, RowCheck};
+use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
+use sqt_transport::{in_process, ActorTransport, LearnerTransport, Lent, LentBatch};
 
 const ROWS: RowLayout = RowLayout {
     obs_dim: 11,
@@ -181,7 +181,7 @@ fn child(role: &str) {
             // As the actor does: the transport copies the rows into a loaned shared-memory
             // sample. Lossless: blocks while the learner's buffer is full; killed by the
             // parent.
-            while actor.send_transitions(b.as_lent()).is_ok() {}
+            while actor.send_transitions(LentBatch::from(&b)).is_ok() {}
         }
         "socket" => {
             let mut stream = UnixStream::connect(&path).unwrap();
@@ -276,7 +276,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
                     s.spawn(move || {
                         let b = batch(actor_id as u32, batch_rows);
                         for _ in 0..per_actor {
-                            actor.send_transitions(b.as_lent()).unwrap();
+                            actor.send_transitions(LentBatch::from(&b)).unwrap();
                         }
                     });
                 }

@@ -6,10 +6,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use sqt_actor::{run_actor, ActorSettings};
-use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain};
-use sqt_common::transport::{seconds, ActorTransport, LentBatch, TransportError};
 use sqt_common::{ActorReport, Control, PolicyMessage, RowLayout, RunConfig};
 use sqt_envs::make_env;
+use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain};
+use sqt_transport::{seconds, ActorTransport, LentBatch, TransportError};
 
 use crate::cli::ActorArgs;
 

@@ -5,11 +5,11 @@ use std::fs;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
-use sqt_common::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_common::{RowLayout, RunConfig};
 use sqt_learner::{
     latest_checkpoint, run_learner_from, CheckpointLoadError, LearnerStart, ResumePoint,
 };
+use sqt_transport::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 
 use crate::cli::LearnerArgs;
 use crate::progress::ProgressPrinter;

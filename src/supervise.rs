@@ -16,9 +16,9 @@ use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use sqt_common::ipc::IpcDomain;
 use sqt_common::RunConfig;
 use sqt_learner::ResumePoint;
+use sqt_transport::ipc::IpcDomain;
 
 use crate::stop_signal::{self, SecondSignal};
 

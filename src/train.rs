@@ -11,13 +11,13 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use serde_json::json;
 use sqt_actor::{run_actor, ActorSettings};
-use sqt_common::transport::in_process;
 use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_learner::{
     build_agent, precision_warning, run_learner_from, Agent, LearnerEvent, LearnerOutcome,
     LearnerStart, ResumePoint,
 };
+use sqt_transport::in_process;
 
 use crate::cli::TrainArgs;
 use crate::progress::ProgressPrinter;

@@ -10,9 +10,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use sqt_common::ipc::{ActorEndpoint, IpcActor, IpcDomain};
-use sqt_common::transport::{ActorTransport, LentBatch};
 use sqt_common::{BatchHeader, RowLayout};
+use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain};
+use sqt_transport::{ActorTransport, LentBatch};
 use util::{fresh_dir, sqt_ok, summary, wait_exit};
 
 /// Small, fast runs: a narrow network, short evaluations.

@@ -9,8 +9,8 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use sqt_common::ipc::IpcDomain;
 use sqt_learner::{latest_checkpoint, ResumePoint};
+use sqt_transport::ipc::IpcDomain;
 use util::{fresh_dir, sqt_ok, summary, wait_exit, with_small_nets};
 
 /// Small free-running runs that would take minutes to finish: the signal ends them.

@@ -5,12 +5,12 @@ use std::time::Duration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use sqt_common::transport::{ActorTransport, LentBatch, PeerWait, TransportError};
 use sqt_common::{
     derive_seed, ActorReport, BatchHeader, Control, EnvSpec, EpisodeSummary, EvaluationReport,
     PhysicsEngine, PolicyLayout, PolicyLoadError, PolicyMessage, PolicyNet, RowLayout, RunConfig,
 };
 use sqt_envs::{make_env, Env, MakeEnvError, StepError, VecEnv, VecEnvError};
+use sqt_transport::{ActorTransport, LentBatch, PeerWait, TransportError};
 
 use crate::evaluation::evaluate_policy;
 use sqt_common::probe::ProbeCollector;
@@ -574,9 +574,9 @@ mod tests {
     use std::sync::Arc;
     use std::thread::JoinHandle;
 
-    use sqt_common::transport::{in_process, InProcessLearner, Incoming, LearnerTransport};
     use sqt_common::{Algo, RunConfig};
     use sqt_envs::make_env;
+    use sqt_transport::{in_process, InProcessLearner, Incoming, LearnerTransport};
 
     use super::*;
 

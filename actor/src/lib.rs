@@ -2,7 +2,7 @@
 //! ends the run's random phase, then the policy plus Gaussian noise), runs the policy with the nalgebra forward
 //! pass on the latest broadcast weights, batches transitions to the learner, and runs the
 //! deterministic evaluations the learner asks for. It knows the learner only through
-//! [`sqt_common::transport::ActorTransport`], so the same loop runs in a thread or a process.
+//! [`sqt_transport::ActorTransport`], so the same loop runs in a thread or a process.
 #![warn(missing_docs)]
 
 mod acting;

@@ -9,7 +9,8 @@ use serde::{Deserialize, Serialize};
 use crate::PolicyLayout;
 
 /// The learning algorithm.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum Algo {
     /// "Our DDPG" of the TD3 paper (`sfujim/TD3/OurDDPG.py`): one critic, no target noise, no
@@ -55,7 +56,8 @@ impl Algo {
 /// The SQT penalty subtracted from the critic target (`reference/algorithms.md` §1 items 2–7,
 /// 12). The statistic is the unbiased (Bessel) std of the target-critic values across the
 /// heads, per sample.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum Penalty {
     /// SQT: one scalar per minibatch, α · mean over the batch of the per-sample std.
@@ -84,7 +86,8 @@ impl std::fmt::Display for Penalty {
 }
 
 /// Where the SQT penalty sits relative to γ·not_done (`reference/algorithms.md` §1 item 8).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum PenaltyPlacement {
     /// y = r + γ·not_done·Q_min − pen: the SQT paper's equation; undiscounted, applied at
@@ -106,7 +109,8 @@ impl std::fmt::Display for PenaltyPlacement {
 
 /// Order of the SQT penalty and TD7's value clip (`reference/algorithms.md` §1 item 9). Only
 /// matters where there is a value clip (TD7-based algorithms).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum ClipOrder {
     /// clamp(Q_min, lo, hi), then subtract the penalty (SQT HEAD and `ES`, 2025): the penalty
@@ -127,7 +131,8 @@ impl std::fmt::Display for ClipOrder {
 }
 
 /// The physics engine of the locomotion tasks (`--physics`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum PhysicsEngine {
     /// rapier3d multibodies, with stand-ins for MuJoCo's solver calibrated on random-policy
@@ -147,7 +152,8 @@ impl std::fmt::Display for PhysicsEngine {
 }
 
 /// Number format of the learner's matrix products (`--precision`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
     /// Everything in f32.
@@ -168,7 +174,8 @@ impl std::fmt::Display for Precision {
 }
 
 /// Where the learner's networks live (`--device`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum DeviceChoice {
     /// The CPU.
@@ -213,11 +220,13 @@ macro_rules! run_config {
         }
 
         /// Command-line overrides of [`RunConfig`]: each flag replaces the field of its name.
+        #[cfg(feature = "cli")]
         #[derive(Clone, Debug, Default, clap::Args)]
         pub struct RunConfigOverrides {
             $( $(#[doc = $doc])* #[arg(long, allow_negative_numbers = true, $($($arg)*)?)] pub $field: Option<$ty>, )*
         }
 
+        #[cfg(feature = "cli")]
         impl RunConfigOverrides {
             /// Writes every flag that was given into `config`.
             pub fn apply(&self, config: &mut RunConfig) {
@@ -743,6 +752,7 @@ impl RunConfig {
 }
 
 /// `s` as an integer from 1 to `max`, or what is wrong with it.
+#[cfg(feature = "cli")]
 fn parse_positive(s: &str, max: u64) -> Result<u64, String> {
     let digits = s.strip_prefix('+').unwrap_or(s);
     let all_digits = !digits.is_empty() && digits.bytes().all(|b| b.is_ascii_digit());
@@ -761,14 +771,17 @@ fn parse_positive(s: &str, max: u64) -> Result<u64, String> {
     }
 }
 
+#[cfg(feature = "cli")]
 fn parse_positive_u64(s: &str) -> Result<u64, String> {
     parse_positive(s, u64::MAX)
 }
 
+#[cfg(feature = "cli")]
 fn parse_positive_u32(s: &str) -> Result<u32, String> {
     parse_positive(s, u64::from(u32::MAX)).map(|v| v as u32)
 }
 
+#[cfg(feature = "cli")]
 fn parse_positive_usize(s: &str) -> Result<usize, String> {
     parse_positive(s, usize::MAX as u64).map(|v| v as usize)
 }
@@ -912,6 +925,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "cli")]
     fn cli_flags_use_the_kebab_case_names() {
         use clap::Parser;
         #[derive(Parser)]
@@ -1115,6 +1129,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "cli")]
     fn positive_parsers_explain_themselves() {
         assert_eq!(parse_positive_u64("12"), Ok(12));
         assert!(parse_positive_u64("0").unwrap_err().contains("positive"));

@@ -1,21 +1,21 @@
-//! sqt-common: what every sqt process shares: the run configuration, env specs, the wire
-//! types and transport traits between actors and the learner, the policy-weight layout with its
-//! nalgebra forward pass, and seeding.
+//! sqt-common: what every sqt process shares: the run configuration, env specs, the messages
+//! between actors and the learner (their transport is `sqt-transport`), the policy-weight
+//! layout with its nalgebra forward pass, and seeding.
 #![warn(missing_docs)]
 
 mod config;
 mod config_diff;
-pub mod ipc;
 mod policy;
 pub mod probe;
 mod seed;
 mod spec;
-pub mod transport;
 mod wire;
 
+#[cfg(feature = "cli")]
+pub use config::RunConfigOverrides;
 pub use config::{
     Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, PhysicsEngine,
-    Precision, RunConfig, RunConfigOverrides,
+    Precision, RunConfig,
 };
 pub use config_diff::{config_changes, ConfigChange, RESUMABLE_FIELDS};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};

@@ -6,13 +6,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use sqt_common::probe::QProbe;
-use sqt_common::transport::{
-    Incoming, LearnerTransport, Lent, LentBatch, PeerWait, TransportError,
-};
 use sqt_common::{
     config_changes, derive_seed, ActorReport, Control, EpisodeSummary, EvaluationReport,
     PolicyMessage, RowLayout, RunConfig,
 };
+use sqt_transport::{Incoming, LearnerTransport, Lent, LentBatch, PeerWait, TransportError};
 
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 use crate::core_share::{CoreShare, ThreadCap};
@@ -1528,8 +1526,8 @@ fn fill_up(held: &[u64], extra: u64) -> Vec<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sqt_common::transport::{in_process, ActorTransport};
     use sqt_common::{Algo, BatchHeader};
+    use sqt_transport::{in_process, ActorTransport};
 
     /// Runs a learner of `algo` for `steps` env steps against scripted actors that answer
     /// every credit with one-row batches of 200-step episodes (and every evaluation with a

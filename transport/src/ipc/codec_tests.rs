@@ -1,0 +1,223 @@
+//! Each message through its encode and decode, without shared memory.
+
+use super::*;
+
+const ROWS: RowLayout = RowLayout {
+    obs_dim: 2,
+    act_dim: 1,
+};
+
+fn base() -> WireReportHeader {
+    WireReportHeader {
+        actor_id: 3,
+        incarnation: 2,
+        after_batches: 17,
+        ..WireReportHeader::default()
+    }
+}
+
+/// `report` through the wire as the learner sees it: probe chunks collected, then the report.
+fn round_trip(report: ActorReport) -> Incoming {
+    let messages = encode_report(report, base(), ROWS);
+    let (last, chunks) = messages.split_last().expect("at least the report");
+    let mut probe_rows = Vec::new();
+    for (h, bytes) in chunks {
+        assert_eq!(h.kind, ReportKind::ProbeRows as u32);
+        assert!(bytes.len() <= REPORT_BYTES);
+        probe_rows.extend_from_slice(bytes);
+    }
+    let (h, bytes) = last;
+    assert_eq!(
+        (h.actor_id, h.incarnation, h.after_batches),
+        (3, 2, 17),
+        "every message carries the sender and its batch count"
+    );
+    decode_report(
+        *h,
+        bytes,
+        (!chunks.is_empty()).then_some(&probe_rows[..]),
+        ROWS,
+    )
+}
+
+#[test]
+fn every_command_comes_back_as_it_was_sent() {
+    let commands = [
+        Control::Credits {
+            steps: 12,
+            min_policy_version: 7,
+            episode_bound: true,
+        },
+        Control::Credits {
+            steps: u64::MAX,
+            min_policy_version: 0,
+            episode_bound: false,
+        },
+        Control::Evaluate {
+            request: 4,
+            min_policy_version: 9,
+            env_steps: 100_000,
+        },
+        Control::Heartbeat,
+        Control::EndRandomPhase,
+        Control::Stop,
+    ];
+    for c in commands {
+        assert_eq!(decode_control(encode_control(c)), Ok(c));
+    }
+}
+
+#[test]
+fn an_unknown_command_kind_is_an_error_not_a_stop() {
+    let wire = WireControl {
+        kind: 5,
+        ..WireControl::default()
+    };
+    assert_eq!(decode_control(wire), Err(5));
+    assert_eq!(
+        ControlKind::try_from(ControlKind::Stop as u32),
+        Ok(ControlKind::Stop)
+    );
+}
+
+#[test]
+fn episode_and_failure_reports_come_back_as_they_were_sent() {
+    let e = EpisodeSummary {
+        actor_id: 3,
+        episode_return: -12.25,
+        length: 1000,
+        policy_version: 8,
+        env_steps: 4321,
+    };
+    assert_eq!(
+        round_trip(ActorReport::Episode(e)),
+        Incoming::Report(ActorReport::Episode(e))
+    );
+    let failed = ActorReport::Failed {
+        actor_id: 3,
+        message: "env `hopper` could not be built: no model".into(),
+    };
+    assert_eq!(round_trip(failed.clone()), Incoming::Report(failed));
+    // A long failure message is cut to one report chunk.
+    let Incoming::Report(ActorReport::Failed { message, .. }) = round_trip(ActorReport::Failed {
+        actor_id: 3,
+        message: "x".repeat(3 * REPORT_BYTES),
+    }) else {
+        panic!("a failure comes back as a failure");
+    };
+    assert_eq!(message.len(), REPORT_BYTES);
+}
+
+#[test]
+fn evaluations_come_back_whole_with_and_without_probe_states() {
+    let eval = EvaluationReport {
+        request: 2,
+        policy_version: 5,
+        env_steps: 40_000,
+        returns: vec![3117.5, -0.125, f64::MIN_POSITIVE],
+        ..EvaluationReport::default()
+    };
+    assert_eq!(
+        round_trip(ActorReport::Evaluation(eval.clone())),
+        Incoming::Report(ActorReport::Evaluation(eval.clone()))
+    );
+    // Enough rows for several chunks, and a probe that kept no state but its counts.
+    let n = 2 * REPORT_BYTES / (4 * probe_row_len(ROWS)) + 5;
+    for probe in [
+        ProbeStates {
+            obs: (0..2 * n).map(|i| i as f32 * 0.25).collect(),
+            actions: (0..n).map(|i| (i % 3) as f32 - 1.0).collect(),
+            mc_returns: (0..n).map(|i| -(i as f32)).collect(),
+            visited: 5000,
+            eligible: n as u64,
+        },
+        ProbeStates {
+            visited: 9,
+            ..ProbeStates::default()
+        },
+    ] {
+        let eval = EvaluationReport {
+            probe_states: Some(Box::new(probe)),
+            ..eval.clone()
+        };
+        assert_eq!(
+            round_trip(ActorReport::Evaluation(eval.clone())),
+            Incoming::Report(ActorReport::Evaluation(eval))
+        );
+    }
+}
+
+#[test]
+fn joins_decode_and_unknown_report_kinds_are_malformed() {
+    assert_eq!(
+        decode_report(encode_joined(base()), &[], None, ROWS),
+        Incoming::Joined { actor_id: 3 }
+    );
+    let unknown = WireReportHeader { kind: 9, ..base() };
+    match decode_report(unknown, &[1, 2], None, ROWS) {
+        Incoming::Malformed {
+            actor_id, reason, ..
+        } => {
+            assert_eq!(actor_id, 3);
+            assert!(reason.contains("unknown report kind 9"), "{reason}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+}
+
+#[test]
+fn policies_come_back_with_and_without_evaluation_weights() {
+    for eval in [None, Some(Arc::new(vec![-1.0, 0.5]))] {
+        let policy = PolicyMessage {
+            version: 4,
+            learner_step: 400,
+            layout_hash: 0xfeed,
+            weights: Arc::new(vec![0.1, 0.2, 0.3]),
+            eval_weights: eval.clone(),
+        };
+        let mut payload = policy.weights.to_vec();
+        payload.extend(eval.as_deref().into_iter().flatten());
+        assert_eq!(decode_policy(encode_policy(&policy), &payload), policy);
+    }
+}
+
+#[test]
+fn batch_headers_come_back_and_bad_shapes_are_refused() {
+    let check = BatchCheck {
+        num_actors: 2,
+        own: ROWS,
+        own_hash: row_layout_hash(ROWS),
+    };
+    let h = BatchHeader {
+        actor_id: 1,
+        sequence: 0,
+        policy_version: 6,
+        obs_dim: 2,
+        act_dim: 1,
+        env_steps: 77,
+    };
+    let wire = encode_batch(h, 3, 1, 41, check.own_hash);
+    assert_eq!(wire.sequence, 41);
+    assert_eq!(
+        check.decode_batch(wire, 3 * ROWS.row_len()),
+        Ok(BatchHeader { sequence: 41, ..h })
+    );
+    let refusal = |wire: WireBatchHeader, floats: usize| match *check
+        .decode_batch(wire, floats)
+        .expect_err("a refusal")
+    {
+        Incoming::Malformed { reason, .. } => reason,
+        other => panic!("expected a refusal, got {other:?}"),
+    };
+    assert!(refusal(wire, 3 * ROWS.row_len() - 1).contains("does not hold"));
+    let other_version = WireBatchHeader {
+        layout_hash: 1,
+        ..wire
+    };
+    assert!(refusal(other_version, 3 * ROWS.row_len()).contains("layout hash"));
+    let stranger = WireBatchHeader {
+        actor_id: 2,
+        ..wire
+    };
+    assert!(refusal(stranger, 3 * ROWS.row_len()).contains("outside this run's 0..2"));
+}

@@ -1,0 +1,18 @@
+//! sqt-transport: the way between actors and the learner, as two traits the loops are written
+//! against ([`ActorTransport`], [`LearnerTransport`]), their in-process implementation over
+//! crossbeam channels ([`in_process`], `sqt train --single-process`) and the iceoryx2
+//! shared-memory one for separate processes ([`ipc`]). The messages themselves
+//! ([`sqt_common::TransitionBatch`], [`sqt_common::ActorReport`], ...) live in `sqt-common`,
+//! which the envs also use; only the actor, the learner and the binaries link this crate.
+#![warn(missing_docs)]
+
+mod error;
+mod in_process;
+pub mod ipc;
+mod peer_wait;
+mod traits;
+
+pub use error::{seconds, TransportError};
+pub use in_process::{in_process, InProcessActor, InProcessLearner};
+pub use peer_wait::PeerWait;
+pub use traits::{ActorTransport, Incoming, LearnerTransport, Lent, LentBatch};
