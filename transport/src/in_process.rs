@@ -253,6 +253,32 @@ mod tests {
         }
     }
 
+    /// The conformance suite's start: actor `actor_id` of 2 holds policy 0, both joins taken.
+    struct InProcessPair;
+
+    impl crate::conformance::Pair for InProcessPair {
+        type Learner = InProcessLearner;
+        type Actor = InProcessActor;
+        fn joined(&self, actor_id: u32) -> (InProcessLearner, InProcessActor) {
+            let (mut learner, actors) = in_process(crate::conformance::ACTORS);
+            learner.publish_policy(crate::conformance::policy(0, false));
+            for id in 0..actors.len() as u32 {
+                assert_eq!(
+                    learner.try_recv().unwrap(),
+                    Some(Incoming::Joined { actor_id: id })
+                );
+            }
+            let mut actor = actors
+                .into_iter()
+                .nth(actor_id as usize)
+                .expect("the actor");
+            actor.wait_policy(0, Duration::from_secs(1)).unwrap();
+            (learner, actor)
+        }
+    }
+
+    crate::conformance::conformance_tests!(InProcessPair);
+
     #[test]
     fn policy_slot_keeps_only_the_latest() {
         let (mut learner, mut actors) = in_process(2);

@@ -6,6 +6,8 @@
 //! which the envs also use; only the actor, the learner and the binaries link this crate.
 #![warn(missing_docs)]
 
+#[cfg(test)]
+mod conformance;
 mod error;
 mod in_process;
 pub mod ipc;

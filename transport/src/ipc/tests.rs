@@ -1,24 +1,14 @@
 //! The iceoryx2 transport end to end: an actor and a learner in one process, each test in a
-//! domain of its own.
+//! domain of its own. The behaviour every transport shares is the conformance suite's
+//! (`crate::conformance`), run here for iceoryx2; what follows is iceoryx2's own.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sqt_common::probe::ProbeStates;
-use sqt_common::{
-    ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage, RowLayout,
-    TransitionBatch,
-};
-
-use super::codec::probe_row_len;
-use super::tunables::{POLICY_REOFFER, REPORT_BYTES};
+use super::tunables::POLICY_REOFFER;
 use super::*;
-use crate::{ActorTransport, Incoming, LearnerTransport, Lent, LentBatch, TransportError};
-const ROWS: RowLayout = RowLayout {
-    obs_dim: 2,
-    act_dim: 1,
-};
+use crate::conformance::{batch, policy, recv, ACTORS, ROWS};
+use crate::{ActorTransport, Incoming, LearnerTransport, LentBatch, TransportError};
 
 /// A fresh domain per test (its own run directory, so its own prefix).
 struct TestDomain {
@@ -41,7 +31,7 @@ impl TestDomain {
     fn learner(&self) -> IpcLearner {
         IpcLearner::open(LearnerEndpoint {
             domain: self.domain.clone(),
-            num_actors: 2,
+            num_actors: ACTORS,
             rows: ROWS,
             policy_params: 3,
         })
@@ -63,7 +53,7 @@ impl TestDomain {
     fn actor(&self, actor_id: u32, incarnation: u64) -> IpcActor {
         IpcActor::open(ActorEndpoint {
             domain: self.domain.clone(),
-            num_actors: 2,
+            num_actors: ACTORS,
             actor_id,
             incarnation,
             rows: ROWS,
@@ -74,34 +64,23 @@ impl TestDomain {
     }
 }
 
+impl crate::conformance::Pair for TestDomain {
+    type Learner = IpcLearner;
+    type Actor = IpcActor;
+    fn joined(&self, actor_id: u32) -> (IpcLearner, IpcActor) {
+        TestDomain::joined(self, actor_id)
+    }
+    fn settle(&self, learner: &mut IpcLearner) {
+        tick(learner);
+    }
+}
+
+crate::conformance::conformance_tests!(TestDomain::new("conformance"));
+
 impl Drop for TestDomain {
     fn drop(&mut self) {
         self.domain.remove_all();
         let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn policy(version: u64, eval: bool) -> PolicyMessage {
-    PolicyMessage {
-        version,
-        learner_step: 10 * version,
-        layout_hash: 77,
-        weights: Arc::new(vec![version as f32; 3]),
-        eval_weights: eval.then(|| Arc::new(vec![-1.0; 3])),
-    }
-}
-
-fn batch(actor_id: u32, rows: Vec<f32>) -> TransitionBatch {
-    TransitionBatch {
-        header: BatchHeader {
-            actor_id,
-            sequence: 0,
-            policy_version: 1,
-            obs_dim: 2,
-            act_dim: 1,
-            env_steps: 1,
-        },
-        rows,
     }
 }
 
@@ -110,13 +89,6 @@ fn batch(actor_id: u32, rows: Vec<f32>) -> TransitionBatch {
 fn tick(learner: &mut IpcLearner) {
     std::thread::sleep(POLICY_REOFFER + Duration::from_millis(10));
     assert_eq!(learner.try_recv().unwrap(), None);
-}
-
-fn recv(learner: &mut IpcLearner) -> Incoming {
-    learner
-        .recv(Duration::from_secs(5))
-        .unwrap()
-        .expect("a message within 5 s")
 }
 
 #[test]
@@ -138,148 +110,6 @@ fn policy_is_latest_only_and_reaches_late_actors() {
     assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
     // The first policy makes the actor join.
     assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
-}
-
-#[test]
-fn batches_reports_and_commands_flow_in_order() {
-    let t = TestDomain::new("flow");
-    let (mut learner, mut actor) = t.joined(1);
-
-    learner
-        .send_control(
-            1,
-            Control::Credits {
-                steps: 8,
-                min_policy_version: 3,
-                episode_bound: true,
-            },
-        )
-        .unwrap();
-    learner.send_control(1, Control::Heartbeat).unwrap();
-    learner.send_control(1, Control::EndRandomPhase).unwrap();
-    assert_eq!(
-        actor.recv_control(Duration::from_secs(5)).unwrap(),
-        Control::Credits {
-            steps: 8,
-            min_policy_version: 3,
-            episode_bound: true
-        }
-    );
-    assert_eq!(actor.try_recv_control().unwrap(), Some(Control::Heartbeat));
-    assert_eq!(
-        actor.try_recv_control().unwrap(),
-        Some(Control::EndRandomPhase)
-    );
-    assert_eq!(actor.try_recv_control().unwrap(), None);
-
-    let rows = vec![0.1, 0.2, 0.5, -1.0, 0.3, 0.4, 0.0, 1.0];
-    for _ in 0..3 {
-        actor
-            .send_transitions(LentBatch::from(&batch(1, rows.clone())))
-            .unwrap();
-    }
-    let summary = EpisodeSummary {
-        actor_id: 1,
-        episode_return: -12.5,
-        length: 3,
-        policy_version: 1,
-        env_steps: 3,
-    };
-    actor.send_report(ActorReport::Episode(summary)).unwrap();
-    // The report was sent after three batches and arrives after them.
-    for _ in 0..3 {
-        match recv(&mut learner) {
-            Incoming::Transitions(b) => {
-                assert_eq!(b.rows, rows);
-                assert_eq!(b.header.actor_id, 1);
-            }
-            other => panic!("expected a batch, got {other:?}"),
-        }
-    }
-    assert_eq!(
-        recv(&mut learner),
-        Incoming::Report(ActorReport::Episode(summary))
-    );
-    let eval = EvaluationReport {
-        request: 4,
-        policy_version: 9,
-        env_steps: 100,
-        returns: vec![1.5, -2.25],
-        ..EvaluationReport::default()
-    };
-    actor
-        .send_report(ActorReport::Evaluation(eval.clone()))
-        .unwrap();
-    assert_eq!(
-        recv(&mut learner),
-        Incoming::Report(ActorReport::Evaluation(eval))
-    );
-    assert!(learner.send_control(2, Control::Stop).is_err());
-}
-
-/// An evaluation's probe states travel in chunks of their own ahead of it and come back
-/// whole, in order, however many chunks they take; an empty probe keeps its counts.
-#[test]
-fn evaluation_probe_states_arrive_whole_across_chunks() {
-    let t = TestDomain::new("probe");
-    let (mut learner, mut actor) = t.joined(0);
-    let n = 3 * REPORT_BYTES / (4 * probe_row_len(ROWS)) + 7;
-    let probe = ProbeStates {
-        obs: (0..2 * n).map(|i| i as f32 * 0.5).collect(),
-        actions: (0..n).map(|i| (i % 3) as f32 - 1.0).collect(),
-        mc_returns: (0..n).map(|i| -(i as f32)).collect(),
-        visited: 5000,
-        eligible: n as u64 + 11,
-    };
-    for probe in [
-        probe,
-        ProbeStates {
-            visited: 9,
-            ..ProbeStates::default()
-        },
-    ] {
-        let eval = EvaluationReport {
-            request: 2,
-            policy_version: 3,
-            env_steps: 40,
-            returns: vec![10.0, -0.5, 7.25],
-            probe_states: Some(Box::new(probe)),
-            ..EvaluationReport::default()
-        };
-        actor
-            .send_report(ActorReport::Evaluation(eval.clone()))
-            .unwrap();
-        assert_eq!(
-            recv(&mut learner),
-            Incoming::Report(ActorReport::Evaluation(eval))
-        );
-    }
-}
-
-/// Rows are lent straight from shared memory and each chunk goes back at the next
-/// receive: more batches than the subscriber may borrow at once arrive one after another.
-#[test]
-fn lent_rows_are_the_sent_rows_and_chunks_go_back() {
-    let t = TestDomain::new("lent");
-    let (mut learner, mut actor) = t.joined(0);
-    let sent: Vec<Vec<f32>> = (0..6)
-        .map(|k| (0..8).map(|i| (k * 8 + i) as f32 * 0.01).collect())
-        .collect();
-    for rows in &sent {
-        actor
-            .send_transitions(LentBatch::from(&batch(0, rows.clone())))
-            .unwrap();
-    }
-    for rows in &sent {
-        match learner.recv_lent(Duration::from_secs(5)).unwrap() {
-            Some(Lent::Transitions(b)) => {
-                assert_eq!(b.rows, &rows[..]);
-                assert_eq!(b.header.actor_id, 0);
-            }
-            other => panic!("expected lent rows, got {other:?}"),
-        }
-    }
-    assert_eq!(learner.try_recv_lent().unwrap(), None);
 }
 
 #[test]
@@ -309,21 +139,6 @@ fn values_pass_through_for_validation_but_bad_shapes_are_malformed() {
         }
         other => panic!("expected a refusal, got {other:?}"),
     }
-}
-
-#[test]
-fn an_actor_notices_a_vanished_learner() {
-    let t = TestDomain::new("gone");
-    let mut learner = t.learner();
-    learner.publish_policy(policy(0, false));
-    let mut actor = t.actor(0, 0);
-    tick(&mut learner);
-    actor.wait_policy(0, Duration::from_secs(5)).unwrap();
-    drop(learner);
-    let started = Instant::now();
-    let err = actor.recv_control(Duration::from_secs(30)).unwrap_err();
-    assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
-    assert!(started.elapsed() < Duration::from_secs(5));
 }
 
 #[test]
