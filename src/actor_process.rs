@@ -80,7 +80,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
 
 /// The run's config, once `sqt train` or `sqt-learner` has written it.
 fn wait_for_config(run: &Path, timeout: Duration) -> Result<RunConfig> {
-    let path = run.join("config.toml");
+    let path = run.join(crate::run_dir::CONFIG_FILE);
     let deadline = Instant::now() + timeout;
     let mut said = false;
     loop {

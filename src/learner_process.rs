@@ -22,7 +22,7 @@ use crate::train::{build_checked_agent, finish_run, resolve, stopped_by_signal_e
 /// # Errors
 /// A bad config, a transport that cannot be set up, or a learner that stopped early.
 pub fn run(args: &LearnerArgs) -> Result<()> {
-    let config_path = args.run.join("config.toml");
+    let config_path = args.run.join(crate::run_dir::CONFIG_FILE);
     let mut config = if config_path.exists() {
         let written = RunConfig::from_toml_file(&config_path)?;
         let mut config = match &args.config {

@@ -19,8 +19,9 @@ use sqt_common::RunConfig;
 
 use crate::cli::{Metric, PlotArgs};
 use crate::record::{read_topic, recording_paths, EVALUATION_TOPIC};
+use crate::run_dir::SUMMARY_FILE;
 use crate::stats;
-use crate::table::{self, Evaluation, SUMMARY_FILE};
+use crate::table::{self, Evaluation};
 
 /// Fonts tried for the labels (plotters draws text with ab_glyph from a TTF file).
 const FONT_PATHS: &[&str] = &[

@@ -36,8 +36,8 @@ use sqt_learner::{
 /// The resolved config of a run.
 pub const CONFIG_FILE: &str = "config.toml";
 /// The run's results, written at its end.
-const SUMMARY_FILE: &str = "summary.json";
-const FINAL_POLICY_FILE: &str = "final_policy.bin";
+pub const SUMMARY_FILE: &str = "summary.json";
+pub const FINAL_POLICY_FILE: &str = "final_policy.bin";
 /// `sqt eval --record`'s recording of the run's policy.
 const EVAL_RECORDING: &str = "eval.mcap";
 /// A checkpoint write that did not finish.

@@ -20,6 +20,7 @@ use sqt_common::RunConfig;
 use sqt_learner::ResumePoint;
 use sqt_transport::ipc::IpcDomain;
 
+use crate::run_dir::SUMMARY_FILE;
 use crate::stop_signal::{self, SecondSignal};
 
 /// How long actors get to exit after the learner did before they are killed.
@@ -137,7 +138,7 @@ pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) 
     domain.remove_all();
     let status = result?;
     if let Some(signal) = stop_signal::first_signal() {
-        if run_dir.join("summary.json").exists() {
+        if run_dir.join(SUMMARY_FILE).exists() {
             record_restarts(run_dir, &children.restarts)?;
         }
         return Err(stop_signal::StoppedBySignal {
@@ -278,7 +279,7 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
 
 /// Adds the restart counts to the learner's summary.json.
 fn record_restarts(run_dir: &Path, restarts: &[u64]) -> Result<()> {
-    let path = run_dir.join("summary.json");
+    let path = run_dir.join(SUMMARY_FILE);
     let text = fs::read_to_string(&path).context("reading the learner's summary.json")?;
     let mut summary: serde_json::Value =
         serde_json::from_str(&text).context("parsing the learner's summary.json")?;

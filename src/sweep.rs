@@ -31,7 +31,7 @@ use sqt_common::{config_changes, RunConfig, RESUMABLE_FIELDS};
 
 use crate::cli::SweepArgs;
 use crate::progress::{parse_progress_line, ProgressLine};
-use crate::run_dir::CONFIG_FILE;
+use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
 use crate::stop_signal::{self, SecondSignal, StoppedBySignal, STOP_REQUESTED};
 
 /// The study file as the sweep keeps it in the study directory.
@@ -345,7 +345,7 @@ pub fn cell_state(cell: &Cell) -> Result<CellState> {
     if !cell.dir.join(CONFIG_FILE).exists() {
         return Ok(CellState::New);
     }
-    let summary = cell.dir.join("summary.json");
+    let summary = cell.dir.join(SUMMARY_FILE);
     if !summary.exists() {
         return Ok(CellState::Started);
     }

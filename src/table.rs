@@ -19,11 +19,8 @@ use serde_json::Value;
 use sqt_common::{RunConfig, RESUMABLE_FIELDS};
 
 use crate::cli::{Metric, TableArgs};
-use crate::run_dir::CONFIG_FILE;
+use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
 use crate::stats;
-
-/// The file a finished run leaves.
-pub const SUMMARY_FILE: &str = "summary.json";
 
 /// Config fields that never split runs into separate cells: they decide how a run is executed,
 /// saved or stopped, not what it learns. Besides these, `seed` (the runs of a cell are its

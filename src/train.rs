@@ -22,7 +22,7 @@ use sqt_transport::in_process;
 use crate::cli::TrainArgs;
 use crate::progress::ProgressPrinter;
 use crate::record::{evaluation_json, next_recording_path, RunRecorder};
-use crate::run_dir::{RunDir, TrainRequest};
+use crate::run_dir::{RunDir, TrainRequest, FINAL_POLICY_FILE, SUMMARY_FILE};
 use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
 
 /// Runs `sqt train`.
@@ -330,8 +330,8 @@ pub(crate) fn write_results(
         .flat_map(|v| v.to_le_bytes())
         .collect();
     let mut unsaved = vec![];
-    if let Err(e) = fs::write(run_dir.join("final_policy.bin"), &policy_bytes) {
-        unsaved.push(("final_policy.bin", e));
+    if let Err(e) = fs::write(run_dir.join(FINAL_POLICY_FILE), &policy_bytes) {
+        unsaved.push((FINAL_POLICY_FILE, e));
     }
     // A run stopped by a signal may stop before its first evaluation is in.
     let final_eval = match outcome.final_evaluation() {
@@ -390,9 +390,9 @@ pub(crate) fn write_results(
     });
     let text = serde_json::to_string_pretty(&summary)?;
     if let Err(e) =
-        fs::File::create(run_dir.join("summary.json")).and_then(|mut file| writeln!(file, "{text}"))
+        fs::File::create(run_dir.join(SUMMARY_FILE)).and_then(|mut file| writeln!(file, "{text}"))
     {
-        unsaved.push(("summary.json", e));
+        unsaved.push((SUMMARY_FILE, e));
     }
     println!(
         "{}: {} env steps, {} updates in {:.1} s ({:.0} updates/s){}",
