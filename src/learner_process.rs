@@ -2,20 +2,16 @@
 //! learner, train, and write the summary like a single-process run.
 
 use std::fs;
-use std::time::Instant;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use sqt_common::{RowLayout, RunConfig};
-use sqt_learner::{
-    latest_checkpoint, run_learner_from, CheckpointLoadError, LearnerStart, ResumePoint,
-};
+use sqt_learner::{latest_checkpoint, CheckpointLoadError, ResumePoint};
 use sqt_transport::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 
 use crate::cli::LearnerArgs;
-use crate::progress::ProgressPrinter;
+use crate::learner_session::LearnerSession;
 use crate::run_dir::RunDir;
-use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
-use crate::train::{build_checked_agent, finish_run, resolve, stopped_by_signal_error, RunOutputs};
+use crate::train::{build_checked_agent, resolve, stopped_by_signal_error};
 
 /// Runs the learner process.
 ///
@@ -52,7 +48,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
             .with_context(|| format!("creating run directory {}", args.run.display()))?;
         fs::write(&config_path, config.to_toml()).context("writing config.toml")?;
     }
-    let mut agent = build_checked_agent(&config, &spec)?;
+    let agent = build_checked_agent(&config, &spec)?;
     let layout = agent.policy_layout();
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;
@@ -96,35 +92,15 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         path: args.run.clone(),
         resume,
     };
-    let mut outputs = RunOutputs::new(&run, &config, layout.clone())?;
     let first_env_steps = match &run.resume {
         Some(checkpoint) => ResumePoint::of(checkpoint)?.env_steps,
         None => 0,
     };
-    let mut printer = ProgressPrinter::new(config.steps, config.batch_size, first_env_steps, false);
     // The supervisor's SIGTERM (or a Ctrl-C of a learner started by hand) stops the run at the
     // next safe point with a final checkpoint and summary.
-    stop_signal::install(SecondSignal::Exit);
-    let started = Instant::now();
-    let outcome = run_learner_from(
-        &mut transport,
-        agent.as_mut(),
-        &config,
-        config.start_steps.unwrap_or(0),
-        u64::from(spec.max_episode_steps),
-        LearnerStart {
-            checkpoint: run.resume.as_ref(),
-            stop: Some(&STOP_REQUESTED),
-        },
-        &mut |e| {
-            outputs.on_event(e);
-            printer.on_event(e);
-        },
-    )
-    // Its message holds its cause's text already: as a chain it would say it twice.
-    .map_err(|e| anyhow!("{e}"))?;
-    let wall_s = started.elapsed().as_secs_f64();
-    finish_run(outputs, &config, &spec, &outcome, wall_s)?;
+    let mut session = LearnerSession::new(&run, &config, &spec, agent, first_env_steps, false)?;
+    let outcome = session.run(&mut transport)?;
+    session.finish(&outcome)?;
     // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
     // exits right after sending can lose the sample).
     std::thread::sleep(std::time::Duration::from_millis(200));

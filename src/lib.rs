@@ -10,6 +10,7 @@ pub mod env_check;
 pub mod eval;
 pub mod export;
 pub mod learner_process;
+mod learner_session;
 pub mod plot;
 pub mod progress;
 pub mod record;

@@ -6,7 +6,6 @@
 use std::fs;
 use std::io::Write;
 use std::path::Path;
-use std::time::Instant;
 
 use anyhow::{bail, Result};
 use serde_json::json;
@@ -14,16 +13,15 @@ use sqt_actor::{run_actor, ActorSettings};
 use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_learner::{
-    build_agent, precision_warning, run_learner_from, Agent, LearnerEvent, LearnerOutcome,
-    LearnerStart, ResumePoint,
+    build_agent, precision_warning, Agent, LearnerEvent, LearnerOutcome, ResumePoint,
 };
 use sqt_transport::in_process;
 
 use crate::cli::TrainArgs;
-use crate::progress::ProgressPrinter;
+use crate::learner_session::LearnerSession;
 use crate::record::{evaluation_json, next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest, FINAL_POLICY_FILE, SUMMARY_FILE};
-use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
+use crate::stop_signal;
 
 /// Runs `sqt train`.
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -103,9 +101,7 @@ fn train_in_process(
     spec: &EnvSpec,
     resume_point: ResumePoint,
 ) -> Result<()> {
-    let mut agent = build_checked_agent(config, spec)?;
-    stop_signal::install(SecondSignal::Exit);
-    let start_steps = config.start_steps.unwrap_or(0);
+    let agent = build_checked_agent(config, spec)?;
     let settings = ActorSettings {
         first_episode: resume_point.episodes,
         first_env_step: resume_point.env_steps,
@@ -113,49 +109,24 @@ fn train_in_process(
     };
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");
-
-    let mut outputs = RunOutputs::new(run, config, agent.policy_layout())?;
-    let mut progress = ProgressPrinter::new(
-        config.steps,
-        config.batch_size,
-        resume_point.env_steps,
-        true,
-    );
-    let started = Instant::now();
-    let mut on_event = |event: &LearnerEvent<'_>| {
-        outputs.on_event(event);
-        progress.on_event(event);
-    };
+    let mut session = LearnerSession::new(run, config, spec, agent, resume_point.env_steps, true)?;
     let (outcome, actor_result) = std::thread::scope(|scope| {
         let actor = scope.spawn(|| run_actor(&mut actor_end, &settings));
-        let outcome = run_learner_from(
-            &mut learner_end,
-            agent.as_mut(),
-            config,
-            start_steps,
-            u64::from(spec.max_episode_steps),
-            LearnerStart {
-                checkpoint: run.resume.as_ref(),
-                stop: Some(&STOP_REQUESTED),
-            },
-            &mut on_event,
-        );
+        let outcome = session.run(&mut learner_end);
         if outcome.is_err() {
             // The actor sees the learner gone at once instead of waiting out its peer timeout.
             drop(learner_end);
         }
         (outcome, actor.join())
     });
-    progress.finish();
-    let wall_s = started.elapsed().as_secs_f64();
     let actor_stats = match actor_result {
         Ok(r) => r,
         Err(_) => bail!("the actor thread panicked"),
     };
-    // Their messages hold their causes' text already: as a chain they would say it twice.
-    let outcome = outcome.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let outcome = outcome?;
+    // Its message holds its cause's text already: as a chain it would say it twice.
     actor_stats.map_err(|e| anyhow::anyhow!("{e}"))?;
-    finish_run(outputs, config, spec, &outcome, wall_s)?;
+    session.finish(&outcome)?;
     stopped_by_signal_error(&run.path, &outcome)
 }
 
