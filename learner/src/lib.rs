@@ -47,9 +47,9 @@ pub use sum_tree::SumTree;
 pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
 pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 
-mod run;
+mod learner_loop;
 pub use core_share::ThreadCap;
-pub use run::{
+pub use learner_loop::{
     run_learner, run_learner_from, LagStats, LearnerError, LearnerEvent, LearnerOutcome,
     LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY, PROGRESS_PERIOD,
 };

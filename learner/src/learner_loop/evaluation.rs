@@ -1,0 +1,69 @@
+//! The evaluation schedule: requests to the evaluating actor and the wait for its report.
+
+use sqt_common::transport::{Incoming, LearnerTransport, TransportError};
+use sqt_common::Control;
+
+use super::ingest::Taken;
+use super::{Learner, LearnerError, LearnerEvent, EVAL_ACTOR};
+
+impl Learner<'_> {
+    pub(super) fn request_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        let request = self.next_request;
+        self.next_request += 1;
+        self.pending_eval = Some(Control::Evaluate {
+            request,
+            min_policy_version: self.outcome.policy_version,
+            env_steps: self.outcome.env_steps,
+        });
+        self.send_pending_evaluation(transport)
+    }
+
+    /// Sends the outstanding evaluation request to the evaluating actor if it listens (it is
+    /// sent again when that actor (re)joins).
+    pub(super) fn send_pending_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        match self.pending_eval {
+            Some(request) if self.actors[EVAL_ACTOR as usize].joined => {
+                transport.send_control(EVAL_ACTOR, request)?;
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Waits for the outstanding evaluation, storing whatever else arrives meanwhile.
+    pub(super) fn await_evaluation<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        while self.pending_eval.is_some() {
+            let Some(m) = self.receive_patiently(transport, on_event)? else {
+                return Err(TransportError::Timeout {
+                    what: "an evaluation report",
+                    peer: format!("actor {EVAL_ACTOR}"),
+                    waited: self.timeout(),
+                }
+                .into());
+            };
+            if let Taken::Message(m) = m {
+                if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
+                    self.report(r, transport, on_event)?;
+                }
+            }
+            self.progress(on_event);
+        }
+        Ok(())
+    }
+
+    pub(super) fn eval_due(&self, before: u64) -> bool {
+        let every = self.config.eval_every;
+        self.outcome.env_steps / every > before / every
+            || self.outcome.env_steps >= self.config.steps
+    }
+}

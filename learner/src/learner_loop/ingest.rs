@@ -1,0 +1,279 @@
+//! What comes in from the actors: batches (validated and stored while the transport lends
+//! their rows), joins and departures, and reports (episode ends, evaluations, failures).
+
+use std::time::{Duration, Instant};
+
+use sqt_common::probe::QProbe;
+use sqt_common::transport::{Incoming, LearnerTransport, Lent, LentBatch, PeerWait};
+use sqt_common::{ActorReport, Control};
+
+use super::credits::ActorCredits;
+use super::timing::Phase;
+use super::{Learner, LearnerError, LearnerEvent, EVAL_ACTOR};
+
+/// What [`Learner::receive`] took.
+pub(super) enum Taken {
+    /// A batch, already validated and stored (or refused).
+    Batch {
+        /// Rows stored (0: refused).
+        stored: u64,
+        /// Whether its last row ended an episode.
+        ended: bool,
+        /// Transitions stored before it.
+        before: u64,
+    },
+    /// Any other message.
+    Message(Incoming),
+}
+
+impl Learner<'_> {
+    /// Transport-level messages: joins and unreadable batches. Returns the message back if it
+    /// is a batch or a report.
+    pub(super) fn transport_message<T: LearnerTransport>(
+        &mut self,
+        m: Incoming,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Incoming>, LearnerError> {
+        match m {
+            Incoming::Joined { actor_id } => {
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits {
+                        joined: true,
+                        outstanding: 0,
+                    };
+                    on_event(&LearnerEvent::Joined { actor_id });
+                    if self.random_phase_ended {
+                        transport.send_control(actor_id, Control::EndRandomPhase)?;
+                    }
+                    if actor_id == EVAL_ACTOR {
+                        self.send_pending_evaluation(transport)?;
+                    }
+                    if self.episodic && !self.config.sync {
+                        self.grant_episode(transport, actor_id)?;
+                    }
+                }
+                Ok(None)
+            }
+            Incoming::Left { actor_id } => {
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits::default();
+                    on_event(&LearnerEvent::Left { actor_id });
+                }
+                Ok(None)
+            }
+            Incoming::Malformed {
+                actor_id,
+                rows,
+                reason,
+            } => {
+                self.use_credits(actor_id, rows);
+                self.outcome.rejected_batches += 1;
+                on_event(&LearnerEvent::Rejected {
+                    actor_id,
+                    reason: &reason,
+                });
+                Ok(None)
+            }
+            other => Ok(Some(other)),
+        }
+    }
+
+    /// Stores the batch's rows if every row passes validation, otherwise drops it whole;
+    /// returns the rows stored and whether the last one ended an episode.
+    pub(super) fn insert(
+        &mut self,
+        batch: LentBatch<'_>,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> (u64, bool) {
+        let h = &batch.header;
+        let row_len = self.rows.row_len();
+        self.use_credits(h.actor_id, (batch.rows.len() / row_len) as u64);
+        let reason =
+            if h.obs_dim as usize != self.rows.obs_dim || h.act_dim as usize != self.rows.act_dim {
+                Some(format!(
+                    "dimension mismatch: batch has {} obs / {} act, the learner's env has {} / {}",
+                    h.obs_dim, h.act_dim, self.rows.obs_dim, self.rows.act_dim
+                ))
+            } else if !batch.rows.len().is_multiple_of(row_len) {
+                Some(format!(
+                    "{} floats is not a whole number of {row_len}-float rows",
+                    batch.rows.len()
+                ))
+            } else {
+                self.row_check.check(batch.rows)
+            };
+        if let Some(reason) = reason {
+            self.outcome.rejected_batches += 1;
+            on_event(&LearnerEvent::Rejected {
+                actor_id: h.actor_id,
+                reason: &reason,
+            });
+            return (0, false);
+        }
+        self.replay.push_rows(batch.rows);
+        let lag = self.outcome.policy_version.saturating_sub(h.policy_version);
+        self.policy_lag = lag;
+        self.outcome.policy_lag.add(lag);
+        self.recent_lag.add(lag);
+        let n = (batch.rows.len() / row_len) as u64;
+        self.outcome.env_steps += n;
+        let ended = batch.rows.chunks_exact(row_len).last().is_some_and(|row| {
+            row[self.rows.terminated()] == 1.0 || row[self.rows.truncated()] == 1.0
+        });
+        (n, ended)
+    }
+
+    /// Handles an actor report; returns true when it is the evaluation being waited for. An
+    /// episode end runs an episodic agent's training burst.
+    pub(super) fn report<T: LearnerTransport>(
+        &mut self,
+        report: ActorReport,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<bool, LearnerError> {
+        match report {
+            ActorReport::Episode(e) => {
+                self.outcome.episodes += 1;
+                on_event(&LearnerEvent::Episode(&e));
+                if self.episodic && self.limiter.train_from.is_some() {
+                    let owed = self
+                        .agent
+                        .end_episode(u64::from(e.length), e.episode_return);
+                    self.train_burst(transport, owed, on_event)?;
+                }
+                // TD7.py: training is allowed from the episode after the one that takes step
+                // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
+                // the same episode end at which the actors leave the random phase. Without
+                // policy checkpoints it trains once per step from the next step on.
+                if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
+                    self.limiter.train_from = Some(self.outcome.env_steps + 1);
+                    // Before the credits of the next episode below: it is the policy's.
+                    self.end_random_phase_if_due(transport)?;
+                }
+                if self.episodic {
+                    if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
+                        // Its episode is over: the credits it had left are void.
+                        a.outstanding = 0;
+                    }
+                    if !self.config.sync && self.outcome.env_steps < self.config.steps {
+                        self.grant_episode(transport, e.actor_id)?;
+                    }
+                }
+                Ok(false)
+            }
+            ActorReport::Evaluation(mut e) => {
+                // The critic's estimate on the states the evaluation visited; the states
+                // themselves are not kept.
+                if let Some(states) = e.probe_states.take() {
+                    let q = self.agent.critic_values(&states.obs, &states.actions);
+                    e.q_probe = QProbe::from_critic(&states, &q);
+                }
+                e.wall_s = Some(self.clock.totals().total().as_secs_f64());
+                let answered = matches!(
+                    self.pending_eval,
+                    Some(Control::Evaluate { request, .. }) if request == e.request
+                );
+                if answered {
+                    self.pending_eval = None;
+                }
+                on_event(&LearnerEvent::Evaluation(&e));
+                let weights = self
+                    .agent
+                    .eval_policy_weights()
+                    .unwrap_or_else(|| self.agent.policy_weights());
+                on_event(&LearnerEvent::EvaluatedPolicy {
+                    report: &e,
+                    weights: &weights,
+                });
+                if self.config.stop_at_return.is_some_and(|r| e.mean() >= r) {
+                    self.outcome.stopped_early = true;
+                }
+                self.outcome.evaluations.push(e);
+                Ok(answered)
+            }
+            ActorReport::Failed { actor_id, message } if transport.actors_restart() => {
+                self.outcome.actor_failures += 1;
+                on_event(&LearnerEvent::ActorFailed {
+                    actor_id,
+                    message: &message,
+                });
+                if let Some(a) = self.actors.get_mut(actor_id as usize) {
+                    *a = ActorCredits::default();
+                }
+                Ok(false)
+            }
+            ActorReport::Failed { actor_id, message } => {
+                Err(LearnerError::ActorFailed { actor_id, message })
+            }
+        }
+    }
+
+    /// The next message, waiting up to `wait` (`None`: only what is queued). A batch is
+    /// validated and stored while the transport lends its rows (iceoryx2: straight from shared
+    /// memory), so it comes back as what was stored.
+    pub(super) fn receive<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        wait: Option<Duration>,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Taken>, LearnerError> {
+        let was = self.clock.switch(match wait {
+            Some(_) => Phase::Waiting,
+            None => Phase::Ingest,
+        });
+        let lent = match wait {
+            Some(timeout) => transport.recv_lent(timeout),
+            None => transport.try_recv_lent(),
+        };
+        self.clock.switch(Phase::Ingest);
+        let lent = match lent {
+            Ok(lent) => lent,
+            Err(e) => {
+                self.clock.switch(was);
+                return Err(e.into());
+            }
+        };
+        let before = self.outcome.env_steps;
+        let mut store = |learner: &mut Self, batch: LentBatch<'_>| {
+            let (stored, ended) = learner.insert(batch, on_event);
+            Taken::Batch {
+                stored,
+                ended,
+                before,
+            }
+        };
+        let taken = lent.map(|m| match m {
+            Lent::Transitions(batch) => store(self, batch),
+            // Not lent, but a batch all the same.
+            Lent::Message(Incoming::Transitions(b)) => store(
+                self,
+                LentBatch {
+                    header: b.header,
+                    rows: &b.rows,
+                },
+            ),
+            Lent::Message(m) => Taken::Message(m),
+        });
+        self.clock.switch(was);
+        Ok(taken)
+    }
+
+    /// The next message, waiting up to `peer_timeout_s` of this process's running time (time
+    /// it spent stopped does not count: [`PeerWait`]); `None` if nothing came.
+    pub(super) fn receive_patiently<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<Option<Taken>, LearnerError> {
+        let mut wait = PeerWait::new(self.timeout());
+        while let Some(slice) = wait.slice() {
+            let started = Instant::now();
+            if let Some(m) = self.receive(transport, Some(slice), on_event)? {
+                return Ok(Some(m));
+            }
+            wait.charge(slice, started.elapsed());
+        }
+        Ok(None)
+    }
+}

@@ -1,0 +1,288 @@
+//! The learner loop: receive transitions, validate and store them, train at the rate the
+//! limiter allows, broadcast weights, and run the evaluation schedule. It knows the actors only
+//! through [`LearnerTransport`], so the same loop serves threads and processes.
+//!
+//! This file holds the entry points and the [`Learner`] state; each concern has its own file:
+//! - `events.rs`: what a run reports ([`LearnerEvent`], [`Progress`]) and returns
+//!   ([`LearnerOutcome`]);
+//! - `timing.rs`: where the loop's wall time goes ([`LearnerTime`], [`UpdateCpu`]);
+//! - `credits.rs`: the samples-per-insert rate limiter and each actor's credits;
+//! - `state.rs`: the loop's checkpoint state and [`ResumePoint`];
+//! - `ingest.rs`: taking batches and reports off the transport;
+//! - `training.rs`: updates, training bursts and weight broadcasts;
+//! - `evaluation.rs`: asking for evaluations and waiting for them;
+//! - `sync_loop.rs` and `free_loop.rs`: the step-locked and the free-running loop.
+
+mod credits;
+mod evaluation;
+mod events;
+mod free_loop;
+mod ingest;
+mod state;
+mod sync_loop;
+#[cfg(test)]
+mod tests;
+mod timing;
+mod training;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use sqt_common::transport::LearnerTransport;
+use sqt_common::{derive_seed, Control, RowLayout, RunConfig};
+
+use crate::checkpoint::StateReader;
+use crate::core_share::CoreShare;
+use crate::{Agent, ReplayBuffer, RowCheck};
+
+use credits::{ActorCredits, RateLimiter};
+pub use events::{
+    LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY, PROGRESS_PERIOD,
+};
+pub use state::ResumePoint;
+use timing::PhaseClock;
+pub use timing::{LearnerTime, UpdateCpu};
+
+const REPLAY_SEED_STREAM: u64 = 0x5e91a;
+
+/// The actor that runs evaluations.
+const EVAL_ACTOR: u32 = 0;
+
+/// How often the learner tells its actors it is alive while they may be waiting on it (an
+/// actor holding no credits while the others hold the ratio's, or every actor during an
+/// episode-end training burst), so none gives up on a busy learner.
+const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+
+/// Runs the learner until `config.steps` transitions are stored and the final evaluation is in,
+/// or until an evaluation reaches `config.stop_at_return`.
+///
+/// With `config.sync` the run is step-locked: the actor gets one credit at a time, each step is
+/// followed by exactly one update (after `start_steps`) and each credit names the policy version
+/// the actor must use, so the whole run is a deterministic function of the seed.
+///
+/// # Errors
+/// [`LearnerError`] if an actor fails or disappears before the run is complete.
+pub fn run_learner<T: LearnerTransport>(
+    transport: &mut T,
+    agent: &mut dyn Agent,
+    config: &RunConfig,
+    start_steps: u64,
+    episode_limit: u64,
+    on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+) -> Result<LearnerOutcome, LearnerError> {
+    run_learner_from(
+        transport,
+        agent,
+        config,
+        start_steps,
+        episode_limit,
+        LearnerStart::default(),
+        on_event,
+    )
+}
+
+/// Where [`run_learner_from`] starts and what may end it early.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LearnerStart<'a> {
+    /// The checkpoint to resume from.
+    pub checkpoint: Option<&'a StateReader>,
+    /// Set (by a signal handler) to stop at the next safe point: between updates, before the
+    /// next credit (step-locked runs: at the next episode end). The run then ends with its final checkpoint and no final evaluation, and
+    /// [`LearnerOutcome::stopped_by_signal`] is set.
+    pub stop: Option<&'a AtomicBool>,
+}
+
+/// [`run_learner`], resuming from `start.checkpoint` if one is given: agent, counters, evaluations so
+/// far and (if it holds one) the replay come back as they were; the step-0 evaluation is not
+/// repeated. The actors must start at [`ResumePoint::of`] the same checkpoint. A `--sync` run
+/// resumed from a checkpoint with its replay continues exactly as if it had not stopped
+/// (with `policy_every` = 1, the default: the resumed actor gets the agent's current weights).
+///
+/// # Errors
+/// [`LearnerError::Resume`] if the checkpoint does not fit `config` or `agent`; otherwise as
+/// [`run_learner`].
+pub fn run_learner_from<T: LearnerTransport>(
+    transport: &mut T,
+    agent: &mut dyn Agent,
+    config: &RunConfig,
+    start_steps: u64,
+    episode_limit: u64,
+    start: LearnerStart<'_>,
+    on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+) -> Result<LearnerOutcome, LearnerError> {
+    let layout = agent.policy_layout();
+    let rows = RowLayout {
+        obs_dim: layout.obs_dim(),
+        act_dim: layout.act_dim(),
+    };
+    let mut learner = Learner {
+        replay: ReplayBuffer::new(
+            rows.obs_dim,
+            rows.act_dim,
+            config.replay_capacity,
+            derive_seed(config.seed, &[REPLAY_SEED_STREAM]),
+        ),
+        layout_hash: layout.layout_hash(),
+        rows,
+        row_check: RowCheck::new(rows),
+        limiter: RateLimiter::new(
+            config,
+            (!config.algo.is_td7()).then_some(start_steps),
+            start_steps + transport.num_actors() as u64 * episode_limit,
+        ),
+        start_steps,
+        outcome: LearnerOutcome::default(),
+        next_request: 0,
+        pending_eval: None,
+        episodic: agent.trains_at_episode_ends(),
+        episode_limit,
+        next_checkpoint_at: config.checkpoint_every,
+        resumed: false,
+        policy_lag: 0,
+        actors: vec![ActorCredits::default(); transport.num_actors()],
+        recent_lag: LagStats::default(),
+        last_progress: Instant::now(),
+        last_heartbeat: Instant::now(),
+        random_phase_ended: false,
+        clock: PhaseClock::new(),
+        core_share: (!config.sync)
+            .then(|| CoreShare::new(i32::try_from(config.torch_threads).unwrap_or(i32::MAX))),
+        stop: start.stop,
+        config,
+        agent,
+    };
+    if let Some(c) = start.checkpoint {
+        learner.load_state(c)?;
+    }
+    learner.publish(transport);
+    let result = if config.sync {
+        learner.run_sync(transport, on_event)
+    } else {
+        learner.run_async(transport, on_event)
+    };
+    for id in 0..transport.num_actors() as u32 {
+        let _ = transport.send_control(id, Control::Stop);
+    }
+    result?;
+    learner.checkpoint(on_event);
+    learner.outcome.updates = learner.agent.updates();
+    learner.outcome.final_policy = learner.agent.policy_weights();
+    learner.outcome.time = learner.clock.totals();
+    learner.outcome.train_from = learner.limiter.train_from;
+    Ok(learner.outcome)
+}
+
+struct Learner<'a> {
+    /// Caps libtorch's threads while other processes use the cores (free-running only).
+    core_share: Option<CoreShare>,
+    agent: &'a mut dyn Agent,
+    config: &'a RunConfig,
+    replay: ReplayBuffer,
+    rows: RowLayout,
+    row_check: RowCheck,
+    layout_hash: u64,
+    limiter: RateLimiter,
+    outcome: LearnerOutcome,
+    next_request: u64,
+    /// The evaluation asked for and not yet reported.
+    pending_eval: Option<Control>,
+    /// The agent trains in bursts at episode ends (TD7 checkpoints), not per step.
+    episodic: bool,
+    /// Uniform-random env steps before training.
+    start_steps: u64,
+    /// Longest episode of the task: the credits of one episode in episodic mode.
+    episode_limit: u64,
+    /// Updates at which the next periodic checkpoint is due (taken at the next episode end).
+    next_checkpoint_at: u64,
+    /// Started from a checkpoint: the step-0 evaluation is already in `outcome`.
+    resumed: bool,
+    /// Policy lag of the latest stored batch.
+    policy_lag: u64,
+    /// Credit book-keeping per actor.
+    actors: Vec<ActorCredits>,
+    /// Lag since the last progress event.
+    recent_lag: LagStats,
+    last_progress: Instant,
+    last_heartbeat: Instant,
+    /// [`Control::EndRandomPhase`] has gone out (and goes to every actor that joins).
+    random_phase_ended: bool,
+    /// Where the loop's time goes.
+    clock: PhaseClock,
+    /// Set when the run must stop at the next safe point.
+    stop: Option<&'a AtomicBool>,
+}
+
+impl Learner<'_> {
+    /// Whether the stop flag is set; records it in the outcome.
+    fn stop_requested(&mut self) -> bool {
+        if self.stop.is_some_and(|s| s.load(Ordering::SeqCst)) {
+            self.outcome.stopped_by_signal = true;
+        }
+        self.outcome.stopped_by_signal
+    }
+
+    fn timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.config.peer_timeout_s)
+    }
+
+    /// Ends the run's uniform-random phase once it is over, for every actor: TD3 and DDPG act
+    /// with the policy from step index `start_steps` of the run (`sfujim/TD3`'s
+    /// `t < start_timesteps`), the TD7 algorithms from the end of the first episode past it
+    /// (TD7.py's `allow_train`). The run's steps count, not each actor's: N actors take
+    /// `start_steps` random steps between them, as the reference's one loop does.
+    fn end_random_phase_if_due<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        let over = if self.config.algo.is_td7() {
+            self.limiter.train_from.is_some()
+        } else {
+            self.outcome.env_steps >= self.start_steps
+        };
+        if over && !self.random_phase_ended {
+            self.random_phase_ended = true;
+            // To every actor, joined or not yet seen to join (a resumed run's, whose join is
+            // still queued, must have it before its first credit); one that joins later gets
+            // it again then.
+            for id in 0..transport.num_actors() as u32 {
+                transport.send_control(id, Control::EndRandomPhase)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// A heartbeat to every actor if [`HEARTBEAT_PERIOD`] has passed since the last one.
+    fn heartbeat_if_due<T: LearnerTransport>(
+        &mut self,
+        transport: &mut T,
+    ) -> Result<(), LearnerError> {
+        if self.last_heartbeat.elapsed() >= HEARTBEAT_PERIOD {
+            for id in 0..transport.num_actors() as u32 {
+                transport.send_control(id, Control::Heartbeat)?;
+            }
+            self.last_heartbeat = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// Emits a progress event if one is due.
+    fn progress(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        if self.last_progress.elapsed() < PROGRESS_PERIOD {
+            return;
+        }
+        self.last_progress = Instant::now();
+        if let Some(c) = self.core_share.as_mut() {
+            c.sample();
+        }
+        let progress = Progress {
+            env_steps: self.outcome.env_steps,
+            updates: self.agent.updates(),
+            policy_version: self.outcome.policy_version,
+            recent_lag: std::mem::take(&mut self.recent_lag),
+            time: self.clock.totals(),
+            update_cpu: self.clock.update_cpu,
+            thread_cap: self.core_share.as_ref().and_then(|c| c.state),
+        };
+        on_event(&LearnerEvent::Progress(&progress));
+    }
+}

@@ -1,0 +1,177 @@
+//! The learner loop's checkpoint state: its counters, the evaluations so far, the agent and
+//! (with `save_replay`) the replay; and where a resumed run's actor picks up ([`ResumePoint`]).
+
+use sqt_common::probe::QProbe;
+use sqt_common::{config_changes, EvaluationReport, RunConfig};
+
+use super::{LagStats, Learner, LearnerEvent, LearnerTime};
+use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
+
+/// Where a resumed run's actor picks up: the learner's counts at the checkpoint. The actor
+/// starts episode number `episodes` (a fresh one) with `env_steps` steps already taken.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ResumePoint {
+    /// Transitions stored.
+    pub env_steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+}
+
+impl ResumePoint {
+    /// The resume point of a checkpoint.
+    ///
+    /// # Errors
+    /// If the learner's entries are missing.
+    pub fn of(checkpoint: &StateReader) -> Result<Self, CheckpointLoadError> {
+        Ok(ResumePoint {
+            env_steps: checkpoint.u64("learner.env_steps")?,
+            episodes: checkpoint.u64("learner.episodes")?,
+        })
+    }
+}
+
+/// Checkpoint state of the learner loop: counters, the evaluations so far, the agent, and the
+/// replay with `save_replay`. The config goes in too, so a checkpoint refuses another run's.
+impl Learner<'_> {
+    pub(super) fn save_state(&self) -> Vec<u8> {
+        let mut w = StateWriter::new();
+        w.bytes("learner.config", self.config.to_toml().as_bytes());
+        let o = &self.outcome;
+        w.u64("learner.env_steps", o.env_steps);
+        w.u64("learner.policy_version", o.policy_version);
+        w.u64("learner.episodes", o.episodes);
+        w.u64("learner.rejected_batches", o.rejected_batches);
+        w.u64("learner.actor_failures", o.actor_failures);
+        let lag = &o.policy_lag;
+        w.u64("learner.policy_lag.batches", lag.batches);
+        w.u64("learner.policy_lag.min", lag.min);
+        w.u64("learner.policy_lag.max", lag.max);
+        w.u64("learner.policy_lag.sum", lag.sum);
+        w.u64("learner.next_request", self.next_request);
+        w.f64s("learner.time_s", &self.clock.totals.to_secs());
+        if let Some(from) = self.limiter.train_from {
+            w.u64("learner.train_from", from);
+        }
+        w.u64("learner.evaluations", o.evaluations.len() as u64);
+        for (i, e) in o.evaluations.iter().enumerate() {
+            w.u64(&format!("learner.evaluation.{i}.request"), e.request);
+            w.u64(
+                &format!("learner.evaluation.{i}.policy_version"),
+                e.policy_version,
+            );
+            w.u64(&format!("learner.evaluation.{i}.env_steps"), e.env_steps);
+            w.f64s(&format!("learner.evaluation.{i}.returns"), &e.returns);
+            if let Some(p) = &e.q_probe {
+                w.f64s(&format!("learner.evaluation.{i}.q_probe"), &p.to_f64s());
+            }
+            if let Some(t) = e.wall_s {
+                w.f64(&format!("learner.evaluation.{i}.wall_s"), t);
+            }
+        }
+        self.agent.save_state(&mut w, self.config.save_replay);
+        if self.config.save_replay {
+            self.replay.save_state(&mut w, true);
+        }
+        w.into_bytes()
+    }
+
+    pub(super) fn load_state(&mut self, r: &StateReader) -> Result<(), CheckpointLoadError> {
+        let text = String::from_utf8_lossy(r.bytes("learner.config")?).into_owned();
+        let saved = RunConfig::from_toml_str(&text).map_err(CheckpointLoadError::Malformed)?;
+        let changed: Vec<String> = config_changes(&saved, self.config)
+            .into_iter()
+            .filter(|c| !c.is_resumable())
+            .map(|c| c.to_string())
+            .collect();
+        if !changed.is_empty() {
+            return Err(CheckpointLoadError::ConfigMismatch(changed));
+        }
+        let o = &mut self.outcome;
+        o.env_steps = r.u64("learner.env_steps")?;
+        o.policy_version = r.u64("learner.policy_version")?;
+        o.episodes = r.u64("learner.episodes")?;
+        o.rejected_batches = r.u64("learner.rejected_batches")?;
+        o.actor_failures = r.u64("learner.actor_failures")?;
+        o.policy_lag = LagStats {
+            batches: r.u64("learner.policy_lag.batches")?,
+            min: r.u64("learner.policy_lag.min")?,
+            max: r.u64("learner.policy_lag.max")?,
+            sum: r.u64("learner.policy_lag.sum")?,
+        };
+        self.next_request = r.u64("learner.next_request")?;
+        if r.has("learner.time_s") {
+            self.clock.totals = LearnerTime::from_secs(r.f64s("learner.time_s")?).ok_or(
+                CheckpointLoadError::Malformed(
+                    "learner.time_s is not 5 non-negative seconds".into(),
+                ),
+            )?;
+        }
+        if r.has("learner.train_from") {
+            self.limiter.train_from = Some(r.u64("learner.train_from")?);
+        } else if r.has("learner.allow_train") && r.bool("learner.allow_train")? {
+            // A checkpoint from before `train_from` was saved: TD7 with policy checkpoints
+            // had begun its bursts; the start it trained from is no longer known.
+            self.limiter.train_from = Some(self.start_steps);
+        }
+        o.evaluations.clear();
+        for i in 0..r.u64("learner.evaluations")? {
+            // Checkpoints from before the probe and the evaluation times have neither.
+            let probe = format!("learner.evaluation.{i}.q_probe");
+            let q_probe = if r.has(&probe) {
+                Some(QProbe::from_f64s(r.f64s(&probe)?).ok_or_else(|| {
+                    CheckpointLoadError::Malformed(format!("{probe} is not 6 values"))
+                })?)
+            } else {
+                None
+            };
+            let wall = format!("learner.evaluation.{i}.wall_s");
+            o.evaluations.push(EvaluationReport {
+                request: r.u64(&format!("learner.evaluation.{i}.request"))?,
+                policy_version: r.u64(&format!("learner.evaluation.{i}.policy_version"))?,
+                env_steps: r.u64(&format!("learner.evaluation.{i}.env_steps"))?,
+                returns: r.f64s(&format!("learner.evaluation.{i}.returns"))?.to_vec(),
+                q_probe,
+                wall_s: if r.has(&wall) {
+                    Some(r.f64(&wall)?)
+                } else {
+                    None
+                },
+                probe_states: None,
+            });
+        }
+        // An early stop holds only while the threshold does (a resume may raise it).
+        o.stopped_early = self
+            .config
+            .stop_at_return
+            .is_some_and(|threshold| o.evaluations.last().is_some_and(|e| e.mean() >= threshold));
+        self.agent.load_state(r)?;
+        if r.has("replay.len") {
+            self.replay.load_state(r)?;
+        }
+        let every = self.config.checkpoint_every;
+        self.next_checkpoint_at = (self.agent.updates() / every + 1) * every;
+        self.resumed = true;
+        Ok(())
+    }
+
+    /// Hands the whole state to `on_event` as a checkpoint.
+    pub(super) fn checkpoint(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        let payload = self.save_state();
+        let updates = self.agent.updates();
+        let every = self.config.checkpoint_every;
+        self.next_checkpoint_at = (updates / every + 1) * every;
+        on_event(&LearnerEvent::Checkpoint {
+            updates,
+            env_steps: self.outcome.env_steps,
+            payload: &payload,
+        });
+    }
+
+    /// A periodic checkpoint, if one is due: called at episode ends with no evaluation
+    /// outstanding.
+    pub(super) fn checkpoint_if_due(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        if self.agent.updates() >= self.next_checkpoint_at && self.pending_eval.is_none() {
+            self.checkpoint(on_event);
+        }
+    }
+}

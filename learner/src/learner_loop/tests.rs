@@ -1,0 +1,135 @@
+//! The whole loop against scripted actors.
+
+use super::*;
+use sqt_common::transport::{in_process, ActorTransport, LentBatch};
+use sqt_common::{ActorReport, Algo, BatchHeader, EpisodeSummary, EvaluationReport};
+
+/// Runs a learner of `algo` for `steps` env steps against scripted actors that answer
+/// every credit with one-row batches of 200-step episodes (and every evaluation with a
+/// zero return); returns, per actor, the run's env steps when its first `EndRandomPhase`
+/// came (`None`: never).
+fn random_phase_ends(algo: Algo, sync: bool, actors: usize, start_steps: u64) -> Vec<Option<u64>> {
+    let config = RunConfig {
+        algo,
+        sync,
+        single_process: true,
+        actors,
+        steps: 800,
+        start_steps: Some(start_steps),
+        eval_every: 400,
+        batch_size: 8,
+        hidden_dim: 8,
+        zs_dim: 8,
+        torch_threads: 1,
+        ..RunConfig::default()
+    };
+    let rows = RowLayout {
+        obs_dim: 3,
+        act_dim: 1,
+    };
+    let mut agent = crate::build_agent(&config, rows.obs_dim, rows.act_dim).unwrap();
+    let (mut learner, actor_ends) = in_process(actors);
+    // The run's env steps so far, as every scripted actor counts them.
+    let run_steps = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let scripted: Vec<_> = actor_ends
+        .into_iter()
+        .enumerate()
+        .map(|(id, mut actor)| {
+            let run_steps = run_steps.clone();
+            std::thread::spawn(move || {
+                let (mut own, mut ended_at) = (0u64, None);
+                let mut row = Vec::new();
+                rows.push(&mut row, &[0.1; 3], &[0.0], 0.0, &[0.1; 3], false, false);
+                loop {
+                    match actor.recv_control(Duration::from_secs(60)) {
+                        Ok(Control::Credits { steps, .. }) => {
+                            for _ in 0..steps {
+                                own += 1;
+                                row[rows.truncated()] = f32::from(u8::from(own % 200 == 0));
+                                let header = BatchHeader {
+                                    actor_id: id as u32,
+                                    sequence: own,
+                                    policy_version: 0,
+                                    obs_dim: 3,
+                                    act_dim: 1,
+                                    env_steps: own,
+                                };
+                                let sent = actor.send_transitions(LentBatch { header, rows: &row });
+                                if sent.is_err() {
+                                    return ended_at;
+                                }
+                                run_steps.fetch_add(1, Ordering::SeqCst);
+                                if own % 200 == 0 {
+                                    let _ =
+                                        actor.send_report(ActorReport::Episode(EpisodeSummary {
+                                            actor_id: id as u32,
+                                            episode_return: 0.0,
+                                            length: 200,
+                                            policy_version: 0,
+                                            env_steps: own,
+                                        }));
+                                }
+                            }
+                        }
+                        Ok(Control::Evaluate {
+                            request, env_steps, ..
+                        }) => {
+                            let _ = actor.send_report(ActorReport::Evaluation(EvaluationReport {
+                                request,
+                                policy_version: 0,
+                                env_steps,
+                                returns: vec![0.0],
+                                ..EvaluationReport::default()
+                            }));
+                        }
+                        Ok(Control::EndRandomPhase) => {
+                            ended_at = ended_at.or(Some(run_steps.load(Ordering::SeqCst)));
+                        }
+                        Ok(Control::Heartbeat) => {}
+                        Ok(Control::Stop) | Err(_) => return ended_at,
+                    }
+                }
+            })
+        })
+        .collect();
+    run_learner(
+        &mut learner,
+        agent.as_mut(),
+        &config,
+        start_steps,
+        200,
+        &mut |_| {},
+    )
+    .unwrap();
+    drop(learner);
+    scripted.into_iter().map(|t| t.join().unwrap()).collect()
+}
+
+#[test]
+fn the_learner_ends_the_random_phase_of_the_whole_run() {
+    // Step-locked, exactly: TD3 acts with the policy from step index start_steps (after 250
+    // rows), TD7 from the end of the first episode past it (after 400 rows).
+    assert_eq!(random_phase_ends(Algo::Td3, true, 1, 250), [Some(250)]);
+    assert_eq!(random_phase_ends(Algo::Td7, true, 1, 250), [Some(400)]);
+    assert_eq!(random_phase_ends(Algo::Td7, true, 1, 200), [Some(400)]);
+    // Free-running with 2 actors: both hear it, and it is sent once the run (not each
+    // actor) is past start_steps, give or take the rows in flight. The first actor to hear
+    // it bounds when it was sent: the run's steps advance only while an actor steps, and a
+    // stepping actor reads its commands between grants. A second actor whose thread is
+    // not scheduled for a while (a loaded machine) can hear it later, after the first has
+    // taken the rest of the run's steps, so only its hearing it is checked.
+    for algo in [Algo::Td3, Algo::Td7] {
+        let ends = random_phase_ends(algo, false, 2, 250);
+        assert_eq!(ends.len(), 2);
+        let ends: Vec<u64> = ends
+            .into_iter()
+            .map(|e| e.expect("every actor hears the end of the random phase"))
+            .collect();
+        let first = *ends.iter().min().unwrap();
+        assert!(
+            (250..=250 + 2 * 200 + 64).contains(&first),
+            "{algo}: {ends:?}"
+        );
+        assert!(ends.iter().all(|&e| e >= 250), "{algo}: {ends:?}");
+    }
+}
