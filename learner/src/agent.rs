@@ -82,6 +82,20 @@ impl HostSync {
     }
 }
 
+/// When an agent may begin training ([`Agent::train_start`]). The actors leave the uniform-random
+/// phase at the same point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrainStart {
+    /// At `start_steps`: an update follows every step from the one that stores the
+    /// `start_steps`-th transition, and the policy acts from step index `start_steps` on
+    /// (`sfujim/TD3`'s `t < start_timesteps`). TD3, OurDDPG and SQT-TD3.
+    AtStartSteps,
+    /// From the step after the first episode end past `start_steps` (TD7.py's `allow_train`,
+    /// checked at episode ends), which is also where the policy starts to act. TD7 and
+    /// SQT-TD7.
+    AfterEpisodeEnd,
+}
+
 /// A learning algorithm: owns its networks, optimisers and targets, and saves and restores
 /// them as checkpoints ([`Checkpointable`]).
 pub trait Agent: Send + Checkpointable {
@@ -101,6 +115,12 @@ pub trait Agent: Send + Checkpointable {
 
     /// Training iterations done so far.
     fn updates(&self) -> u64;
+
+    /// When training may begin, and with it the policy's actions (the end of the run's
+    /// uniform-random phase).
+    fn train_start(&self) -> TrainStart {
+        TrainStart::AtStartSteps
+    }
 
     /// Whether the agent trains in bursts at episode ends ([`Agent::end_episode`]) instead of
     /// once per env step (TD7 with policy checkpoints).
@@ -395,6 +415,9 @@ mod tests {
             assert_eq!(m1.clip_bounds.is_some(), algo.is_td7(), "{algo}");
             assert_eq!(m1.max_priority.is_some(), algo.is_td7(), "{algo}");
             assert_eq!(m1.encoder_loss.is_some(), algo.is_td7(), "{algo}");
+            // The loop used to ask `is_td7()`; the agent answers the same now.
+            let waits = agent.train_start() == TrainStart::AfterEpisodeEnd;
+            assert_eq!(waits, algo.is_td7(), "{algo}");
             assert_eq!(m1.target_std.is_some(), algo != Algo::Ddpg, "{algo}");
             assert_eq!(
                 agent.policy_weights().len(),

@@ -27,7 +27,7 @@ mod test_util;
 pub use adam::Adam;
 pub use agent::{
     build_agent, ensure_intra_threads, precision_warning, resolve_device, torch_threads, Agent,
-    AgentBuildError, TorchThreads, UpdateMetrics, AGENT_SEED_STREAM,
+    AgentBuildError, TorchThreads, TrainStart, UpdateMetrics, AGENT_SEED_STREAM,
 };
 pub use checkpoint::{
     latest_checkpoint, read_checkpoint, write_checkpoint, CheckpointLoadError,

@@ -67,8 +67,8 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::agent::{
-    ensure_intra_threads, host_rows, host_values, Agent, AgentBuildError, HostSync, UpdateMetrics,
-    AGENT_SEED_STREAM,
+    ensure_intra_threads, host_rows, host_values, Agent, AgentBuildError, HostSync, TrainStart,
+    UpdateMetrics, AGENT_SEED_STREAM,
 };
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 use crate::ensemble::Td7Critic;
@@ -629,6 +629,10 @@ impl Agent for Td7 {
 
     fn updates(&self) -> u64 {
         self.training_steps
+    }
+
+    fn train_start(&self) -> TrainStart {
+        TrainStart::AfterEpisodeEnd
     }
 
     fn trains_at_episode_ends(&self) -> bool {

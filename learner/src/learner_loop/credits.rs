@@ -5,6 +5,8 @@
 use sqt_common::transport::LearnerTransport;
 use sqt_common::{Control, RunConfig};
 
+#[cfg(doc)]
+use super::Schedule;
 use super::{Learner, LearnerError};
 
 /// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). From `train_from`
@@ -95,12 +97,12 @@ impl Learner<'_> {
     pub(super) fn credits(&self, steps: u64) -> Control {
         Control::Credits {
             steps,
-            min_policy_version: if self.config.sync || self.episodic {
+            min_policy_version: if self.schedule.pins_policy_version() {
                 self.outcome.policy_version
             } else {
                 0
             },
-            episode_bound: self.episodic,
+            episode_bound: self.schedule.trains_in_bursts(),
         }
     }
 
@@ -110,7 +112,7 @@ impl Learner<'_> {
         }
     }
 
-    /// One episode's credits for `actor_id` (episodic agents in async runs).
+    /// One episode's credits for `actor_id` (`Schedule::FreeRunningBursts`).
     pub(super) fn grant_episode<T: LearnerTransport>(
         &mut self,
         transport: &mut T,

@@ -7,7 +7,7 @@ use super::ingest::Taken;
 use super::{Learner, LearnerError, LearnerEvent};
 
 impl Learner<'_> {
-    pub(super) fn run_async<T: LearnerTransport>(
+    pub(super) fn run_free_running<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
@@ -22,7 +22,7 @@ impl Learner<'_> {
             // Episodic agents: one episode at a time per actor, granted when it joins and
             // when its previous episode (and the burst after it) is over.
             self.end_random_phase_if_due(transport)?;
-            if !self.episodic {
+            if !self.schedule.trains_in_bursts() {
                 self.grant_ratio_credits(transport)?;
             }
             self.heartbeat_if_due(transport)?;
@@ -38,7 +38,7 @@ impl Learner<'_> {
             }
             self.progress(on_event);
             if !self.replay.is_empty()
-                && !self.episodic
+                && !self.schedule.trains_in_bursts()
                 && self
                     .limiter
                     .may_update(self.agent.updates(), self.outcome.env_steps)

@@ -49,7 +49,7 @@ impl Learner<'_> {
                     if actor_id == EVAL_ACTOR {
                         self.send_pending_evaluation(transport)?;
                     }
-                    if self.episodic && !self.config.sync {
+                    if self.schedule.grants_episodes() {
                         self.grant_episode(transport, actor_id)?;
                     }
                 }
@@ -136,7 +136,7 @@ impl Learner<'_> {
             ActorReport::Episode(e) => {
                 self.outcome.episodes += 1;
                 on_event(&LearnerEvent::Episode(&e));
-                if self.episodic && self.limiter.train_from.is_some() {
+                if self.schedule.trains_in_bursts() && self.limiter.train_from.is_some() {
                     let owed = self
                         .agent
                         .end_episode(u64::from(e.length), e.episode_return);
@@ -151,12 +151,13 @@ impl Learner<'_> {
                     // Before the credits of the next episode below: it is the policy's.
                     self.end_random_phase_if_due(transport)?;
                 }
-                if self.episodic {
+                if self.schedule.trains_in_bursts() {
                     if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
                         // Its episode is over: the credits it had left are void.
                         a.outstanding = 0;
                     }
-                    if !self.config.sync && self.outcome.env_steps < self.config.steps {
+                    if self.schedule.grants_episodes() && self.outcome.env_steps < self.config.steps
+                    {
                         self.grant_episode(transport, e.actor_id)?;
                     }
                 }

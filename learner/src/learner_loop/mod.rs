@@ -18,6 +18,7 @@ mod evaluation;
 mod events;
 mod free_loop;
 mod ingest;
+mod schedule;
 mod state;
 mod sync_loop;
 #[cfg(test)]
@@ -33,12 +34,13 @@ use sqt_common::{derive_seed, Control, RowLayout, RunConfig};
 
 use crate::checkpoint::StateReader;
 use crate::core_share::CoreShare;
-use crate::{Agent, ReplayBuffer, RowCheck};
+use crate::{Agent, ReplayBuffer, RowCheck, TrainStart};
 
 use credits::{ActorCredits, RateLimiter};
 pub use events::{
     LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY, PROGRESS_PERIOD,
 };
+use schedule::Schedule;
 pub use state::ResumePoint;
 use timing::PhaseClock;
 pub use timing::{LearnerTime, UpdateCpu};
@@ -115,6 +117,8 @@ pub fn run_learner_from<T: LearnerTransport>(
         obs_dim: layout.obs_dim(),
         act_dim: layout.act_dim(),
     };
+    let schedule = Schedule::new(config.sync, agent.trains_at_episode_ends());
+    let train_start = agent.train_start();
     let mut learner = Learner {
         replay: ReplayBuffer::new(
             rows.obs_dim,
@@ -127,14 +131,15 @@ pub fn run_learner_from<T: LearnerTransport>(
         row_check: RowCheck::new(rows),
         limiter: RateLimiter::new(
             config,
-            (!config.algo.is_td7()).then_some(start_steps),
+            (train_start == TrainStart::AtStartSteps).then_some(start_steps),
             start_steps + transport.num_actors() as u64 * episode_limit,
         ),
         start_steps,
         outcome: LearnerOutcome::default(),
         next_request: 0,
         pending_eval: None,
-        episodic: agent.trains_at_episode_ends(),
+        schedule,
+        train_start,
         episode_limit,
         next_checkpoint_at: config.checkpoint_every,
         resumed: false,
@@ -145,7 +150,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         last_heartbeat: Instant::now(),
         random_phase_ended: false,
         clock: PhaseClock::new(),
-        core_share: (!config.sync)
+        core_share: (!schedule.is_step_locked())
             .then(|| CoreShare::new(i32::try_from(config.torch_threads).unwrap_or(i32::MAX))),
         stop: start.stop,
         config,
@@ -155,10 +160,10 @@ pub fn run_learner_from<T: LearnerTransport>(
         learner.load_state(c)?;
     }
     learner.publish(transport);
-    let result = if config.sync {
-        learner.run_sync(transport, on_event)
+    let result = if schedule.is_step_locked() {
+        learner.run_step_locked(transport, on_event)
     } else {
-        learner.run_async(transport, on_event)
+        learner.run_free_running(transport, on_event)
     };
     for id in 0..transport.num_actors() as u32 {
         let _ = transport.send_control(id, Control::Stop);
@@ -186,11 +191,13 @@ struct Learner<'a> {
     next_request: u64,
     /// The evaluation asked for and not yet reported.
     pending_eval: Option<Control>,
-    /// The agent trains in bursts at episode ends (TD7 checkpoints), not per step.
-    episodic: bool,
+    /// Step-locked or free-running, training per step or in bursts at episode ends.
+    schedule: Schedule,
+    /// When the agent may start training ([`crate::Agent::train_start`]).
+    train_start: TrainStart,
     /// Uniform-random env steps before training.
     start_steps: u64,
-    /// Longest episode of the task: the credits of one episode in episodic mode.
+    /// Longest episode of the task: the credits of one episode when training in bursts.
     episode_limit: u64,
     /// Updates at which the next periodic checkpoint is due (taken at the next episode end).
     next_checkpoint_at: u64,
@@ -234,10 +241,9 @@ impl Learner<'_> {
         &mut self,
         transport: &mut T,
     ) -> Result<(), LearnerError> {
-        let over = if self.config.algo.is_td7() {
-            self.limiter.train_from.is_some()
-        } else {
-            self.outcome.env_steps >= self.start_steps
+        let over = match self.train_start {
+            TrainStart::AtStartSteps => self.outcome.env_steps >= self.start_steps,
+            TrainStart::AfterEpisodeEnd => self.limiter.train_from.is_some(),
         };
         if over && !self.random_phase_ended {
             self.random_phase_ended = true;

@@ -8,7 +8,7 @@ use super::ingest::Taken;
 use super::{Learner, LearnerError, LearnerEvent};
 
 impl Learner<'_> {
-    pub(super) fn run_sync<T: LearnerTransport>(
+    pub(super) fn run_step_locked<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
@@ -57,7 +57,9 @@ impl Learner<'_> {
                     }
                 }
             }
-            if !self.episodic && self.limiter.trains_after(self.outcome.env_steps) {
+            if !self.schedule.trains_in_bursts()
+                && self.limiter.trains_after(self.outcome.env_steps)
+            {
                 self.train(transport, on_event);
             }
             if self.eval_due(before) {

@@ -43,7 +43,7 @@ impl Learner<'_> {
         Ok(())
     }
 
-    /// One training iteration, and a broadcast every `policy_every` of them.
+    /// A [`LearnerEvent::Metrics`] every [`METRICS_EVERY`] updates.
     pub(super) fn report_metrics(&self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
         let updates = self.agent.updates();
         if let (Some(metrics), true) = (
@@ -67,6 +67,7 @@ impl Learner<'_> {
         self.clock.switch(was);
     }
 
+    /// One training iteration, and a broadcast every `policy_every` of them.
     pub(super) fn train<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
