@@ -12,13 +12,11 @@ mod agent;
 mod checkpoint;
 mod core_share;
 mod ensemble;
-mod lap;
 mod nets;
 mod omp_pair;
 mod replay;
 mod sale;
 mod sqt;
-mod sum_tree;
 mod td3;
 mod td7;
 #[cfg(test)]
@@ -35,15 +33,13 @@ pub use checkpoint::{
     CHECKPOINT_FORMAT_VERSION, PREVIOUS_CHECKPOINT_FILE,
 };
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
-pub use lap::{lap_huber, LapSampler};
 pub use nets::{
     compute_kind, detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init,
     set_requires_grad, uniform_tensor, MlpActor,
 };
-pub use replay::{Batch, ReplayBuffer, RowCheck};
+pub use replay::{lap_huber, Batch, LapSampler, ReplayBuffer, RowCheck, SumTree};
 pub use sale::{avg_l1_norm, flatten_params, num_params, Linear, SaleEncoder, Td7Actor};
 pub use sqt::{sqt_target, SqtRule, SqtTarget};
-pub use sum_tree::SumTree;
 pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
 pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 

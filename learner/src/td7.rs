@@ -72,9 +72,9 @@ use crate::agent::{
 };
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 use crate::ensemble::Td7Critic;
-use crate::lap::{lap_huber, LapSampler};
 use crate::nets::{compute_kind, set_requires_grad};
 use crate::omp_pair::run_pair;
+use crate::replay::{lap_huber, LapSampler};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sale::{flatten_params, SaleEncoder, Td7Actor};
 use crate::sqt::{sqt_target, SqtRule};

@@ -22,8 +22,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
-use crate::replay::{Batch, ReplayBuffer};
-use crate::sum_tree::SumTree;
+use super::SumTree;
+use super::{Batch, ReplayBuffer};
 
 /// TD7's LAP-Huber loss of the absolute TD errors `td` `[B, N]`: per element 0.5·δ² if δ <
 /// `min_priority`, else `min_priority`·δ; summed over the heads, averaged over the batch
