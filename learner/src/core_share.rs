@@ -18,7 +18,7 @@ use std::time::Instant;
 
 thread_local! {
     /// The cap on libtorch's intra-op threads of the learner loop's thread (0: none), read by
-    /// [`crate::agent::ensure_intra_threads`] before every update. Per thread, as OpenMP's
+    /// [`crate::ensure_intra_threads`] before every update. Per thread, as OpenMP's
     /// count is: the learner loop sets it on the thread that trains.
     static THREAD_CAP: Cell<i32> = const { Cell::new(0) };
 }

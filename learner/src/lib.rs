@@ -8,46 +8,44 @@
 #![warn(missing_docs)]
 
 mod adam;
-mod agent;
+mod agents;
 mod checkpoint;
 mod core_share;
 mod ensemble;
+mod learner_loop;
 mod nets;
 mod omp_pair;
 mod replay;
 mod sale;
-mod sqt;
-mod td3;
-mod td7;
 #[cfg(test)]
 mod test_util;
+mod torch_runtime;
 
 pub use adam::Adam;
-pub use agent::{
-    build_agent, ensure_intra_threads, precision_warning, resolve_device, torch_threads, Agent,
-    AgentBuildError, TorchThreads, TrainStart, UpdateMetrics, AGENT_SEED_STREAM,
+pub use agents::{
+    build_agent, hard_update, smoothed_target_action, sqt_target, td7_policy_weights, Agent,
+    AgentBuildError, SqtRule, SqtTarget, Td3, Td3Mode, Td7, TrainStart, UpdateMetrics, ValueClip,
+    AGENT_SEED_STREAM,
 };
 pub use checkpoint::{
     latest_checkpoint, read_checkpoint, write_checkpoint, CheckpointLoadError,
     CheckpointWriteError, Checkpointable, StateReader, StateWriter, CHECKPOINT_FILE,
     CHECKPOINT_FORMAT_VERSION, PREVIOUS_CHECKPOINT_FILE,
 };
+pub use core_share::ThreadCap;
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
+pub use learner_loop::{
+    run_learner, run_learner_from, LagStats, LearnerError, LearnerEvent, LearnerOutcome,
+    LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY, PROGRESS_PERIOD,
+};
 pub use nets::{
     compute_kind, detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init,
     set_requires_grad, uniform_tensor, MlpActor,
 };
 pub use replay::{lap_huber, Batch, LapSampler, ReplayBuffer, RowCheck, SumTree};
 pub use sale::{avg_l1_norm, flatten_params, num_params, Linear, SaleEncoder, Td7Actor};
-pub use sqt::{sqt_target, SqtRule, SqtTarget};
-pub use td3::{bootstrap_target, smoothed_target_action, Td3, Td3Mode};
-pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
-
-mod learner_loop;
-pub use core_share::ThreadCap;
-pub use learner_loop::{
-    run_learner, run_learner_from, LagStats, LearnerError, LearnerEvent, LearnerOutcome,
-    LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY, PROGRESS_PERIOD,
+pub use torch_runtime::{
+    ensure_intra_threads, precision_warning, resolve_device, torch_threads, TorchThreads,
 };
 /// Shared by `sqt bench learner` and the criterion benches.
 pub mod bench;

@@ -59,26 +59,25 @@
 //! values are those of running them one after the other, up to the rounding of single- and
 //! two-threaded kernels.
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use sqt_common::{derive_seed, Penalty, PolicyLayout, Precision, RunConfig};
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::adam::Adam;
-use crate::agent::{
-    ensure_intra_threads, host_rows, host_values, Agent, AgentBuildError, HostSync, TrainStart,
-    UpdateMetrics, AGENT_SEED_STREAM,
+use super::agent::{
+    host_rows, host_values, Agent, AgentBuildError, HostSync, TrainStart, UpdateMetrics,
+    AGENT_SEED_STREAM,
 };
+use super::sqt::{sqt_target, SqtRule};
+use super::td3_steps::{actor_step, smoothed_target_action, target_noise};
+use crate::adam::Adam;
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 use crate::ensemble::Td7Critic;
-use crate::nets::{compute_kind, set_requires_grad};
+use crate::nets::compute_kind;
 use crate::omp_pair::run_pair;
-use crate::replay::{lap_huber, LapSampler};
-use crate::replay::{Batch, ReplayBuffer};
+use crate::replay::{lap_huber, Batch, LapSampler, ReplayBuffer};
 use crate::sale::{flatten_params, SaleEncoder, Td7Actor};
-use crate::sqt::{sqt_target, SqtRule};
-use crate::td3::smoothed_target_action;
+use crate::torch_runtime::ensure_intra_threads;
 
 /// Copies `online` into `target` in place, pair by pair (a hard target update).
 ///
@@ -402,28 +401,26 @@ impl Td7 {
 
     /// ε ~ N(0, policy_noise²) of shape `[B, A]` from the agent's noise RNG.
     fn target_noise(&mut self) -> Tensor {
-        let sigma = self.policy_noise as f32;
-        for v in self.noise_buf.iter_mut() {
-            *v = self.noise_rng.sample::<f32, _>(StandardNormal) * sigma;
-        }
         let (b, a) = (self.batch.batch_size() as i64, self.act_dim as i64);
-        Tensor::from_slice(&self.noise_buf)
-            .view([b, a])
-            .to_device(self.device)
+        target_noise(
+            &mut self.noise_rng,
+            &mut self.noise_buf,
+            self.policy_noise,
+            [b, a],
+            self.device,
+        )
     }
 
     /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update (f32 or already in
     /// the compute format); returns the detached loss.
     fn actor_step(&mut self, fixed_zs: &Tensor) -> Tensor {
-        set_requires_grad(&self.critic_params, false);
-        let b = &self.batch;
-        let action = self.actor.forward(&b.state, fixed_zs);
-        let zsa = self.fixed_encoder.zsa(fixed_zs, &action);
-        let q = self.critic.forward(&b.state, &action, &zsa, fixed_zs);
-        let loss = -q.mean(Kind::Float);
-        self.actor_opt.backward_step(&loss);
-        set_requires_grad(&self.critic_params, true);
-        loss.detach()
+        let (b, actor, encoder, critic) =
+            (&self.batch, &self.actor, &self.fixed_encoder, &self.critic);
+        actor_step(&self.critic_params, &mut self.actor_opt, || {
+            let action = actor.forward(&b.state, fixed_zs);
+            let zsa = encoder.zsa(fixed_zs, &action);
+            critic.forward(&b.state, &action, &zsa, fixed_zs)
+        })
     }
 
     /// Stage 5, the hard copies of §4.3, in TD7's order (the priority reset and the clip
@@ -763,6 +760,7 @@ mod tests {
     use super::*;
     use crate::sale::num_params;
     use crate::test_util::{snapshot, synthetic_replay, values};
+    use rand::Rng;
     use sqt_common::{Algo, PolicyNet, Precision};
 
     fn small_config(seed: u64, algo: Algo) -> RunConfig {

@@ -12,8 +12,8 @@
 //! 1. sample a uniform batch of `batch_size`;
 //! 2. target, no grad: ε ~ N(0, policy_noise²) clipped to ±noise_clip,
 //!    a' = clip(π'(s') + ε, −1, 1), y = r + not_done·γ·min_i Q'_i(s', a')
-//!    ([`smoothed_target_action`], [`bootstrap_target`]); OurDDPG: a' = π'(s'), y = r +
-//!    not_done·γ·Q'(s', a');
+//!    ([`smoothed_target_action`], [`sqt_target`] without a penalty); OurDDPG: a' = π'(s'),
+//!    y = r + not_done·γ·Q'(s', a');
 //! 3. critic loss Σ_i MSE(Q_i(s, a), y), one Adam step;
 //! 4. the iteration counter is incremented, and when it is a multiple of `policy_freq`
 //!    (iterations 2, 4, 6, … for TD3; every iteration for OurDDPG): actor loss
@@ -29,23 +29,23 @@
 //! N heads; delay, smoothing and Polyak targets stay TD3's. A `penalty` set on `td3` or `ddpg`
 //! applies the same target with N = `ensemble` heads but keeps their actor loss (head 1).
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 
-use crate::agent::{
-    ensure_intra_threads, host_rows, host_values, Agent, AgentBuildError, HostSync, UpdateMetrics,
-    AGENT_SEED_STREAM,
+use super::agent::{
+    host_rows, host_values, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
 };
+use super::sqt::{sqt_target, SqtRule};
+use super::td3_steps::{actor_step, smoothed_target_action, target_noise};
 use crate::ensemble::EnsembleCritic;
-use crate::nets::{compute_kind, polyak_update, set_requires_grad, MlpActor};
+use crate::nets::{compute_kind, polyak_update, MlpActor};
 use crate::replay::{Batch, ReplayBuffer};
-use crate::sqt::{sqt_target, SqtRule};
+use crate::torch_runtime::ensure_intra_threads;
 
 /// Which algorithm of the TD3 family the agent runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -76,36 +76,6 @@ impl Td3Mode {
             Td3Mode::Td3 | Td3Mode::OurDdpg => Penalty::None,
         }
     }
-}
-
-/// a' = clip(next_action + clip(noise, −noise_clip, noise_clip), −1, 1); without noise, a' =
-/// next_action (already in [-1, 1] from the tanh). `noise` is ε ~ N(0, policy_noise²), shaped
-/// like `next_action`.
-pub fn smoothed_target_action(
-    next_action: &Tensor,
-    noise: Option<&Tensor>,
-    noise_clip: f64,
-) -> Tensor {
-    match noise {
-        Some(eps) => (next_action + eps.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0),
-        None => next_action.shallow_clone(),
-    }
-}
-
-/// y = r + not_done·γ·min_i target_q[:, i], shape `[B, 1]`, from `reward` and `not_done` of
-/// `[B, 1]` and the target critic's `[B, N]` values.
-pub fn bootstrap_target(
-    reward: &Tensor,
-    not_done: &Tensor,
-    target_q: &Tensor,
-    discount: f64,
-) -> Tensor {
-    let min_q = if target_q.size()[1] == 1 {
-        target_q.shallow_clone()
-    } else {
-        target_q.amin(1, true)
-    };
-    reward + not_done * discount * min_q
 }
 
 /// The TD3 / OurDDPG agent.
@@ -287,16 +257,14 @@ impl Td3 {
         if self.mode == Td3Mode::OurDdpg {
             return None;
         }
-        let sigma = self.policy_noise as f32;
-        for v in self.noise_buf.iter_mut() {
-            *v = self.noise_rng.sample::<f32, _>(StandardNormal) * sigma;
-        }
         let (b, a) = (self.batch.batch_size() as i64, self.act_dim as i64);
-        Some(
-            Tensor::from_slice(&self.noise_buf)
-                .view([b, a])
-                .to_device(self.device),
-        )
+        Some(target_noise(
+            &mut self.noise_rng,
+            &mut self.noise_buf,
+            self.policy_noise,
+            [b, a],
+            self.device,
+        ))
     }
 
     /// Step 2–3 on the current batch, after `updates_done` earlier updates: returns (critic
@@ -311,7 +279,7 @@ impl Td3 {
             let next_action = self.actor_target.forward(&b.next_state);
             let next_action = smoothed_target_action(&next_action, noise.as_ref(), self.noise_clip);
             let target_q = self.critic_target.forward(&b.next_state, &next_action);
-            // Without a penalty this is exactly `bootstrap_target`.
+            // Without a penalty: y = r + not_done·γ·min_i Q'_i.
             sqt_target(
                 &target_q,
                 &b.reward,
@@ -336,19 +304,16 @@ impl Td3 {
 
     /// The actor step on the current batch, critic gradients off; returns the detached loss.
     fn actor_step(&mut self) -> Tensor {
-        set_requires_grad(&self.critic_params, false);
-        let b = &self.batch;
-        let pi = self.actor.forward(&b.state);
-        let q = match self.mode {
-            // SQT: the mean over the batch and all N heads.
-            Td3Mode::SqtTd3 => self.critic.forward(&b.state, &pi),
-            // TD3 / OurDDPG: head 1 only.
-            Td3Mode::Td3 | Td3Mode::OurDdpg => self.critic.forward_head(0, &b.state, &pi),
-        };
-        let loss = -q.mean(Kind::Float);
-        self.actor_opt.backward_step(&loss);
-        set_requires_grad(&self.critic_params, true);
-        loss.detach()
+        let (b, actor, critic, mode) = (&self.batch, &self.actor, &self.critic, self.mode);
+        actor_step(&self.critic_params, &mut self.actor_opt, || {
+            let pi = actor.forward(&b.state);
+            match mode {
+                // SQT: the mean over the batch and all N heads.
+                Td3Mode::SqtTd3 => critic.forward(&b.state, &pi),
+                // TD3 / OurDDPG: head 1 only.
+                Td3Mode::Td3 | Td3Mode::OurDdpg => critic.forward_head(0, &b.state, &pi),
+            }
+        })
     }
 
     fn update_targets(&mut self) {
@@ -449,6 +414,7 @@ impl Checkpointable for Td3 {
 mod tests {
     use super::*;
     use crate::test_util::synthetic_replay;
+    use rand::Rng;
     use sqt_common::{PolicyNet, RowLayout};
 
     fn values(t: &Tensor) -> Vec<f32> {
@@ -504,17 +470,22 @@ mod tests {
         let mut batch = Batch::new(1, 1, 3, Device::Cpu);
         rb.gather_indices(&[0, 1, 2], &mut batch);
         let target_q = Tensor::from_slice(&[5.0f32, 3.0, 4.0, 8.0, -2.0, 6.0]).view([3, 2]);
-        let y = bootstrap_target(&batch.reward, &batch.not_done, &target_q, 0.9);
+        // Without a penalty the SQT rule is TD3's: y = r + not_done·γ·min_i Q'_i.
+        let plain = SqtRule::plain(0.9);
+        let y = sqt_target(&target_q, &batch.reward, &batch.not_done, &plain, None, 0).y;
         assert_eq!(y.size(), vec![3, 1]);
         // min(5, 3) = 3 → 1 + 0.9·3; terminated → 2; truncated bootstraps: −1 + 0.9·(−2).
         assert_close(&values(&y), &[3.7, 2.0, -2.8], 1e-6);
         // One head (OurDDPG): no min.
-        let y1 = bootstrap_target(
+        let y1 = sqt_target(
+            &target_q.narrow(1, 1, 1),
             &batch.reward,
             &batch.not_done,
-            &target_q.narrow(1, 1, 1),
-            0.9,
-        );
+            &plain,
+            None,
+            0,
+        )
+        .y;
         assert_close(
             &values(&y1),
             &[1.0 + 0.9 * 3.0, 2.0, -1.0 + 0.9 * 6.0],
