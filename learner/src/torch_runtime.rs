@@ -35,7 +35,7 @@ pub fn torch_threads() -> TorchThreads {
 
 /// Sets the intra-op thread count on the calling thread if it differs (cheap to call every
 /// iteration: with OpenMP the count is per thread, so a learner thread started after
-/// [`build_agent`] would otherwise run with libtorch's default of one thread per core).
+/// [`crate::build_agent`] would otherwise run with libtorch's default of one thread per core).
 pub fn ensure_intra_threads(n: i32) {
     // Fewer while other processes use the cores (free-running runs, see `core_share`).
     let n = crate::core_share::capped_threads(n);

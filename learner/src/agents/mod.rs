@@ -22,7 +22,7 @@ pub use td7::{hard_update, td7_policy_weights, Td7, ValueClip};
 use crate::torch_runtime;
 
 /// Builds the agent of `config.algo` for `obs_dim` observations and `act_dim` actions, after
-/// setting libtorch up for it ([`torch_runtime::set_up`]: threads, the allocator, libtorch's
+/// setting libtorch up for it (`torch_runtime::set_up`: threads, the allocator, libtorch's
 /// global generator seeded with `config.seed`, and the device of `config.device`, see
 /// [`crate::resolve_device`]). The agent's own randomness (init, target noise) comes
 /// from RNGs seeded by [`sqt_common::derive_seed`]`(config.seed, [AGENT_SEED_STREAM, …])`, so it

@@ -181,7 +181,7 @@ pub struct LearnerOutcome {
     pub policy_lag: LagStats,
     /// Actor failures the run went on after.
     pub actor_failures: u64,
-    /// Whether [`LearnerStart::stop`] ended the run before `config.steps`.
+    /// Whether [`super::LearnerStart::stop`] ended the run before `config.steps`.
     pub stopped_by_signal: bool,
     /// Where the learner loop's wall time went.
     pub time: LearnerTime,
