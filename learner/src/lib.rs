@@ -5,6 +5,15 @@
 //!
 //! Everything here runs on libtorch through tch; the actors never link it and read the policy
 //! through [`Agent::policy_weights`] in [`sqt_common::PolicyLayout`]'s flat format.
+//!
+//! The data's way through the crate, one module a step:
+//! - `learner_loop/`: takes transitions off the transport, paces the actors, trains, broadcasts
+//!   weights and runs the evaluation schedule ([`run_learner`]);
+//! - `replay/`: the buffer the transitions go into, TD7's LAP sampler and its sum tree;
+//! - `agents/`: the [`Agent`] trait, TD3 and TD7 with their variants, the SQT target rule;
+//! - `nets.rs`, `sale.rs`, `ensemble.rs`, `adam.rs`: the networks and the optimiser;
+//! - `torch_runtime.rs`: libtorch's threads, device, allocator and bf16 check;
+//! - `checkpoint.rs`: the checkpoint file format.
 #![warn(missing_docs)]
 
 mod adam;
