@@ -6,10 +6,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use sqt_actor::{run_actor, ActorSettings};
-use sqt_common::{ActorReport, Control, PolicyMessage, RowLayout, RunConfig};
+use sqt_common::{RowLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain};
-use sqt_transport::{seconds, ActorTransport, LentBatch, TransportError};
+use sqt_transport::seconds;
 
 use crate::cli::ActorArgs;
 
@@ -40,7 +40,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     };
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;
-    let mut transport = AnsweredOnly::new(IpcActor::open(ActorEndpoint {
+    let mut transport = IpcActor::open(ActorEndpoint {
         domain,
         num_actors: config.actors,
         actor_id: args.id,
@@ -51,7 +51,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         },
         transitions_per_batch: settings.transitions_per_batch,
         peer_timeout: settings.peer_timeout,
-    })?);
+    })?;
     eprintln!(
         "sqt-actor {}: {} (restart {}), waiting up to {} for the learner's first policy on run {}",
         args.id,
@@ -108,77 +108,5 @@ fn wait_for_config(run: &Path, timeout: Duration) -> Result<RunConfig> {
             said = true;
         }
         std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-/// The actor's transport, less one wait: the report of a failure that is the learner's
-/// silence (no policy ever came within the whole peer timeout) is not sent, since no learner
-/// is there to read it; iceoryx2 would wait up to the peer timeout again for a connection to
-/// deliver it, twice the wait the actor announced. Every other report goes through.
-struct AnsweredOnly<T> {
-    inner: T,
-    /// The learner has sent something: a policy or a command.
-    answered: bool,
-    /// A wait for the learner's policy ran out.
-    waited_in_vain: bool,
-}
-
-impl<T> AnsweredOnly<T> {
-    fn new(inner: T) -> Self {
-        AnsweredOnly {
-            inner,
-            answered: false,
-            waited_in_vain: false,
-        }
-    }
-}
-
-impl<T: ActorTransport> ActorTransport for AnsweredOnly<T> {
-    fn send_transitions(&mut self, batch: LentBatch<'_>) -> Result<(), TransportError> {
-        self.inner.send_transitions(batch)
-    }
-
-    fn send_report(&mut self, report: ActorReport) -> Result<(), TransportError> {
-        if matches!(report, ActorReport::Failed { .. }) && !self.answered && self.waited_in_vain {
-            return Err(TransportError::PeerGone {
-                peer: "learner".into(),
-            });
-        }
-        self.inner.send_report(report)
-    }
-
-    fn latest_policy(
-        &mut self,
-        newer_than: Option<u64>,
-    ) -> Result<Option<PolicyMessage>, TransportError> {
-        let policy = self.inner.latest_policy(newer_than)?;
-        self.answered |= policy.is_some();
-        Ok(policy)
-    }
-
-    fn wait_policy(
-        &mut self,
-        min_version: u64,
-        timeout: Duration,
-    ) -> Result<PolicyMessage, TransportError> {
-        let policy = self.inner.wait_policy(min_version, timeout);
-        match &policy {
-            Ok(_) => self.answered = true,
-            Err(TransportError::Timeout { .. }) => self.waited_in_vain = true,
-            Err(_) => {}
-        }
-        policy
-    }
-
-    fn recv_control(&mut self, timeout: Duration) -> Result<Control, TransportError> {
-        let control = self.inner.recv_control(timeout)?;
-        self.answered = true;
-        Ok(control)
-    }
-
-    fn try_recv_control(&mut self) -> Result<Option<Control>, TransportError> {
-        let control = self.inner.try_recv_control()?;
-        self.answered |= control.is_some();
-        Ok(control)
     }
 }

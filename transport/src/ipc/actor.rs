@@ -176,12 +176,22 @@ impl IpcActor {
     }
 
     /// Sends one report, retrying while the learner's side is not connected yet (a sample sent
-    /// before the connection completes reaches nobody: `Ok(0)`).
+    /// before the connection completes reaches nobody: `Ok(0)`). With no learner ever seen
+    /// there is nobody to connect: an actor whose wait for the first policy ran out would
+    /// otherwise wait the whole peer timeout again to report that failure.
     fn send_report_bytes(
         &mut self,
         header: WireReportHeader,
         bytes: &[u8],
     ) -> Result<(), TransportError> {
+        if !self.learner_seen {
+            self.check_learner(true)?;
+            if !self.learner_seen {
+                return Err(TransportError::PeerGone {
+                    peer: "learner (none has joined this run)".to_owned(),
+                });
+            }
+        }
         let deadline = Instant::now() + self.endpoint.peer_timeout;
         loop {
             let mut sample = self

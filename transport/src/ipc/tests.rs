@@ -5,6 +5,8 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use sqt_common::ActorReport;
+
 use super::tunables::POLICY_REOFFER;
 use super::*;
 use crate::conformance::{batch, policy, recv, ACTORS, ROWS};
@@ -238,4 +240,35 @@ fn an_unknown_command_is_an_error_for_the_actor() {
         "{err}"
     );
     assert!(err.to_string().contains("same sqt build"), "{err}");
+}
+
+/// A report with no learner ever there fails at once (an actor whose wait for its first policy
+/// ran out must not wait the peer timeout again to say so); a learner that is up but has not
+/// published yet gets it.
+#[test]
+fn a_report_needs_a_learner_that_was_ever_there() {
+    let failed = ActorReport::Failed {
+        actor_id: 0,
+        message: "no policy came".into(),
+    };
+    let t = TestDomain::new("report-no-learner");
+    let mut actor = t.actor(0, 0);
+    let err = actor
+        .wait_policy(0, Duration::from_millis(300))
+        .unwrap_err();
+    assert!(matches!(err, TransportError::Timeout { .. }), "{err}");
+    let started = Instant::now();
+    let err = actor.send_report(failed.clone()).unwrap_err();
+    assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
+    assert!(
+        started.elapsed() < Duration::from_secs(1),
+        "failed after {:?}, not at once",
+        started.elapsed()
+    );
+
+    let t = TestDomain::new("report-early-learner");
+    let mut learner = t.learner();
+    let mut actor = t.actor(0, 0);
+    actor.send_report(failed.clone()).unwrap();
+    assert_eq!(recv(&mut learner), Incoming::Report(failed));
 }
