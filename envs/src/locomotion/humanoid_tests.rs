@@ -1,8 +1,13 @@
 //! Humanoid-v5: its observation terms (`cinert`, `cvel`, `qfrc_actuator`, unclipped contact
 //! forces), reward, health rule and calibration.
 
+use std::path::Path;
+
+use rapier3d::prelude::*;
+
 use super::*;
 use crate::check::{run, CheckPolicy};
+use crate::Env;
 
 /// Where each term of the 348 starts: qpos[2:] 22, qvel 23, cinert 130, cvel 78,
 /// qfrc_actuator 17, cfrc_ext 78.

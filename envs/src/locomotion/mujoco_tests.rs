@@ -6,7 +6,7 @@ use sqt_common::PhysicsEngine;
 use super::mujoco::MujocoLocomotion;
 use super::*;
 use crate::check::{run, CheckPolicy, CheckReport, MeanStd};
-use crate::{make_env, MakeEnvError, MJCF_PREFIX};
+use crate::{make_env, BodyShape, Env, MakeEnvError, MJCF_PREFIX};
 
 /// (built-in task, Gymnasium's model file).
 const GYMNASIUM_MODELS: [(&str, &str); 6] = [

@@ -1,12 +1,18 @@
 //! Per-task checks of the locomotion suite.
 
+use std::path::Path;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+use rapier3d_mjcf::{MjcfLoaderOptions, MjcfRobot};
 
+use super::rapier_env::multibody_of_ref;
 use super::*;
 use crate::check::{run, CheckPolicy, CheckReport};
+use crate::{BodyShape, Env};
 
-/// A built-in model without its floor plane (the floor rapier builds, see `floor`).
+/// A built-in model without its floor plane (the floor rapier builds, see `build::floor`).
 pub(super) fn without_floor(xml: &str) -> String {
     let out: String = xml
         .lines()

@@ -2,10 +2,15 @@
 //! the same mass, inertia, DoFs and observation layout as the loader's fixed joints, the
 //! same motion, and contact forces still told apart per MJCF body.
 
+use std::path::Path;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
 
+use super::rapier_env::multibody_of_ref;
 use super::*;
+use crate::Env;
 
 /// A free-root sphere on three welded legs, each turned and offset differently, one carrying
 /// a hinged tail: it exercises the welded bodies' poses (Ant's sit at the torso's origin
