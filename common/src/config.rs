@@ -204,8 +204,19 @@ impl std::fmt::Display for Algo {
 
 /// Declares [`RunConfig`] and its all-`Option` command-line twin [`RunConfigOverrides`] from one
 /// field list, so the two cannot drift apart. `#[arg(..)]` attributes go to the CLI field only.
+///
+/// `#[check(ok, why)]` declares a range check of the field: `ok` is a condition on the
+/// field's value, under the field's own name, and `why` says what the value must be. A field
+/// may have several, checked in order; [`RunConfig::validate`] runs every field's checks in
+/// the list's order and refuses the first that fails with [`ConfigError::Invalid`] (an
+/// optional field's value shown without `Some`).
 macro_rules! run_config {
-    ($( $(#[doc = $doc:literal])* $(#[arg($($arg:tt)*)])? $field:ident : $ty:ty = $default:expr; )*) => {
+    ($(
+        $(#[doc = $doc:literal])*
+        $(#[arg($($arg:tt)*)])?
+        $(#[check($ok:expr, $why:expr)])*
+        $field:ident : $ty:ty = $default:expr;
+    )*) => {
         /// Every setting of a run. Field docs give the meaning, default and source.
         #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
         #[serde(default, deny_unknown_fields)]
@@ -216,6 +227,17 @@ macro_rules! run_config {
         impl Default for RunConfig {
             fn default() -> Self {
                 RunConfig { $( $field: $default, )* }
+            }
+        }
+
+        impl RunConfig {
+            /// Every field's own `#[check]`s, in the field list's order.
+            fn check_fields(&self) -> Result<(), ConfigError> {
+                $( $(
+                    let $field = self.$field;
+                    check($ok, stringify!($field), &$field, $why)?;
+                )* )*
+                Ok(())
             }
         }
 
@@ -246,6 +268,7 @@ run_config! {
     algo: Algo = Algo::Td3;
     /// Total env steps of the run (default 20,000: enough for TD3 on `pendulum`).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(steps > 0, AT_LEAST_ONE)]
     steps: u64 = 20_000;
     /// Run seed: every env, network and sampler seed derives from it (default 0).
     seed: u64 = 0;
@@ -255,10 +278,12 @@ run_config! {
     single_process: bool = false;
     /// Actor processes of a multi-process run (default 1; `single_process` runs one actor).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(actors > 0, AT_LEAST_ONE)]
     actors: usize = 1;
     /// Envs each actor steps together, each with its own seed, episodes and exploration noise
     /// (default 1). Not with `sync`, nor with TD7's episodic training (`use_checkpoints`).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(envs_per_actor > 0, AT_LEAST_ONE)]
     envs_per_actor: usize = 1;
     /// Times `sqt train` restarts a crashed actor process before giving up on it (default 3).
     max_actor_restarts: u64 = 3;
@@ -270,11 +295,14 @@ run_config! {
     // ---- evaluation ----
     /// Env steps between evaluations (default 5,000, as TD3/TD7's `eval_freq`).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(eval_every > 0, AT_LEAST_ONE)]
     eval_every: u64 = 5_000;
     /// Deterministic episodes per evaluation, on eval envs with their own seeds (default 10).
     #[arg(value_parser = parse_positive_u32)]
+    #[check(eval_episodes > 0, AT_LEAST_ONE)]
     eval_episodes: u32 = 10;
     /// Stop as soon as an evaluation mean reaches this return (default: never).
+    #[check(stop_at_return.is_none_or(f64::is_finite), "must be a finite number")]
     stop_at_return: Option<f64> = None;
 
     // ---- checkpoints (run directories, `sqt train --run DIR` resumes) ----
@@ -298,32 +326,42 @@ run_config! {
     start_steps: Option<u64> = None;
     /// Std of the Gaussian exploration noise as a fraction of the action range's half-width
     /// (default 0.1, TD3/TD7 `expl_noise`).
+    #[check(exploration_noise >= 0.0 && exploration_noise.is_finite(), NOT_NEGATIVE)]
     exploration_noise: f64 = 0.1;
 
     // ---- TD3 / DDPG ----
     /// Minibatch size (default 256).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(batch_size > 0, AT_LEAST_ONE)]
     batch_size: usize = 256;
     /// Discount γ (default 0.99).
+    #[check((0.0..=1.0).contains(&discount), "must lie in [0, 1]")]
     discount: f64 = 0.99;
     /// Polyak rate of the target networks of `ddpg`, `td3`, `sqt-td3` (default 0.005; TD7
     /// copies its targets every `target_interval` instead).
+    #[check(tau > 0.0 && tau <= 1.0, "must lie in (0, 1]")]
     tau: f64 = 0.005;
     /// Std of the target-policy smoothing noise, normalised actions (default 0.2).
+    #[check(policy_noise >= 0.0 && policy_noise.is_finite(), NOT_NEGATIVE)]
     policy_noise: f64 = 0.2;
     /// Clip of the target-policy smoothing noise, normalised actions (default 0.5).
+    #[check(noise_clip >= 0.0 && noise_clip.is_finite(), NOT_NEGATIVE)]
     noise_clip: f64 = 0.5;
     /// Critic updates per actor update (default 2, TD3 / TD7 `policy_freq`; TD3 also updates
     /// its targets then; DDPG ignores it).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(policy_freq > 0, AT_LEAST_ONE)]
     policy_freq: u64 = 2;
     /// Actor Adam learning rate (default 3e-4).
+    #[check(actor_lr > 0.0 && actor_lr.is_finite(), POSITIVE)]
     actor_lr: f64 = 3e-4;
     /// Critic Adam learning rate (default 3e-4).
+    #[check(critic_lr > 0.0 && critic_lr.is_finite(), POSITIVE)]
     critic_lr: f64 = 3e-4;
     /// Width of every hidden layer of actor, critics and (TD7) encoder (default 256; TD7's
     /// `actor_hdim` = `critic_hdim` = `enc_hdim` = 256).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(hidden_dim > 0, AT_LEAST_ONE)]
     hidden_dim: usize = 256;
 
     // ---- ensemble and SQT (reference/algorithms.md §1) ----
@@ -331,9 +369,15 @@ run_config! {
     /// `td3` (2 heads) and `ddpg` (1 head) ignore it unless a `penalty` is set. A penalty needs
     /// N ≥ 2 (the std of one head is undefined).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(ensemble > 0, AT_LEAST_ONE)]
     ensemble: usize = 2;
     /// SQT α, the weight of the std penalty, in [0, 1] (default 1.0: SQT HEAD `--alpha`, old
     /// code `--alpha_unknown`; the paper's range). Not the LAP exponent (`lap_alpha`).
+    #[check(
+        (0.0..=1.0).contains(&alpha),
+        "the SQT penalty weight α must lie in [0, 1] (the paper's range; the LAP exponent \
+         is `lap_alpha`)"
+    )]
     alpha: f64 = 1.0;
     /// Penalty in the critic target: `sqt` (batch-mean std), `sqta` (per-sample std) or `none`
     /// (default: from the algo, `sqt` for `sqt-td3` / `sqt-td7`, `none` otherwise).
@@ -352,17 +396,22 @@ run_config! {
     /// Training updates between TD7's hard target copies, max-priority resets and value-clip
     /// refreshes (default 250, TD7 `target_update_rate`). `sqt-td3` keeps TD3's Polyak `tau`.
     #[arg(value_parser = parse_positive_u64)]
+    #[check(target_interval > 0, AT_LEAST_ONE)]
     target_interval: u64 = 250;
     /// LAP exponent: priority = max(|δ|, `lap_min_priority`)^`lap_alpha` (default 0.4, TD7's
     /// dataclass `alpha`; not the SQT α).
+    #[check(lap_alpha >= 0.0 && lap_alpha.is_finite(), NOT_NEGATIVE)]
     lap_alpha: f64 = 0.4;
     /// LAP minimum priority, also the threshold of the LAP-Huber loss (default 1, TD7
     /// `min_priority`).
+    #[check(lap_min_priority > 0.0 && lap_min_priority.is_finite(), POSITIVE)]
     lap_min_priority: f64 = 1.0;
     /// Width of the SALE embeddings z_s and z_sa (default 256, TD7 `zs_dim`).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(zs_dim > 0, AT_LEAST_ONE)]
     zs_dim: usize = 256;
     /// Adam learning rate of the SALE encoder (default 3e-4, TD7 `encoder_lr`).
+    #[check(encoder_lr > 0.0 && encoder_lr.is_finite(), POSITIVE)]
     encoder_lr: f64 = 3e-4;
     /// TD7 policy checkpoints (§4.8): train in bursts at episode ends, keep the policy whose
     /// assessment episodes scored best, and evaluate that one (default true, TD7
@@ -378,30 +427,41 @@ run_config! {
     /// TD7 `steps_before_checkpointing`).
     checkpoint_switch_updates: u64 = 750_000;
     /// Factor on the best minimum return at the switch (default 0.9, TD7 `reset_weight`).
+    #[check(
+        checkpoint_reset_weight > 0.0 && checkpoint_reset_weight <= 1.0,
+        "must lie in (0, 1]"
+    )]
     checkpoint_reset_weight: f64 = 0.9;
 
     // ---- replay and rate limiting ----
     /// Replay capacity in transitions, oldest overwritten first (default 1,000,000).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(replay_capacity > 0, AT_LEAST_ONE)]
     replay_capacity: usize = 1_000_000;
     /// Samples drawn per inserted transition (default 256: one update of batch 256 per env
     /// step, as in TD3/TD7). Ignored by `sync`, which is exactly one update per step.
+    #[check(samples_per_insert > 0.0 && samples_per_insert.is_finite(), POSITIVE)]
     samples_per_insert: f64 = 256.0;
     /// Relative slack of the rate limiter around `samples_per_insert` (default 0.1 = ±10%).
+    #[check((0.0..1.0).contains(&rate_tolerance), "must lie in [0, 1)")]
     rate_tolerance: f64 = 0.1;
     /// Transitions an actor sends per message (default 32; `sync` sends one).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(transitions_per_batch > 0, AT_LEAST_ONE)]
     transitions_per_batch: usize = 32;
     /// Updates between policy-weight broadcasts to the actors (default 1).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(policy_every > 0, AT_LEAST_ONE)]
     policy_every: u64 = 1;
 
     // ---- runtime ----
     /// libtorch intra-op threads of the learner (default 2).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(torch_threads > 0, AT_LEAST_ONE)]
     torch_threads: usize = 2;
     /// libtorch inter-op threads of the learner (default 1).
     #[arg(value_parser = parse_positive_usize)]
+    #[check(torch_interop_threads > 0, AT_LEAST_ONE)]
     torch_interop_threads: usize = 1;
     /// Number format of the learner's matrix products: `f32` or `bf16` (f32 master weights,
     /// optimiser state and losses) (default `f32`).
@@ -410,6 +470,7 @@ run_config! {
     /// (CUDA if libtorch sees a GPU) (default `cpu`).
     device: DeviceChoice = DeviceChoice::Cpu;
     /// Seconds any process waits for a peer before giving up with an error (default 60).
+    #[check(peer_timeout_s > 0.0 && peer_timeout_s.is_finite(), POSITIVE)]
     peer_timeout_s: f64 = 60.0;
 }
 
@@ -444,6 +505,55 @@ pub enum ConfigError {
     },
 }
 
+/// What most counts must be.
+const AT_LEAST_ONE: &str = "must be at least 1";
+/// What rates, learning rates and timeouts must be.
+const POSITIVE: &str = "must be a positive number";
+/// What noise scales and exponents must be.
+const NOT_NEGATIVE: &str = "must be zero or positive";
+
+/// [`ConfigError::Invalid`] for `field` with `value`, unless `ok`.
+fn check(
+    ok: bool,
+    field: &'static str,
+    value: &impl CheckedValue,
+    why: &'static str,
+) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            field,
+            value: value.shown(),
+            why,
+        })
+    }
+}
+
+/// A checked field's value as [`ConfigError::Invalid`] shows it.
+trait CheckedValue {
+    /// The value as text.
+    fn shown(&self) -> String;
+}
+
+macro_rules! checked_as_displayed {
+    ($($ty:ty),*) => {
+        $(impl CheckedValue for $ty {
+            fn shown(&self) -> String {
+                self.to_string()
+            }
+        })*
+    };
+}
+checked_as_displayed!(u32, u64, usize, f64);
+
+/// An optional field: its value without `Some` (only a given value can fail a check).
+impl<T: CheckedValue> CheckedValue for Option<T> {
+    fn shown(&self) -> String {
+        self.as_ref().map_or_else(|| "none".to_owned(), T::shown)
+    }
+}
+
 impl RunConfig {
     /// Reads a TOML file; fields it leaves out keep their defaults.
     ///
@@ -473,235 +583,39 @@ impl RunConfig {
         toml::to_string(self).expect("RunConfig serialises to TOML")
     }
 
-    /// Checks every numeric range.
+    /// Checks every field's range (the `#[check]`s in the field list, in its order), then the
+    /// combinations of fields below.
     ///
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn check(
-            ok: bool,
-            field: &'static str,
-            value: impl ToString,
-            why: &'static str,
-        ) -> Result<(), ConfigError> {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError::Invalid {
-                    field,
-                    value: value.to_string(),
-                    why,
-                })
-            }
-        }
-        let pos = "must be a positive number";
-        check(self.steps > 0, "steps", self.steps, "must be at least 1")?;
-        check(self.actors > 0, "actors", self.actors, "must be at least 1")?;
+        self.check_fields()?;
         check(
             !self.sync || self.actors == 1,
             "actors",
-            self.actors,
+            &self.actors,
             "must be 1 with `sync` (a step-locked run has one actor)",
-        )?;
-        check(
-            self.envs_per_actor > 0,
-            "envs_per_actor",
-            self.envs_per_actor,
-            "must be at least 1",
         )?;
         check(
             !self.sync || self.envs_per_actor == 1,
             "envs_per_actor",
-            self.envs_per_actor,
+            &self.envs_per_actor,
             "must be 1 with `sync` (a step-locked run steps one env); drop `--sync` or the flag",
         )?;
         check(
             !(self.algo.is_td7() && self.use_checkpoints) || self.envs_per_actor == 1,
             "envs_per_actor",
-            self.envs_per_actor,
+            &self.envs_per_actor,
             "must be 1 for TD7 with `use_checkpoints` (it trains on one episode's credits at a \
              time); set `--use-checkpoints false` or use 1 env per actor",
         )?;
         check(
-            self.batch_size > 0,
-            "batch_size",
-            self.batch_size,
-            "must be at least 1",
-        )?;
-        check(
-            self.eval_every > 0,
-            "eval_every",
-            self.eval_every,
-            "must be at least 1",
-        )?;
-        check(
-            self.eval_episodes > 0,
-            "eval_episodes",
-            self.eval_episodes,
-            "must be at least 1",
-        )?;
-        check(
-            self.policy_freq > 0,
-            "policy_freq",
-            self.policy_freq,
-            "must be at least 1",
-        )?;
-        check(
-            self.policy_every > 0,
-            "policy_every",
-            self.policy_every,
-            "must be at least 1",
-        )?;
-        check(
-            self.hidden_dim > 0,
-            "hidden_dim",
-            self.hidden_dim,
-            "must be at least 1",
-        )?;
-        check(
-            self.replay_capacity > 0,
-            "replay_capacity",
-            self.replay_capacity,
-            "must be at least 1",
-        )?;
-        check(
-            self.transitions_per_batch > 0,
-            "transitions_per_batch",
-            self.transitions_per_batch,
-            "must be at least 1",
-        )?;
-        check(
-            self.torch_threads > 0,
-            "torch_threads",
-            self.torch_threads,
-            "must be at least 1",
-        )?;
-        check(
-            self.torch_interop_threads > 0,
-            "torch_interop_threads",
-            self.torch_interop_threads,
-            "must be at least 1",
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.discount),
-            "discount",
-            self.discount,
-            "must lie in [0, 1]",
-        )?;
-        check(
-            self.tau > 0.0 && self.tau <= 1.0,
-            "tau",
-            self.tau,
-            "must lie in (0, 1]",
-        )?;
-        check(
-            self.actor_lr > 0.0 && self.actor_lr.is_finite(),
-            "actor_lr",
-            self.actor_lr,
-            pos,
-        )?;
-        check(
-            self.critic_lr > 0.0 && self.critic_lr.is_finite(),
-            "critic_lr",
-            self.critic_lr,
-            pos,
-        )?;
-        check(
-            self.policy_noise >= 0.0 && self.policy_noise.is_finite(),
-            "policy_noise",
-            self.policy_noise,
-            "must be zero or positive",
-        )?;
-        check(
-            self.noise_clip >= 0.0 && self.noise_clip.is_finite(),
-            "noise_clip",
-            self.noise_clip,
-            "must be zero or positive",
-        )?;
-        check(
-            self.exploration_noise >= 0.0 && self.exploration_noise.is_finite(),
-            "exploration_noise",
-            self.exploration_noise,
-            "must be zero or positive",
-        )?;
-        check(
-            self.samples_per_insert > 0.0 && self.samples_per_insert.is_finite(),
-            "samples_per_insert",
-            self.samples_per_insert,
-            pos,
-        )?;
-        check(
-            (0.0..1.0).contains(&self.rate_tolerance),
-            "rate_tolerance",
-            self.rate_tolerance,
-            "must lie in [0, 1)",
-        )?;
-        check(
-            self.peer_timeout_s > 0.0 && self.peer_timeout_s.is_finite(),
-            "peer_timeout_s",
-            self.peer_timeout_s,
-            pos,
-        )?;
-        check(
-            self.ensemble > 0,
-            "ensemble",
-            self.ensemble,
-            "must be at least 1",
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.alpha),
-            "alpha",
-            self.alpha,
-            "the SQT penalty weight α must lie in [0, 1] (the paper's range; the LAP exponent \
-             is `lap_alpha`)",
-        )?;
-        check(
             self.resolved_penalty() == Penalty::None || self.ensemble >= 2,
             "ensemble",
-            self.ensemble,
+            &self.ensemble,
             "a penalty (sqt, sqta) needs at least 2 critic heads: the std of one head is \
              undefined; use --ensemble 2 or more, or --penalty none",
-        )?;
-        check(
-            self.target_interval > 0,
-            "target_interval",
-            self.target_interval,
-            "must be at least 1",
-        )?;
-        check(
-            self.lap_alpha >= 0.0 && self.lap_alpha.is_finite(),
-            "lap_alpha",
-            self.lap_alpha,
-            "must be zero or positive",
-        )?;
-        check(
-            self.lap_min_priority > 0.0 && self.lap_min_priority.is_finite(),
-            "lap_min_priority",
-            self.lap_min_priority,
-            pos,
-        )?;
-        check(self.zs_dim > 0, "zs_dim", self.zs_dim, "must be at least 1")?;
-        check(
-            self.checkpoint_reset_weight > 0.0 && self.checkpoint_reset_weight <= 1.0,
-            "checkpoint_reset_weight",
-            self.checkpoint_reset_weight,
-            "must lie in (0, 1]",
-        )?;
-        check(
-            self.encoder_lr > 0.0 && self.encoder_lr.is_finite(),
-            "encoder_lr",
-            self.encoder_lr,
-            pos,
-        )?;
-        if let Some(r) = self.stop_at_return {
-            check(
-                r.is_finite(),
-                "stop_at_return",
-                r,
-                "must be a finite number",
-            )?;
-        }
-        Ok(())
+        )
     }
 
     /// The layout of the actor network this run's learner exports for an env of these widths.
