@@ -5,6 +5,7 @@
 
 mod config;
 mod config_diff;
+mod options;
 mod policy;
 pub mod probe;
 mod seed;
@@ -13,11 +14,11 @@ mod wire;
 
 #[cfg(feature = "cli")]
 pub use config::RunConfigOverrides;
-pub use config::{
-    Algo, ClipOrder, ConfigError, DeviceChoice, Penalty, PenaltyPlacement, PhysicsEngine,
-    Precision, RunConfig,
-};
+pub use config::{ConfigError, RunConfig};
 pub use config_diff::{config_changes, ConfigChange, RESUMABLE_FIELDS};
+pub use options::{
+    Algo, ClipOrder, DeviceChoice, Penalty, PenaltyPlacement, PhysicsEngine, Precision,
+};
 pub use policy::{fnv1a, Activation, PolicyLayout, PolicyLoadError, PolicyNet};
 pub use seed::derive_seed;
 pub use spec::EnvSpec;

@@ -1,0 +1,338 @@
+//! Finding run directories, reading their configs and summaries, and labelling their cells.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde_json::Value;
+use sqt_common::RunConfig;
+
+use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
+
+use super::axes::is_axis;
+
+/// One evaluation of a run, from `summary.json` or a recording's `/evaluations`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Evaluation {
+    /// Env steps when it was taken.
+    pub env_steps: u64,
+    /// Its nominal step: a free-running run evaluates a few steps after each multiple of
+    /// `eval_every` (the steps of the batch in flight); an evaluation within `eval_every / 10`
+    /// past a multiple counts as taken at the multiple. Budgets (`--at`) and curves use it.
+    pub at: u64,
+    /// Mean return over its episodes.
+    pub mean: f64,
+    /// Learner wall-clock seconds since the run began, across resumes (newer runs).
+    pub wall_s: Option<f64>,
+    /// The overestimation probe: the critic's estimate of the evaluated policy's value.
+    pub q_estimate: Option<f64>,
+    /// The discounted return actually obtained from the probe states.
+    pub mc_return: Option<f64>,
+    /// `q_estimate − mc_return`.
+    pub q_bias: Option<f64>,
+    /// `q_bias / mean |mc_return|`.
+    pub q_bias_relative: Option<f64>,
+    /// Probe states used.
+    pub probe_states: Option<u64>,
+}
+
+/// The nominal step of an evaluation at `env_steps` (see [`Evaluation::at`]).
+pub fn nominal_step(env_steps: u64, eval_every: u64) -> u64 {
+    let every = eval_every.max(1);
+    let floor = env_steps / every * every;
+    if env_steps - floor <= every / 10 {
+        floor
+    } else {
+        env_steps
+    }
+}
+
+impl Evaluation {
+    /// Reads one evaluation object; `from` names the file in errors.
+    ///
+    /// # Errors
+    /// `env_steps` or `mean` missing or of the wrong type, or an optional key present with a
+    /// value that is neither null nor a number.
+    pub fn from_json(e: &Value, index: usize, eval_every: u64, from: &Path) -> Result<Evaluation> {
+        let env_steps = e["env_steps"].as_u64().ok_or_else(|| {
+            anyhow!(
+                "{}: evaluations[{index}].env_steps is missing or not a whole number",
+                from.display()
+            )
+        })?;
+        let mean = e["mean"].as_f64().ok_or_else(|| {
+            anyhow!(
+                "{}: evaluations[{index}].mean is missing or not a number",
+                from.display()
+            )
+        })?;
+        let optional = |key: &str| -> Result<Option<f64>> {
+            match &e[key] {
+                Value::Null => Ok(None),
+                v => v.as_f64().map(Some).ok_or_else(|| {
+                    anyhow!(
+                        "{}: evaluations[{index}].{key} is {v}, not a number",
+                        from.display()
+                    )
+                }),
+            }
+        };
+        Ok(Evaluation {
+            env_steps,
+            at: nominal_step(env_steps, eval_every),
+            mean,
+            wall_s: optional("wall_s")?,
+            q_estimate: optional("q_estimate")?,
+            mc_return: optional("mc_return")?,
+            q_bias: optional("q_bias")?,
+            q_bias_relative: optional("q_bias_relative")?,
+            probe_states: optional("probe_states")?.map(|v| v as u64),
+        })
+    }
+}
+
+/// A run directory's config and, if it has one, its summary.
+#[derive(Clone, Debug)]
+pub struct Run {
+    /// The directory.
+    pub dir: PathBuf,
+    /// Its `config.toml`.
+    pub config: RunConfig,
+    /// Its cell label (algo plus the splitting fields), set by [`label_cells`].
+    pub cell: String,
+    /// Env steps at the end (from `summary.json`).
+    pub env_steps: u64,
+    /// Evaluations in env-step order.
+    pub evaluations: Vec<Evaluation>,
+}
+
+/// What [`find_run_dirs`] and [`load_runs`] found.
+#[derive(Debug, Default)]
+pub struct Found {
+    /// Finished runs.
+    pub runs: Vec<Run>,
+    /// Run directories left out: no `summary.json` yet, stopped by a signal (to be resumed),
+    /// or without evaluations.
+    pub unfinished: Vec<PathBuf>,
+}
+
+/// Every run directory (a folder holding `config.toml`) that `dirs` name or hold, in path
+/// order, each once. A run directory is not searched further.
+///
+/// # Errors
+/// A DIR that does not exist, is not a directory, or holds no run directory.
+pub fn find_run_dirs(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    pub(super) fn walk(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<()> {
+        if dir.join(CONFIG_FILE).is_file() {
+            out.push(dir.to_path_buf());
+            return Ok(());
+        }
+        if depth == 0 {
+            return Ok(());
+        }
+        let mut subdirs: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        subdirs.sort();
+        for sub in subdirs {
+            walk(&sub, depth - 1, out)?;
+        }
+        Ok(())
+    }
+    let mut out = vec![];
+    for dir in dirs {
+        if !dir.exists() {
+            bail!("{} does not exist", dir.display());
+        }
+        if !dir.is_dir() {
+            bail!("{} is not a directory", dir.display());
+        }
+        let before = out.len();
+        walk(dir, 16, &mut out)?;
+        if out.len() == before {
+            bail!(
+                "{} is not an sqt run directory (no {CONFIG_FILE}) and holds none",
+                dir.display()
+            );
+        }
+    }
+    let mut seen = BTreeSet::new();
+    out.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
+    Ok(out)
+}
+
+/// Reads a run directory's config.
+///
+/// # Errors
+/// A missing or invalid `config.toml`.
+pub fn read_config(dir: &Path) -> Result<RunConfig> {
+    RunConfig::from_toml_file(&dir.join(CONFIG_FILE))
+        .with_context(|| format!("{} is not an sqt run directory", dir.display()))
+}
+
+/// A finished run's summary: `None` if the run has no `summary.json`, stopped by a signal, or
+/// has no evaluation.
+///
+/// # Errors
+/// A `summary.json` that is not JSON or lacks `env_steps` or `evaluations`, or an evaluation in
+/// it that is malformed; the message names the file and the key.
+pub fn read_summary(dir: &Path, config: &RunConfig) -> Result<Option<(u64, Vec<Evaluation>)>> {
+    let path = dir.join(SUMMARY_FILE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let s: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not valid JSON", path.display()))?;
+    if !s.is_object() {
+        bail!("{}: expected a JSON object", path.display());
+    }
+    if s["stopped_by_signal"].as_bool() == Some(true) {
+        return Ok(None);
+    }
+    let env_steps = s["env_steps"].as_u64().ok_or_else(|| {
+        anyhow!(
+            "{}: env_steps is missing or not a whole number",
+            path.display()
+        )
+    })?;
+    let list = s["evaluations"]
+        .as_array()
+        .ok_or_else(|| anyhow!("{}: evaluations is missing or not an array", path.display()))?;
+    let mut evaluations = list
+        .iter()
+        .enumerate()
+        .map(|(i, e)| Evaluation::from_json(e, i, config.eval_every, &path))
+        .collect::<Result<Vec<_>>>()?;
+    evaluations.sort_by_key(|e| e.env_steps);
+    if evaluations.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some((env_steps, evaluations)))
+}
+
+/// Loads the runs of `dirs` ([`find_run_dirs`]) that have finished, labelled with their cells.
+///
+/// # Errors
+/// See [`find_run_dirs`], [`read_config`], [`read_summary`]; no finished run at all.
+pub fn load_runs(dirs: &[PathBuf]) -> Result<(Found, Vec<String>)> {
+    let mut found = Found::default();
+    for dir in find_run_dirs(dirs)? {
+        let config = read_config(&dir)?;
+        match read_summary(&dir, &config)? {
+            Some((env_steps, evaluations)) => found.runs.push(Run {
+                dir,
+                config,
+                cell: String::new(),
+                env_steps,
+                evaluations,
+            }),
+            None => found.unfinished.push(dir),
+        }
+    }
+    if found.runs.is_empty() {
+        bail!(
+            "none of the {} run directories found has finished (no {SUMMARY_FILE} with an \
+             evaluation): {}",
+            found.unfinished.len(),
+            list_paths(&found.unfinished)
+        );
+    }
+    let configs: Vec<&RunConfig> = found.runs.iter().map(|r| &r.config).collect();
+    let (labels, notes) = label_cells(&configs);
+    for (run, label) in found.runs.iter_mut().zip(labels) {
+        run.cell = label;
+    }
+    Ok((found, notes))
+}
+
+/// Up to five paths, then a count.
+pub fn list_paths(paths: &[PathBuf]) -> String {
+    let mut text = paths
+        .iter()
+        .take(5)
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    if paths.len() > 5 {
+        let _ = write!(text, " and {} more", paths.len() - 5);
+    }
+    text
+}
+
+/// A config field's value as a label: strings unquoted, `unset` for an absent option.
+pub(super) fn show_value(v: Option<&toml::Value>) -> String {
+    match v {
+        None => "unset".to_owned(),
+        Some(toml::Value::String(s)) => s.clone(),
+        Some(v) => v.to_string(),
+    }
+}
+
+/// The cell label of each config, and a note per algo whose runs were split.
+///
+/// An algo's splitting fields are the axis fields ([`is_axis`]) whose value differs between two
+/// of its runs on the same env; every run of that algo, on every env, is labelled
+/// `algo,field=value,...` with those fields in name order, so the same variant has the same
+/// label on every env. Fields that differ only between envs (a per-env `steps`) do not split.
+pub fn label_cells(configs: &[&RunConfig]) -> (Vec<String>, Vec<String>) {
+    let tables: Vec<toml::Table> = configs
+        .iter()
+        .map(|c| toml::Table::try_from(*c).expect("RunConfig serialises to a TOML table"))
+        .collect();
+    // algo -> field -> envs where it differs.
+    let mut splits: BTreeMap<String, BTreeMap<String, BTreeSet<String>>> = BTreeMap::new();
+    let mut by_env_algo: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
+    for (i, c) in configs.iter().enumerate() {
+        by_env_algo
+            .entry((c.env.clone(), c.algo.name().to_owned()))
+            .or_default()
+            .push(i);
+    }
+    for ((env, algo), members) in &by_env_algo {
+        let fields: BTreeSet<&String> = members.iter().flat_map(|&i| tables[i].keys()).collect();
+        for field in fields.into_iter().filter(|f| is_axis(f)) {
+            let first = tables[members[0]].get(field);
+            if members.iter().any(|&i| tables[i].get(field) != first) {
+                splits
+                    .entry(algo.clone())
+                    .or_default()
+                    .entry(field.clone())
+                    .or_default()
+                    .insert(env.clone());
+            }
+        }
+    }
+    let labels = configs
+        .iter()
+        .zip(&tables)
+        .map(|(c, t)| {
+            let mut label = c.algo.name().to_owned();
+            for field in splits.get(c.algo.name()).into_iter().flat_map(|f| f.keys()) {
+                let _ = write!(label, ",{field}={}", show_value(t.get(field)));
+            }
+            label
+        })
+        .collect();
+    let notes = splits
+        .iter()
+        .map(|(algo, fields)| {
+            format!(
+                "not pooled: runs of {algo} differ in {}, so each value is a cell of its own",
+                fields
+                    .iter()
+                    .map(|(f, envs)| format!(
+                        "{f} (on {})",
+                        envs.iter().cloned().collect::<Vec<_>>().join(", ")
+                    ))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })
+        .collect();
+    (labels, notes)
+}
