@@ -112,199 +112,234 @@ pub(super) fn markdown(report: &Report, budgets: &[u64]) -> String {
     }
     let measures = measures(budgets);
     if report.metric == "return" {
-        let _ = writeln!(
-            out,
-            "\n## Evaluation return per cell\n\nbest: the run's best evaluation (each \
-             evaluation is the mean over its episodes); final: its last one; mean ± std over \
-             the runs (sample std, n − 1). With a budget B: the best evaluation up to B and the \
-             last at or before B, over the runs that reached B (n@B of them).\n"
-        );
-        let mut cols: Vec<String> = ["env", "cell", "n", "best", "final"]
-            .map(String::from)
-            .to_vec();
-        for &b in budgets {
-            let s = short_steps(b);
-            cols.extend([format!("n@{s}"), format!("best@{s}"), format!("final@{s}")]);
-        }
-        out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
-        for c in &report.cells {
-            let mut cells = vec![c.env.clone(), c.cell.clone(), c.runs.to_string()];
-            for (i, m) in c.measures.iter().enumerate() {
-                if let Measure::BestAt(_) = measures[i] {
-                    cells.push(m.stat.n.to_string());
-                }
-                cells.push(fmt_stat(&m.stat, 1));
-            }
-            out += &row(&cells);
-        }
+        out += &returns_per_cell(report, budgets, &measures);
     }
     if let Some(target) = report.target_return {
-        let _ = writeln!(
-            out,
-            "\n## Reaching return {}\n\nruns whose evaluation mean reached it at least once, \
-             and the median env steps and learner wall-clock seconds of their first such \
-             evaluation (wall clock where the run recorded it).\n",
-            fmt_num(target, 1)
-        );
-        out += &header(&[
-            "env",
-            "cell",
-            "reached",
-            "median env steps",
-            "median wall s",
-        ]);
-        for c in &report.cells {
-            let t = c
-                .target
-                .as_ref()
-                .expect("target stats with --target-return");
-            out += &row(&[
-                c.env.clone(),
-                c.cell.clone(),
-                format!("{} of {}", t.reached, t.runs),
-                fmt_num(t.median_env_steps, 0),
-                if t.runs_with_wall_s == 0 {
-                    "—".to_owned()
-                } else {
-                    fmt_num(t.median_wall_s, 0)
-                },
-            ]);
-        }
+        out += &reaching_target(report, target);
     }
     if report.metric == "q_bias" {
-        let _ = writeln!(
-            out,
-            "\n## Overestimation probe per cell\n\nq_bias = Q estimate − Monte-Carlo return of \
-             the evaluated policy from the probe states; relative: q_bias / mean |MC return|. \
-             final: the run's last probed evaluation; mean: the mean over its probed \
-             evaluations; mean ± std over the runs with probe data.\n"
-        );
-        let mut cols: Vec<String> = [
-            "env",
-            "cell",
-            "n",
-            "probed",
-            "final q_bias",
-            "final relative",
-            "mean q_bias",
-            "mean relative",
-        ]
+        out += &q_bias_per_cell(report, budgets);
+    }
+    if report.metric == "return" {
+        out += &iqm_across_envs(report, &measures);
+        out += &probability_of_improvement(report, &measures);
+    }
+    out
+}
+
+/// The return table: best and final per cell, and at each budget.
+fn returns_per_cell(report: &Report, budgets: &[u64], measures: &[Measure]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n## Evaluation return per cell\n\nbest: the run's best evaluation (each \
+         evaluation is the mean over its episodes); final: its last one; mean ± std over \
+         the runs (sample std, n − 1). With a budget B: the best evaluation up to B and the \
+         last at or before B, over the runs that reached B (n@B of them).\n"
+    );
+    let mut cols: Vec<String> = ["env", "cell", "n", "best", "final"]
         .map(String::from)
         .to_vec();
-        for &b in budgets {
-            let s = short_steps(b);
-            cols.extend([format!("q_bias@{s}"), format!("relative@{s}")]);
-        }
-        out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
-        for c in &report.cells {
-            let q = c
-                .q_bias
-                .as_ref()
-                .expect("q_bias stats with --metric q_bias");
-            let mut cells = vec![c.env.clone(), c.cell.clone(), c.runs.to_string()];
-            if q.runs_with_probe == 0 {
-                cells.push("0: no probe data".to_owned());
-                cells.extend(std::iter::repeat_n("—".to_owned(), 4 + 2 * budgets.len()));
-            } else {
-                cells.push(q.runs_with_probe.to_string());
-                cells.push(fmt_stat(&q.final_q_bias, 1));
-                cells.push(fmt_stat(&q.final_q_bias_relative, 3));
-                cells.push(fmt_stat(&q.mean_q_bias, 1));
-                cells.push(fmt_stat(&q.mean_q_bias_relative, 3));
-                for a in &q.at {
-                    cells.push(fmt_stat(&a.q_bias, 1));
-                    cells.push(fmt_stat(&a.q_bias_relative, 3));
-                }
+    for &b in budgets {
+        let s = short_steps(b);
+        cols.extend([format!("n@{s}"), format!("best@{s}"), format!("final@{s}")]);
+    }
+    out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
+    for c in &report.cells {
+        let mut cells = vec![c.env.clone(), c.cell.clone(), c.runs.to_string()];
+        for (i, m) in c.measures.iter().enumerate() {
+            if let Measure::BestAt(_) = measures[i] {
+                cells.push(m.stat.n.to_string());
             }
+            cells.push(fmt_stat(&m.stat, 1));
+        }
+        out += &row(&cells);
+    }
+    out
+}
+
+/// How many runs of each cell reached `target`, and when.
+fn reaching_target(report: &Report, target: f64) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n## Reaching return {}\n\nruns whose evaluation mean reached it at least once, \
+         and the median env steps and learner wall-clock seconds of their first such \
+         evaluation (wall clock where the run recorded it).\n",
+        fmt_num(target, 1)
+    );
+    out += &header(&[
+        "env",
+        "cell",
+        "reached",
+        "median env steps",
+        "median wall s",
+    ]);
+    for c in &report.cells {
+        let t = c
+            .target
+            .as_ref()
+            .expect("target stats with --target-return");
+        out += &row(&[
+            c.env.clone(),
+            c.cell.clone(),
+            format!("{} of {}", t.reached, t.runs),
+            fmt_num(t.median_env_steps, 0),
+            if t.runs_with_wall_s == 0 {
+                "—".to_owned()
+            } else {
+                fmt_num(t.median_wall_s, 0)
+            },
+        ]);
+    }
+    out
+}
+
+/// The overestimation probe per cell, final and mean, and at each budget.
+fn q_bias_per_cell(report: &Report, budgets: &[u64]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n## Overestimation probe per cell\n\nq_bias = Q estimate − Monte-Carlo return of \
+         the evaluated policy from the probe states; relative: q_bias / mean |MC return|. \
+         final: the run's last probed evaluation; mean: the mean over its probed \
+         evaluations; mean ± std over the runs with probe data.\n"
+    );
+    let mut cols: Vec<String> = [
+        "env",
+        "cell",
+        "n",
+        "probed",
+        "final q_bias",
+        "final relative",
+        "mean q_bias",
+        "mean relative",
+    ]
+    .map(String::from)
+    .to_vec();
+    for &b in budgets {
+        let s = short_steps(b);
+        cols.extend([format!("q_bias@{s}"), format!("relative@{s}")]);
+    }
+    out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
+    for c in &report.cells {
+        let q = c
+            .q_bias
+            .as_ref()
+            .expect("q_bias stats with --metric q_bias");
+        let mut cells = vec![c.env.clone(), c.cell.clone(), c.runs.to_string()];
+        if q.runs_with_probe == 0 {
+            cells.push("0: no probe data".to_owned());
+            cells.extend(std::iter::repeat_n("—".to_owned(), 4 + 2 * budgets.len()));
+        } else {
+            cells.push(q.runs_with_probe.to_string());
+            cells.push(fmt_stat(&q.final_q_bias, 1));
+            cells.push(fmt_stat(&q.final_q_bias_relative, 3));
+            cells.push(fmt_stat(&q.mean_q_bias, 1));
+            cells.push(fmt_stat(&q.mean_q_bias_relative, 3));
+            for a in &q.at {
+                cells.push(fmt_stat(&a.q_bias, 1));
+                cells.push(fmt_stat(&a.q_bias_relative, 3));
+            }
+        }
+        out += &row(&cells);
+    }
+    out
+}
+
+/// The IQM of normalised scores across envs, with the normalisation it used.
+fn iqm_across_envs(report: &Report, measures: &[Measure]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n## Across envs: IQM of normalised scores\n\nnormalised: (return − random) / \
+         (reference − random); {}.{}\nIQM: the mean of the middle 50 % of the normalised \
+         scores of all runs of a cell, pooled over envs, with the two edge values weighted \
+         fractionally (when the count is a multiple of 4 this equals rliable's \
+         scipy.stats.trim_mean(x, 0.25)). 95 % CI: stratified bootstrap (runs resampled \
+         with replacement within each env, {} resamples, seed {}), percentile interval.\n",
+        report
+            .normalisation
+            .iter()
+            .map(|r| {
+                let source = if r.random_source == r.reference_source {
+                    format!(
+                        "random {}, reference {} ({})",
+                        fmt_plain(r.random),
+                        fmt_plain(r.reference),
+                        r.random_source
+                    )
+                } else {
+                    format!(
+                        "random {} ({}), reference {} ({})",
+                        fmt_plain(r.random),
+                        r.random_source,
+                        fmt_plain(r.reference),
+                        r.reference_source
+                    )
+                };
+                format!("{}: {source}", r.env)
+            })
+            .collect::<Vec<_>>()
+            .join("; "),
+        if report.not_normalised.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " Left out (no random/reference returns; give them with --reference \
+                 ENV=RANDOM:REF): {}.",
+                report.not_normalised.join(", ")
+            )
+        },
+        fmt_num(report.resamples as f64, 0),
+        report.bootstrap_seed
+    );
+    if report.iqm.is_empty() {
+        out += "no env with random and reference returns\n";
+    } else {
+        let mut cols = vec!["cell".to_owned(), "envs".to_owned()];
+        cols.extend(
+            measures
+                .iter()
+                .map(|m| format!("IQM {} [95% CI]", m.name())),
+        );
+        out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
+        for r in &report.iqm {
+            let mut cells = vec![r.cell.clone(), r.envs.join(", ")];
+            cells.extend(r.values.iter().map(|v| fmt_ci(v.iqm, v.ci_low, v.ci_high)));
             out += &row(&cells);
         }
     }
-    if report.metric == "return" {
-        let _ = writeln!(
-            out,
-            "\n## Across envs: IQM of normalised scores\n\nnormalised: (return − random) / \
-             (reference − random); {}.{}\nIQM: the mean of the middle 50 % of the normalised \
-             scores of all runs of a cell, pooled over envs, with the two edge values weighted \
-             fractionally (when the count is a multiple of 4 this equals rliable's \
-             scipy.stats.trim_mean(x, 0.25)). 95 % CI: stratified bootstrap (runs resampled \
-             with replacement within each env, {} resamples, seed {}), percentile interval.\n",
-            report
-                .normalisation
+    out
+}
+
+/// The probability of improvement of every pair of cells.
+fn probability_of_improvement(report: &Report, measures: &[Measure]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n## Probability of improvement\n\nP(A > B): on each env the Mann-Whitney \
+         statistic over the runs (P(X > Y) + ½ P(X = Y) over all pairs of an A run and a B \
+         run), averaged over the envs where both have runs; P(B > A) = 1 − P(A > B). 95 % \
+         CI: stratified bootstrap (each env's A runs and B runs resampled apart, {} \
+         resamples, seed {}), percentile interval.\n",
+        fmt_num(report.resamples as f64, 0),
+        report.bootstrap_seed
+    );
+    if report.probability_of_improvement.is_empty() {
+        out += "no two cells share an env\n";
+    } else {
+        let mut cols = vec!["A".to_owned(), "B".to_owned(), "envs".to_owned()];
+        cols.extend(
+            measures
                 .iter()
-                .map(|r| {
-                    let source = if r.random_source == r.reference_source {
-                        format!(
-                            "random {}, reference {} ({})",
-                            fmt_plain(r.random),
-                            fmt_plain(r.reference),
-                            r.random_source
-                        )
-                    } else {
-                        format!(
-                            "random {} ({}), reference {} ({})",
-                            fmt_plain(r.random),
-                            r.random_source,
-                            fmt_plain(r.reference),
-                            r.reference_source
-                        )
-                    };
-                    format!("{}: {source}", r.env)
-                })
-                .collect::<Vec<_>>()
-                .join("; "),
-            if report.not_normalised.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    " Left out (no random/reference returns; give them with --reference \
-                     ENV=RANDOM:REF): {}.",
-                    report.not_normalised.join(", ")
-                )
-            },
-            fmt_num(report.resamples as f64, 0),
-            report.bootstrap_seed
+                .map(|m| format!("P(A > B) {} [95% CI]", m.name())),
         );
-        if report.iqm.is_empty() {
-            out += "no env with random and reference returns\n";
-        } else {
-            let mut cols = vec!["cell".to_owned(), "envs".to_owned()];
-            cols.extend(
-                measures
-                    .iter()
-                    .map(|m| format!("IQM {} [95% CI]", m.name())),
-            );
-            out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
-            for r in &report.iqm {
-                let mut cells = vec![r.cell.clone(), r.envs.join(", ")];
-                cells.extend(r.values.iter().map(|v| fmt_ci(v.iqm, v.ci_low, v.ci_high)));
-                out += &row(&cells);
-            }
-        }
-        let _ = writeln!(
-            out,
-            "\n## Probability of improvement\n\nP(A > B): on each env the Mann-Whitney \
-             statistic over the runs (P(X > Y) + ½ P(X = Y) over all pairs of an A run and a B \
-             run), averaged over the envs where both have runs; P(B > A) = 1 − P(A > B). 95 % \
-             CI: stratified bootstrap (each env's A runs and B runs resampled apart, {} \
-             resamples, seed {}), percentile interval.\n",
-            fmt_num(report.resamples as f64, 0),
-            report.bootstrap_seed
-        );
-        if report.probability_of_improvement.is_empty() {
-            out += "no two cells share an env\n";
-        } else {
-            let mut cols = vec!["A".to_owned(), "B".to_owned(), "envs".to_owned()];
-            cols.extend(
-                measures
-                    .iter()
-                    .map(|m| format!("P(A > B) {} [95% CI]", m.name())),
-            );
-            out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
-            for p in &report.probability_of_improvement {
-                let mut cells = vec![p.a.clone(), p.b.clone(), p.values[0].envs.to_string()];
-                cells.extend(p.values.iter().map(|v| fmt_ci(v.p, v.ci_low, v.ci_high)));
-                out += &row(&cells);
-            }
+        out += &header(&cols.iter().map(String::as_str).collect::<Vec<_>>());
+        for p in &report.probability_of_improvement {
+            let mut cells = vec![p.a.clone(), p.b.clone(), p.values[0].envs.to_string()];
+            cells.extend(p.values.iter().map(|v| fmt_ci(v.p, v.ci_low, v.ci_high)));
+            out += &row(&cells);
         }
     }
     out
