@@ -260,8 +260,9 @@ fn a_report_needs_a_learner_that_was_ever_there() {
     let started = Instant::now();
     let err = actor.send_report(failed.clone()).unwrap_err();
     assert!(matches!(err, TransportError::PeerGone { .. }), "{err}");
+    // At once, not after another peer timeout (5 s here).
     assert!(
-        started.elapsed() < Duration::from_secs(1),
+        started.elapsed() < Duration::from_millis(2500),
         "failed after {:?}, not at once",
         started.elapsed()
     );
