@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Final-weight hashes of short step-locked runs (TD3, TD7, SQT-TD3, SQT-TD7 on pendulum, single-
-# and multi-process): a refactor that claims to change no behaviour must leave them all alone.
+# and multi-process; SQT-TD7 with small networks on MuJoCo's hopper): a refactor that claims to change no behaviour must leave them all alone.
 # Usage: scripts/sync-hashes.sh BIN_DIR OUT_DIR  (prints "run hash" lines)
 set -euo pipefail
 bin="$1/sqt"; out="$2"
@@ -20,3 +20,5 @@ run sqt-td3-s0 --algo sqt-td3 --seed 0 --single-process
 run sqt-td7-s0 --algo sqt-td7 --seed 0 --single-process
 run mp-td3-s0 --algo td3 --seed 0
 run mp-td7-s0 --algo td7 --seed 0
+run mj-sqt-td7-s0 --algo sqt-td7 --seed 0 --single-process --env hopper --physics mujoco \
+  --hidden-dim 64 --zs-dim 64

@@ -25,16 +25,16 @@
 //! Signals are left to the application (iceoryx2's handler is disabled): `sqt train` owns
 //! SIGINT/SIGTERM and cleans up its children's shared memory.
 //!
-//! One concern per file: [`tunables`] (sizes and periods), [`codec`] (the wire headers, kind
+//! One concern per file: `tunables` (sizes and periods), `codec` (the wire headers, kind
 //! codes and each message's encode and decode), `domain` (where a run's files live, the node),
 //! `services` (the iceoryx2 services both sides open), `actor` and `learner` (the two ends).
 
 mod actor;
-pub mod codec;
+mod codec;
 mod domain;
 mod learner;
 mod services;
-pub mod tunables;
+mod tunables;
 
 pub use actor::{ActorEndpoint, IpcActor};
 pub use domain::{IpcDomain, TransportOpenError};
