@@ -258,9 +258,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
             let seed = self.episode_seed(i);
             self.envs.reset(i, seed);
         }
-        let mut credits = 0u64;
-        let mut credits_end_with_episode = false;
-        let mut required_version = 0u64;
+        let mut grant = Grant::default();
         let (n, d, a) = (self.envs.len(), self.spec.obs_dim, self.spec.act_dim);
         let mut obs = vec![0.0f32; n * d];
         let mut normalized = vec![0.0f32; n * a];
@@ -268,7 +266,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         let mut next_env = 0usize;
         loop {
             // Commands first: block when out of credits, otherwise just look.
-            let control = if credits == 0 {
+            let control = if grant.credits == 0 {
                 self.flush()?;
                 let timeout = self.settings.peer_timeout;
                 let control = PeerWait::run(timeout, |slice| self.transport.recv_control(slice));
@@ -278,68 +276,24 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     .try_recv_control()
                     .map_err(|e| self.transport_err(e))?
             };
-            match control {
-                Some(Control::Credits {
-                    steps,
-                    min_policy_version,
-                    episode_bound,
-                }) => {
-                    credits += steps;
-                    credits_end_with_episode = episode_bound;
-                    required_version = required_version.max(min_policy_version);
-                    continue;
+            if let Some(control) = control {
+                match self.obey(control, &mut grant)? {
+                    Obeyed::Stopped => return Ok(self.stats.clone()),
+                    Obeyed::Continue => continue,
                 }
-                Some(Control::Evaluate {
-                    request,
-                    min_policy_version,
-                    env_steps,
-                }) => {
-                    self.flush()?;
-                    self.refresh_policy(min_policy_version)?;
-                    let report = self.evaluate(request, env_steps)?;
-                    self.transport
-                        .send_report(ActorReport::Evaluation(report))
-                        .map_err(|e| self.transport_err(e))?;
-                    continue;
-                }
-                Some(Control::Heartbeat) => continue,
-                Some(Control::EndRandomPhase) => {
-                    self.random_phase = false;
-                    continue;
-                }
-                Some(Control::Stop) => {
-                    self.flush()?;
-                    return Ok(self.stats.clone());
-                }
-                None => {}
             }
 
-            self.refresh_policy(required_version)?;
+            self.refresh_policy(grant.required_version)?;
             // Each credit is one transition: with fewer credits than envs only `stepped` envs
             // move, from `next_env` on (round robin), so the actor never takes more steps than
             // it was granted and every env gets its turn however the credits come.
-            let stepped = credits.min(n as u64) as usize;
+            let stepped = grant.credits.min(n as u64) as usize;
             let order: Vec<usize> = (0..stepped).map(|j| (next_env + j) % n).collect();
             for (j, &i) in order.iter().enumerate() {
                 obs[j * d..(j + 1) * d]
                     .copy_from_slice(&self.envs.observations()[i * d..(i + 1) * d]);
             }
-            for (j, &i) in order.iter().enumerate() {
-                let action = &mut normalized[j * a..(j + 1) * a];
-                let rng = &mut self.slots[i].noise_rng;
-                if self.random_phase {
-                    action
-                        .iter_mut()
-                        .for_each(|x| *x = rng.random_range(-1.0..=1.0));
-                } else {
-                    self.policy.act(&obs[j * d..(j + 1) * d], action);
-                    for x in action.iter_mut() {
-                        *x = (f64::from(*x) + self.noise.sample(rng)).clamp(-1.0, 1.0) as f32;
-                    }
-                }
-                self.spec
-                    .action_from_normalized(action, &mut env_action[j * a..(j + 1) * a]);
-            }
+            self.choose_actions(&order, &obs, &mut normalized, &mut env_action);
             let steps = self
                 .envs
                 .step_from(next_env, stepped, &env_action[..stepped * a])
@@ -363,20 +317,83 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                 // Saturating: an episode-bound grant may have been dropped by an earlier env's
                 // episode end in this same round (one env per actor in that mode, see
                 // `RunConfig::validate`).
-                credits = credits.saturating_sub(1);
+                grant.credits = grant.credits.saturating_sub(1);
                 let slot = &mut self.slots[i];
                 slot.episode_return += f64::from(step.reward);
                 slot.episode_len += 1;
                 if step.terminated || step.truncated {
                     self.end_episode(i)?;
-                    if credits_end_with_episode {
-                        credits = 0;
+                    if grant.ends_with_episode {
+                        grant.credits = 0;
                     }
                 }
-                if self.pending_rows >= self.settings.transitions_per_batch || credits == 0 {
+                if self.pending_rows >= self.settings.transitions_per_batch || grant.credits == 0 {
                     self.flush()?;
                 }
             }
+        }
+    }
+
+    /// Carries out one command of the learner's, `grant` being the env steps it granted.
+    fn obey(&mut self, control: Control, grant: &mut Grant) -> Result<Obeyed, ActorError> {
+        match control {
+            Control::Credits {
+                steps,
+                min_policy_version,
+                episode_bound,
+            } => {
+                grant.credits += steps;
+                grant.ends_with_episode = episode_bound;
+                grant.required_version = grant.required_version.max(min_policy_version);
+            }
+            Control::Evaluate {
+                request,
+                min_policy_version,
+                env_steps,
+            } => {
+                self.flush()?;
+                self.refresh_policy(min_policy_version)?;
+                let report = self.evaluate(request, env_steps)?;
+                self.transport
+                    .send_report(ActorReport::Evaluation(report))
+                    .map_err(|e| self.transport_err(e))?;
+            }
+            Control::Heartbeat => {}
+            Control::EndRandomPhase => self.random_phase = false,
+            Control::Stop => {
+                self.flush()?;
+                return Ok(Obeyed::Stopped);
+            }
+        }
+        Ok(Obeyed::Continue)
+    }
+
+    /// The actions of the envs in `order`, whose observations `obs` holds row by row: uniform
+    /// in the random phase, else the policy's plus Gaussian noise, clipped. `normalized` gets
+    /// them in [-1, 1] (what the replay stores), `env_action` in the env's range.
+    fn choose_actions(
+        &mut self,
+        order: &[usize],
+        obs: &[f32],
+        normalized: &mut [f32],
+        env_action: &mut [f32],
+    ) {
+        let (d, a) = (self.spec.obs_dim, self.spec.act_dim);
+        for (j, &i) in order.iter().enumerate() {
+            let action = &mut normalized[j * a..(j + 1) * a];
+            let rng = &mut self.slots[i].noise_rng;
+            if self.random_phase {
+                action
+                    .iter_mut()
+                    .for_each(|x| *x = rng.random_range(-1.0..=1.0));
+            } else {
+                self.policy.act(&obs[j * d..(j + 1) * d], action);
+                for x in action.iter_mut() {
+                    *x = (f64::from(*x) + self.noise.sample(rng)).clamp(-1.0, 1.0) as f32;
+                }
+            }
+            self.spec
+                .action_from_normalized(action, &mut env_action[j * a..(j + 1) * a]);
         }
     }
 
@@ -518,6 +535,25 @@ fn episode_noise_rng(settings: &ActorSettings, env_index: usize, episode: u64) -
         &path[..]
     };
     ChaCha8Rng::seed_from_u64(derive_seed(settings.seed, path))
+}
+
+/// The env steps the learner has granted and not yet taken, and on what terms.
+#[derive(Default)]
+struct Grant {
+    /// Steps left.
+    credits: u64,
+    /// Whether what is left is dropped at the next episode end (per-episode training).
+    ends_with_episode: bool,
+    /// The policy version the steps must be taken with, at least.
+    required_version: u64,
+}
+
+/// What the actor does after a command.
+enum Obeyed {
+    /// Goes on: looks for the next command, or steps.
+    Continue,
+    /// Stops: the run is over.
+    Stopped,
 }
 
 /// One training env's episode in progress.

@@ -13,7 +13,7 @@
 //! - `agents/`: the [`Agent`] trait, TD3 and TD7 with their variants, the SQT target rule;
 //! - `nets.rs`, `sale.rs`, `ensemble.rs`, `adam.rs`: the networks and the optimiser;
 //! - `torch_runtime.rs`: libtorch's threads, device, allocator and bf16 check;
-//! - `checkpoint.rs`: the checkpoint file format.
+//! - `checkpoint/`: the checkpoint file format (`state.rs` its entries, `file.rs` the file).
 #![warn(missing_docs)]
 
 mod adam;

@@ -190,7 +190,7 @@ fn config(algo: Algo) -> RunConfig {
 /// TD3 or OurDDPG for `updates` updates, checked against `TD3.py` or `OurDDPG.py`.
 fn check_td3_family(algo: Algo, mode: Td3Mode, updates: usize) {
     let config = config(algo);
-    let mut agent = Td3::new(&config, mode, OBS, ACT, Device::Cpu).unwrap();
+    let mut agent = Td3::new(&config, OBS, ACT, Device::Cpu).unwrap();
     let mut replay = random_replay(5_000);
     let mut trace = Trace::new(&format!("parity-{}", algo.name()), &config);
     trace.tensors("init.actor", agent.actor().params());

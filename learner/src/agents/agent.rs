@@ -185,6 +185,15 @@ pub enum AgentBuildError {
         /// Why, and what to do about it.
         reason: &'static str,
     },
+    /// An agent type asked to run an algo it does not implement ([`crate::build_agent`] picks
+    /// the right one).
+    #[error("the {agent} agent does not run `{algo}`: build agents with `build_agent`")]
+    NotThisAgent {
+        /// The config's algo.
+        algo: &'static str,
+        /// The agent type asked.
+        agent: &'static str,
+    },
     /// libtorch failed while building networks or optimisers.
     #[error("libtorch failed to build the agent: {0}")]
     Torch(#[from] tch::TchError),

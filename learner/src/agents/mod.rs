@@ -11,7 +11,7 @@ mod td3;
 mod td3_steps;
 mod td7;
 
-use sqt_common::{Algo, RunConfig};
+use sqt_common::RunConfig;
 
 pub use agent::{Agent, AgentBuildError, TrainStart, UpdateMetrics, AGENT_SEED_STREAM};
 pub use sqt::{sqt_target, SqtRule, SqtTarget};
@@ -41,20 +41,17 @@ pub fn build_agent(
         return Err(AgentBuildError::Dimensions { obs_dim, act_dim });
     }
     let device = torch_runtime::set_up(config)?;
-    let td3 = |mode| -> Result<Box<dyn Agent>, AgentBuildError> {
-        Ok(Box::new(Td3::new(config, mode, obs_dim, act_dim, device)?))
-    };
-    match config.algo {
-        Algo::Ddpg => td3(Td3Mode::OurDdpg),
-        Algo::Td3 => td3(Td3Mode::Td3),
-        Algo::SqtTd3 => td3(Td3Mode::SqtTd3),
-        Algo::Td7 | Algo::SqtTd7 => Ok(Box::new(Td7::new(config, obs_dim, act_dim, device)?)),
-    }
+    Ok(if config.algo.is_td7() {
+        Box::new(Td7::new(config, obs_dim, act_dim, device)?)
+    } else {
+        Box::new(Td3::new(config, obs_dim, act_dim, device)?)
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sqt_common::Algo;
     #[test]
     fn bad_inputs_are_refused_with_a_reason() {
         let c = RunConfig::default();

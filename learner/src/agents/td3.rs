@@ -31,7 +31,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sqt_common::{derive_seed, Penalty, PolicyLayout, RunConfig};
+use sqt_common::{derive_seed, Algo, Penalty, PolicyLayout, RunConfig};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -60,20 +60,13 @@ pub enum Td3Mode {
 }
 
 impl Td3Mode {
-    /// Critic heads of this mode without a penalty: TD3 2, OurDDPG 1; SQT-TD3 `ensemble`.
-    pub fn heads(self, ensemble: usize) -> usize {
-        match self {
-            Td3Mode::Td3 => 2,
-            Td3Mode::OurDdpg => 1,
-            Td3Mode::SqtTd3 => ensemble,
-        }
-    }
-
-    /// The penalty when the config leaves it to the algorithm: SQT for SQT-TD3, else none.
-    fn default_penalty(self) -> Penalty {
-        match self {
-            Td3Mode::SqtTd3 => Penalty::Sqt,
-            Td3Mode::Td3 | Td3Mode::OurDdpg => Penalty::None,
+    /// The mode that runs `algo`; `None` for the TD7 family ([`crate::Td7`]).
+    pub fn of(algo: Algo) -> Option<Td3Mode> {
+        match algo {
+            Algo::Td3 => Some(Td3Mode::Td3),
+            Algo::Ddpg => Some(Td3Mode::OurDdpg),
+            Algo::SqtTd3 => Some(Td3Mode::SqtTd3),
+            Algo::Td7 | Algo::SqtTd7 => None,
         }
     }
 }
@@ -84,12 +77,13 @@ pub struct Td3 {
     device: Device,
     obs_dim: usize,
     act_dim: usize,
-    hidden_dim: usize,
     tau: f64,
     policy_noise: f64,
     noise_clip: f64,
     policy_freq: u64,
     heads: usize,
+    /// What [`Agent::policy_weights`] exports: [`RunConfig::policy_layout`].
+    layout: PolicyLayout,
     rule: SqtRule,
     intra_threads: i32,
     actor: MlpActor,
@@ -117,39 +111,36 @@ impl std::fmt::Debug for Td3 {
             .field("mode", &self.mode)
             .field("obs_dim", &self.obs_dim)
             .field("act_dim", &self.act_dim)
-            .field("hidden_dim", &self.hidden_dim)
+            .field("layout", &self.layout)
             .field("total_it", &self.total_it)
             .finish_non_exhaustive()
     }
 }
 
 impl Td3 {
-    /// A fresh agent of `mode` on `device` with the hyperparameters of `config` (batch size,
-    /// γ, τ, policy noise and clip, policy_freq (TD3, SQT-TD3), learning rates, hidden width,
-    /// torch threads, and the SQT fields: `penalty` (default from `mode`), `alpha`,
-    /// `penalty_placement`, `penalty_start`, `ensemble` for SQT-TD3 or with a penalty).
+    /// A fresh agent of `config.algo` ([`Td3Mode::of`]) on `device` with the hyperparameters of
+    /// `config` (batch size, γ, τ, policy noise and clip, policy_freq (TD3, SQT-TD3), learning
+    /// rates, hidden width, torch threads, and the SQT fields: [`RunConfig::resolved_penalty`],
+    /// `alpha`, `penalty_placement`, `penalty_start`; [`RunConfig::critic_heads`] heads).
     /// Networks are drawn from `derive_seed(config.seed, [AGENT_SEED_STREAM, 0])`, target noise
     /// from `[AGENT_SEED_STREAM, 1]`. Does not validate `config` ([`crate::build_agent`] does).
     ///
     /// # Errors
-    /// [`AgentBuildError::Torch`] if libtorch cannot build an optimiser.
+    /// [`AgentBuildError::NotThisAgent`] for a TD7-family algo, [`AgentBuildError::Torch`] if
+    /// libtorch cannot build an optimiser.
     pub fn new(
         config: &RunConfig,
-        mode: Td3Mode,
         obs_dim: usize,
         act_dim: usize,
         device: Device,
     ) -> Result<Self, AgentBuildError> {
+        let mode = Td3Mode::of(config.algo).ok_or(AgentBuildError::NotThisAgent {
+            algo: config.algo.name(),
+            agent: "Td3",
+        })?;
         let h = config.hidden_dim;
-        let rule = SqtRule {
-            penalty: config.penalty.unwrap_or(mode.default_penalty()),
-            ..SqtRule::from_config(config)
-        };
-        let heads = if rule.penalty == Penalty::None {
-            mode.heads(config.ensemble)
-        } else {
-            config.ensemble
-        };
+        let rule = SqtRule::from_config(config);
+        let heads = config.critic_heads();
         let mut init_rng =
             ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, 0]));
         let noise_rng =
@@ -184,12 +175,12 @@ impl Td3 {
             device,
             obs_dim,
             act_dim,
-            hidden_dim: h,
             tau: config.tau,
             policy_noise: config.policy_noise,
             noise_clip: config.noise_clip,
             policy_freq,
             heads,
+            layout: config.policy_layout(obs_dim, act_dim),
             rule,
             intra_threads: i32::try_from(config.torch_threads).unwrap_or(i32::MAX),
             critic_params: critic.params(),
@@ -358,11 +349,7 @@ impl Agent for Td3 {
     }
 
     fn policy_layout(&self) -> PolicyLayout {
-        PolicyLayout::mlp(
-            self.obs_dim,
-            &[self.hidden_dim, self.hidden_dim],
-            self.act_dim,
-        )
+        self.layout.clone()
     }
 
     fn critic_values(&self, states: &[f32], actions: &[f32]) -> Vec<f32> {
@@ -497,10 +484,11 @@ mod tests {
     #[test]
     fn critic_values_are_every_head_of_the_online_critic() {
         let config = RunConfig {
+            algo: Algo::SqtTd3,
             ensemble: 3,
             ..small_config(5)
         };
-        let agent = Td3::new(&config, Td3Mode::SqtTd3, 3, 2, Device::Cpu).unwrap();
+        let agent = Td3::new(&config, 3, 2, Device::Cpu).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let n = 7;
         let s: Vec<f32> = (0..n * 3).map(|_| rng.random_range(-2.0..2.0)).collect();
@@ -531,7 +519,7 @@ mod tests {
                 seed: 4,
                 ..RunConfig::default()
             };
-            let agent = Td3::new(&config, Td3Mode::Td3, obs, act, Device::Cpu).unwrap();
+            let agent = Td3::new(&config, obs, act, Device::Cpu).unwrap();
             let layout = agent.policy_layout();
             let weights = agent.policy_weights();
             assert_eq!(weights.len(), layout.num_params());
@@ -560,14 +548,7 @@ mod tests {
             // Not a trivial pass: the actions vary.
             assert!(want.iter().any(|v| v.abs() > 0.01));
             // The flat format loads back into another actor unchanged.
-            let other = Td3::new(
-                &RunConfig { seed: 5, ..config },
-                Td3Mode::Td3,
-                obs,
-                act,
-                Device::Cpu,
-            )
-            .unwrap();
+            let other = Td3::new(&RunConfig { seed: 5, ..config }, obs, act, Device::Cpu).unwrap();
             assert_ne!(other.policy_weights(), agent.policy_weights());
             other.actor().load_flat_weights(&agent.policy_weights());
             assert_eq!(other.policy_weights(), agent.policy_weights());
@@ -577,7 +558,7 @@ mod tests {
     #[test]
     fn actor_and_targets_update_on_even_iterations_only() {
         let config = small_config(1);
-        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         let mut rb = synthetic_replay(3, 1, 500, 2);
         let actor0 = snapshot(agent.actor().params());
         let actor_t0 = snapshot(agent.actor_target().params());
@@ -635,7 +616,7 @@ mod tests {
 
     #[test]
     fn actor_step_leaves_critic_weights_and_gradients_alone() {
-        let mut agent = Td3::new(&small_config(3), Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&small_config(3), 3, 1, Device::Cpu).unwrap();
         let mut rb = synthetic_replay(3, 1, 200, 5);
         agent.train(&mut rb);
         let weights = snapshot(&agent.critic().params());
@@ -661,7 +642,7 @@ mod tests {
             critic_lr: 1e-3,
             ..small_config(0)
         };
-        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         let mut rb = synthetic_replay(3, 1, 2000, 1);
         let losses: Vec<f64> = (0..300).map(|_| agent.train(&mut rb).critic_loss).collect();
         let first: f64 = losses[..20].iter().sum::<f64>() / 20.0;
@@ -676,7 +657,7 @@ mod tests {
     #[test]
     fn same_seed_same_weights_other_seed_other_weights() {
         let run = |seed: u64| {
-            let mut agent = Td3::new(&small_config(seed), Td3Mode::Td3, 4, 2, Device::Cpu).unwrap();
+            let mut agent = Td3::new(&small_config(seed), 4, 2, Device::Cpu).unwrap();
             let mut rb = synthetic_replay(4, 2, 300, 8);
             for _ in 0..10 {
                 agent.train(&mut rb);
@@ -697,8 +678,11 @@ mod tests {
 
     #[test]
     fn our_ddpg_has_one_critic_and_updates_the_actor_every_iteration() {
-        let config = small_config(2);
-        let mut agent = Td3::new(&config, Td3Mode::OurDdpg, 3, 1, Device::Cpu).unwrap();
+        let config = RunConfig {
+            algo: Algo::Ddpg,
+            ..small_config(2)
+        };
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         assert_eq!(agent.critic().heads(), 1);
         let mut rb = synthetic_replay(3, 1, 200, 3);
         let actor0 = snapshot(agent.actor().params());
@@ -726,13 +710,12 @@ mod tests {
 
     #[test]
     fn sqt_td3_uses_n_heads_the_penalty_and_all_heads_in_the_actor_loss() {
-        use sqt_common::Algo;
         let config = RunConfig {
             algo: Algo::SqtTd3,
             ensemble: 3,
             ..small_config(4)
         };
-        let mut agent = Td3::new(&config, Td3Mode::SqtTd3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         assert_eq!(agent.critic().heads(), 3);
         assert_eq!(agent.rule().penalty, Penalty::Sqt);
         let mut rb = synthetic_replay(3, 1, 300, 4);
@@ -748,7 +731,11 @@ mod tests {
         check_actor_loss(&mut agent, true);
 
         // TD3 proper: 2 heads, no penalty, head-1 actor loss; `ensemble` is ignored.
-        let mut td3 = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let td3_config = RunConfig {
+            algo: Algo::Td3,
+            ..config.clone()
+        };
+        let mut td3 = Td3::new(&td3_config, 3, 1, Device::Cpu).unwrap();
         assert_eq!(td3.critic().heads(), 2);
         let m = td3.train(&mut rb);
         assert_eq!(m.penalty, None);
@@ -761,26 +748,29 @@ mod tests {
             penalty: Some(Penalty::Sqta),
             ..config.clone()
         };
-        let mut td3p = Td3::new(&with_penalty, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut td3p = Td3::new(&with_penalty, 3, 1, Device::Cpu).unwrap();
         assert_eq!(td3p.critic().heads(), 3);
         assert!(td3p.train(&mut rb).penalty.unwrap() > 0.0);
         check_actor_loss(&mut td3p, false);
 
         // DDPG: one head, no std.
-        let mut ddpg = Td3::new(&small_config(0), Td3Mode::OurDdpg, 3, 1, Device::Cpu).unwrap();
+        let ddpg_config = RunConfig {
+            algo: Algo::Ddpg,
+            ..small_config(0)
+        };
+        let mut ddpg = Td3::new(&ddpg_config, 3, 1, Device::Cpu).unwrap();
         let m = ddpg.train(&mut rb);
         assert_eq!((m.penalty, m.target_std), (None, None));
     }
 
     #[test]
     fn sqt_td3_penalty_waits_for_its_start() {
-        use sqt_common::Algo;
         let config = RunConfig {
             algo: Algo::SqtTd3,
             penalty_start: 2,
             ..small_config(6)
         };
-        let mut agent = Td3::new(&config, Td3Mode::SqtTd3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         let mut rb = synthetic_replay(3, 1, 300, 6);
         let p: Vec<f64> = (0..4)
             .map(|_| agent.train(&mut rb).penalty.unwrap())
@@ -791,7 +781,6 @@ mod tests {
 
     #[test]
     fn build_agent_picks_the_algorithm() {
-        use sqt_common::Algo;
         let agent = crate::build_agent(
             &RunConfig {
                 algo: Algo::Ddpg,
@@ -821,7 +810,7 @@ mod tests {
             precision: sqt_common::Precision::Bf16,
             ..small_config(2)
         };
-        let mut agent = Td3::new(&config, Td3Mode::Td3, 3, 1, Device::Cpu).unwrap();
+        let mut agent = Td3::new(&config, 3, 1, Device::Cpu).unwrap();
         let mut rb = synthetic_replay(3, 1, 200, 3);
         let s = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.0, -0.4]).view([2, 3]);
         let a = Tensor::from_slice(&[0.5f32, -0.2]).view([2, 1]);

@@ -12,7 +12,7 @@ use super::codec::{
     decode_control, decode_policy, encode_batch, encode_joined, encode_report, row_layout_hash,
     WireBatchHeader, WireControl, WirePolicyHeader, WireReportHeader,
 };
-use super::domain::{open_node, IpcDomain, TransportOpenError};
+use super::domain::{open_node, port_error, IpcDomain, TransportOpenError};
 use super::services::{
     control_service, listener, notifier, policy_service, reports_service, sleep_on,
     transitions_service, wait_for_room, Limits, Pub, Sub,
@@ -81,7 +81,7 @@ impl IpcActor {
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info| wait_for_room(info, timeout))
             .create()
-            .map_err(|e| TransportOpenError::new("the transitions publisher", e))?;
+            .map_err(|e| port_error("the transitions publisher", e))?;
         let reports = reports_service(&node, limits)?
             .publisher_builder()
             .initial_max_slice_len(REPORT_BYTES)
@@ -89,18 +89,18 @@ impl IpcActor {
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info| wait_for_room(info, timeout))
             .create()
-            .map_err(|e| TransportOpenError::new("the reports publisher", e))?;
+            .map_err(|e| port_error("the reports publisher", e))?;
         let wake_learner = notifier(&node, limits, "transitions")?;
         let policy_service = policy_service(&node, limits)?;
         let policy = policy_service
             .subscriber_builder()
             .create()
-            .map_err(|e| TransportOpenError::new("the policy subscriber", e))?;
+            .map_err(|e| port_error("the policy subscriber", e))?;
         let policy_events = listener(&node, limits, "policy")?;
         let control = control_service(&node, limits, id)?
             .subscriber_builder()
             .create()
-            .map_err(|e| TransportOpenError::new("the control subscriber", e))?;
+            .map_err(|e| port_error("the control subscriber", e))?;
         let control_events = listener(&node, limits, &format!("control/{id}"))?;
         Ok(IpcActor {
             layout_hash: row_layout_hash(endpoint.rows),

@@ -41,15 +41,28 @@ impl IpcDomain {
 
     pub(super) fn config(&self) -> Result<Config, TransportOpenError> {
         let mut config = Config::default();
-        config.global.prefix = FileName::new(self.prefix.as_bytes())
-            .map_err(|e| TransportOpenError::new("the prefix", e))?;
+        config.global.prefix =
+            FileName::new(self.prefix.as_bytes()).map_err(|e| TransportOpenError::Name {
+                what: "file prefix",
+                name: self.prefix.clone(),
+                reason: reason(e),
+            })?;
         let root = self.root_dir();
-        std::fs::create_dir_all(&root).map_err(|e| TransportOpenError::new("the root dir", e))?;
+        std::fs::create_dir_all(&root).map_err(|source| TransportOpenError::Directory {
+            path: root.clone(),
+            source,
+        })?;
         let mut root = root.to_string_lossy().into_owned();
         root.push('/');
-        config.global.set_root_path(
-            &Path::new(root.as_bytes()).map_err(|e| TransportOpenError::new("the root path", e))?,
-        );
+        config
+            .global
+            .set_root_path(
+                &Path::new(root.as_bytes()).map_err(|e| TransportOpenError::Name {
+                    what: "root path",
+                    name: root.clone(),
+                    reason: reason(e),
+                })?,
+            );
         Ok(config)
     }
 
@@ -84,22 +97,66 @@ impl IpcDomain {
     }
 }
 
-/// The iceoryx2 transport could not be set up.
+/// The iceoryx2 transport could not be set up, by the step that failed. iceoryx2's own reason
+/// is kept as it words it (`reason`).
 #[derive(Debug, thiserror::Error)]
-#[error("cannot set up the shared-memory transport ({what}): {message}")]
-pub struct TransportOpenError {
-    /// The step that failed.
-    pub what: String,
-    /// iceoryx2's reason.
-    pub message: String,
+pub enum TransportOpenError {
+    /// The domain's directory of node and service files could not be made.
+    #[error("cannot set up the shared-memory transport: cannot create {}: {source}", path.display())]
+    Directory {
+        /// The directory.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// iceoryx2 refused a name derived from the run (its prefix, a node or service name).
+    #[error(
+        "cannot set up the shared-memory transport: iceoryx2 refuses the {what} `{name}`: {reason}"
+    )]
+    Name {
+        /// Which name.
+        what: &'static str,
+        /// The name.
+        name: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// This process's node could not be created.
+    #[error("cannot set up the shared-memory transport: cannot create this process's iceoryx2 node: {reason}")]
+    Node {
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// A service could not be opened or created, most often because a process of another run
+    /// holds it with other limits.
+    #[error("cannot set up the shared-memory transport: cannot open or create the service `{service}`: {reason} (is another run with the same run directory still running?)")]
+    Service {
+        /// The service.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// A port (publisher, subscriber, notifier, listener) on an open service could not be
+    /// created, most often because the service has all the ports its limits allow.
+    #[error("cannot set up the shared-memory transport: cannot create {port}: {reason}")]
+    Port {
+        /// Which port, on which service.
+        port: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
 }
 
-impl TransportOpenError {
-    pub(super) fn new(what: impl Into<String>, e: impl std::fmt::Debug) -> Self {
-        TransportOpenError {
-            what: what.into(),
-            message: format!("{e:?}"),
-        }
+/// iceoryx2's reason, as its error's `Debug` words it (its `Display` often says less).
+pub(super) fn reason(e: impl std::fmt::Debug) -> String {
+    format!("{e:?}")
+}
+
+/// iceoryx2's refusal `e` of `port`.
+pub(super) fn port_error(port: impl Into<String>, e: impl std::fmt::Debug) -> TransportOpenError {
+    TransportOpenError::Port {
+        port: port.into(),
+        reason: reason(e),
     }
 }
 
@@ -110,11 +167,15 @@ pub(super) fn open_node(
 ) -> Result<Node<ipc::Service>, TransportOpenError> {
     let config = domain.config()?;
     let node = NodeBuilder::new()
-        .name(&NodeName::new(name).map_err(|e| TransportOpenError::new("the node name", e))?)
+        .name(&NodeName::new(name).map_err(|e| TransportOpenError::Name {
+            what: "node name",
+            name: name.to_owned(),
+            reason: reason(e),
+        })?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .config(&config)
         .create::<ipc::Service>()
-        .map_err(|e| TransportOpenError::new("the node", e))?;
+        .map_err(|e| TransportOpenError::Node { reason: reason(e) })?;
     remove_dead_nodes(&config);
     Ok(node)
 }

@@ -15,7 +15,7 @@ use super::codec::{
     decode_report, encode_control, encode_policy, row_layout_hash, BatchCheck, ReportKind,
     WireBatchHeader, WireControl, WirePolicyHeader, WireReportHeader,
 };
-use super::domain::{open_node, IpcDomain, TransportOpenError};
+use super::domain::{open_node, port_error, IpcDomain, TransportOpenError};
 use super::services::{
     control_service, listener, notifier, policy_service, reports_service, sleep_on,
     transitions_service, Limits, Pub, Sub,
@@ -80,11 +80,16 @@ impl IpcLearner {
         let transitions = transitions_service(&node, limits)?
             .subscriber_builder()
             .create()
-            .map_err(|e| TransportOpenError::new("the transitions subscriber", e))?;
+            .map_err(|e| {
+                port_error(
+                    "the transitions subscriber (is another learner of this run alive?)",
+                    e,
+                )
+            })?;
         let reports = reports_service(&node, limits)?
             .subscriber_builder()
             .create()
-            .map_err(|e| TransportOpenError::new("the reports subscriber", e))?;
+            .map_err(|e| port_error("the reports subscriber", e))?;
         let wake = listener(&node, limits, "transitions")?;
         let policy = policy_service(&node, limits)?
             .publisher_builder()
@@ -92,7 +97,7 @@ impl IpcLearner {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| {
-                TransportOpenError::new(
+                port_error(
                     "the policy publisher (is another learner of this run alive?)",
                     e,
                 )
@@ -103,9 +108,7 @@ impl IpcLearner {
                 let publisher = control_service(&node, limits, id)?
                     .publisher_builder()
                     .create()
-                    .map_err(|e| {
-                        TransportOpenError::new(format!("the control/{id} publisher"), e)
-                    })?;
+                    .map_err(|e| port_error(format!("the control/{id} publisher"), e))?;
                 Ok((
                     publisher,
                     notifier(&node, limits, &format!("control/{id}"))?,

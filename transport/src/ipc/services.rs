@@ -11,13 +11,24 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::codec::{WireBatchHeader, WireControl, WirePolicyHeader, WireReportHeader};
-use super::domain::TransportOpenError;
+use super::domain::{port_error, reason, TransportOpenError};
 use super::tunables::{
     BACKPRESSURE_SLEEP, CONTROL_BUFFER, REPORT_BUFFER, SPARE_PORTS, TRANSITION_BUFFER,
 };
 
 pub(super) fn service_name(name: &str) -> Result<ServiceName, TransportOpenError> {
-    ServiceName::new(name).map_err(|e| TransportOpenError::new(format!("service name {name}"), e))
+    ServiceName::new(name).map_err(|e| TransportOpenError::Name {
+        what: "service name",
+        name: name.to_owned(),
+        reason: reason(e),
+    })
+}
+
+fn service_error(service: &str, e: impl std::fmt::Debug) -> TransportOpenError {
+    TransportOpenError::Service {
+        service: service.to_owned(),
+        reason: reason(e),
+    }
 }
 
 /// The service limits both sides request (the first creator's values win; openers must ask for
@@ -54,7 +65,7 @@ pub(super) fn transitions_service(
         .subscriber_max_buffer_size(TRANSITION_BUFFER)
         .enable_safe_overflow(false)
         .open_or_create()
-        .map_err(|e| TransportOpenError::new("service `transitions`", e))
+        .map_err(|e| service_error("transitions", e))
 }
 
 pub(super) fn reports_service(
@@ -70,7 +81,7 @@ pub(super) fn reports_service(
         .subscriber_max_buffer_size(REPORT_BUFFER)
         .enable_safe_overflow(false)
         .open_or_create()
-        .map_err(|e| TransportOpenError::new("service `reports`", e))
+        .map_err(|e| service_error("reports", e))
 }
 
 pub(super) fn policy_service(
@@ -88,7 +99,7 @@ pub(super) fn policy_service(
         .max_subscribers(limits.ports)
         .max_nodes(limits.nodes())
         .open_or_create()
-        .map_err(|e| TransportOpenError::new("service `policy`", e))
+        .map_err(|e| service_error("policy", e))
 }
 
 pub(super) fn control_service(
@@ -104,7 +115,7 @@ pub(super) fn control_service(
         .subscriber_max_buffer_size(CONTROL_BUFFER)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| TransportOpenError::new(format!("service `control/{actor_id}`"), e))
+        .map_err(|e| service_error(&format!("control/{actor_id}"), e))
 }
 
 pub(super) fn event_service(
@@ -118,7 +129,7 @@ pub(super) fn event_service(
         .max_listeners(limits.ports)
         .max_nodes(limits.nodes())
         .open_or_create()
-        .map_err(|e| TransportOpenError::new(format!("event service `{name}`"), e))
+        .map_err(|e| service_error(name, e))
 }
 
 pub(super) fn notifier(
@@ -129,7 +140,7 @@ pub(super) fn notifier(
     event_service(node, limits, name)?
         .notifier_builder()
         .create()
-        .map_err(|e| TransportOpenError::new(format!("a notifier on `{name}`"), e))
+        .map_err(|e| port_error(format!("a notifier on `{name}`"), e))
 }
 
 pub(super) fn listener(
@@ -140,7 +151,7 @@ pub(super) fn listener(
     event_service(node, limits, name)?
         .listener_builder()
         .create()
-        .map_err(|e| TransportOpenError::new(format!("a listener on `{name}`"), e))
+        .map_err(|e| port_error(format!("a listener on `{name}`"), e))
 }
 
 /// Sleeps on `listener` until it is notified or `timeout` passes; drains its notifications.

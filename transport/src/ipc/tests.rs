@@ -273,3 +273,39 @@ fn a_report_needs_a_learner_that_was_ever_there() {
     actor.send_report(failed.clone()).unwrap();
     assert_eq!(recv(&mut learner), Incoming::Report(failed));
 }
+
+/// A second learner of the same run finds the one transitions subscriber taken, and says which
+/// step failed and what to suspect; an actor with other service limits (another run's) is refused
+/// at the service.
+#[test]
+fn a_second_learner_or_a_mismatched_actor_is_refused_with_the_failing_step() {
+    let d = TestDomain::new("open-errors");
+    let _first = d.learner();
+    let err = IpcLearner::open(LearnerEndpoint {
+        domain: d.domain.clone(),
+        num_actors: ACTORS,
+        rows: ROWS,
+        policy_params: 3,
+    })
+    .err()
+    .expect("a second learner is refused");
+    assert!(
+        matches!(&err, TransportOpenError::Port { port, .. } if port.contains("transitions subscriber")),
+        "{err}"
+    );
+    assert!(err.to_string().contains("another learner"), "{err}");
+
+    let err = IpcActor::open(ActorEndpoint {
+        domain: d.domain.clone(),
+        num_actors: ACTORS + 5,
+        actor_id: 0,
+        incarnation: 0,
+        rows: ROWS,
+        transitions_per_batch: 4,
+        peer_timeout: Duration::from_secs(1),
+    })
+    .err()
+    .expect("an actor asking for more ports than the services have is refused");
+    assert!(matches!(&err, TransportOpenError::Service { .. }), "{err}");
+    assert!(err.to_string().contains("another run"), "{err}");
+}

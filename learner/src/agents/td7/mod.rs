@@ -116,8 +116,8 @@ pub struct Td7 {
     device: Device,
     obs_dim: usize,
     act_dim: usize,
-    hidden: usize,
-    zs_dim: usize,
+    /// What [`Agent::policy_weights`] exports: [`RunConfig::policy_layout`].
+    layout: PolicyLayout,
     rule: SqtRule,
     policy_noise: f64,
     noise_clip: f64,
@@ -162,8 +162,7 @@ impl std::fmt::Debug for Td7 {
         f.debug_struct("Td7")
             .field("obs_dim", &self.obs_dim)
             .field("act_dim", &self.act_dim)
-            .field("hidden", &self.hidden)
-            .field("zs_dim", &self.zs_dim)
+            .field("layout", &self.layout)
             .field("heads", &self.critic.heads())
             .field("rule", &self.rule)
             .field("training_steps", &self.training_steps)
@@ -182,6 +181,7 @@ impl Td7 {
     /// ([`crate::build_agent`] does).
     ///
     /// # Errors
+    /// [`AgentBuildError::NotThisAgent`] for an algo outside the TD7 family;
     /// [`AgentBuildError::Torch`] if libtorch fails while building the networks (it panics
     /// rather than failing today; the `Result` matches [`crate::Td3::new`]).
     pub fn new(
@@ -190,6 +190,12 @@ impl Td7 {
         act_dim: usize,
         device: Device,
     ) -> Result<Self, AgentBuildError> {
+        if !config.algo.is_td7() {
+            return Err(AgentBuildError::NotThisAgent {
+                algo: config.algo.name(),
+                agent: "Td7",
+            });
+        }
         let (h, zs) = (config.hidden_dim, config.zs_dim);
         let stream =
             |i| ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, i]));
@@ -232,8 +238,7 @@ impl Td7 {
             device,
             obs_dim,
             act_dim,
-            hidden: h,
-            zs_dim: zs,
+            layout: config.policy_layout(obs_dim, act_dim),
             rule: SqtRule::from_config(config),
             policy_noise: config.policy_noise,
             noise_clip: config.noise_clip,
@@ -533,12 +538,7 @@ impl Agent for Td7 {
     }
 
     fn policy_layout(&self) -> PolicyLayout {
-        PolicyLayout::Td7 {
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
-            hidden: self.hidden,
-            zs_dim: self.zs_dim,
-        }
+        self.layout.clone()
     }
 
     fn critic_values(&self, states: &[f32], actions: &[f32]) -> Vec<f32> {

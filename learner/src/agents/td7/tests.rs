@@ -6,6 +6,14 @@ use crate::test_util::{snapshot, synthetic_replay, values};
 use rand::Rng;
 use sqt_common::{Algo, PolicyNet, Precision};
 
+/// TD7 with every other field at its default.
+fn td7_config() -> RunConfig {
+    RunConfig {
+        algo: Algo::Td7,
+        ..RunConfig::default()
+    }
+}
+
 fn small_config(seed: u64, algo: Algo) -> RunConfig {
     RunConfig {
         seed,
@@ -14,7 +22,7 @@ fn small_config(seed: u64, algo: Algo) -> RunConfig {
         zs_dim: 8,
         batch_size: 16,
         torch_threads: 1,
-        ..RunConfig::default()
+        ..td7_config()
     }
 }
 
@@ -56,7 +64,7 @@ fn critic_values_use_the_fixed_encoder_and_every_head() {
 
 #[test]
 fn parameter_counts_match_td7_for_17_obs_6_act() {
-    let a = agent(&RunConfig::default(), 17, 6);
+    let a = agent(&td7_config(), 17, 6);
     // algorithms.md §4.2, HalfCheetah (17, 6).
     assert_eq!(num_params(&a.encoder().params()), 335_104);
     assert_eq!(a.critic().heads(), 2);
@@ -67,7 +75,7 @@ fn parameter_counts_match_td7_for_17_obs_6_act() {
         &RunConfig {
             algo: Algo::SqtTd7,
             ensemble: 5,
-            ..RunConfig::default()
+            ..td7_config()
         },
         17,
         6,
@@ -97,7 +105,7 @@ fn exported_weights_drive_policy_net_like_the_tch_actor_and_fixed_encoder() {
         assert_ne!(snapshot(&a.fixed_encoder().params()), before);
         a
     };
-    for a in [agent(&RunConfig::default(), 17, 6), trained] {
+    for a in [agent(&td7_config(), 17, 6), trained] {
         let (obs, act) = (17, 6);
         let mut net = PolicyNet::new(a.policy_layout(), a.policy_weights()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(9);
@@ -307,7 +315,7 @@ fn f32_pairs_the_stages_up_to_three_heads_bf16_always() {
             algo: Algo::SqtTd7,
             ensemble,
             precision,
-            ..RunConfig::default()
+            ..td7_config()
         };
         pairing_pays(&config, 17, 6)
     };
