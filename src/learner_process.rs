@@ -11,7 +11,7 @@ use sqt_transport::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use crate::cli::LearnerArgs;
 use crate::learner_session::LearnerSession;
 use crate::run_dir::RunDir;
-use crate::train::{build_checked_agent, resolve, stopped_by_signal_error};
+use crate::train::{build_learner_agent, resolve, stopped_by_signal_error};
 
 /// Runs the learner process.
 ///
@@ -48,7 +48,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
             .with_context(|| format!("creating run directory {}", args.run.display()))?;
         fs::write(&config_path, config.to_toml()).context("writing config.toml")?;
     }
-    let agent = build_checked_agent(&config, &spec)?;
+    let agent = build_learner_agent(&config, &spec)?;
     let layout = agent.policy_layout();
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;

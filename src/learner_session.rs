@@ -15,7 +15,7 @@ use crate::progress::ProgressPrinter;
 use crate::run_dir::RunDir;
 use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
 #[cfg(doc)]
-use crate::train::{build_checked_agent, stopped_by_signal_error};
+use crate::train::{build_learner_agent, stopped_by_signal_error};
 use crate::train::{finish_run, RunOutputs};
 
 /// One run's learner, from its agent to its written results.
@@ -31,7 +31,7 @@ pub(crate) struct LearnerSession<'r> {
 }
 
 impl<'r> LearnerSession<'r> {
-    /// The session of `agent` ([`build_checked_agent`]): the run's outputs and its progress
+    /// The session of `agent` ([`build_learner_agent`]): the run's outputs and its progress
     /// lines from `first_env_steps` on, with a progress bar if `bar_if_terminal` and stdout is
     /// one. Built once the transport is up (so a learner refused by a live one creates no
     /// recording); from here on, the first SIGINT or SIGTERM stops the run at its next safe

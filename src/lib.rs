@@ -17,6 +17,7 @@ pub mod record;
 pub mod run_dir;
 pub mod stats;
 pub mod stop_signal;
+pub mod summary;
 pub mod supervise;
 pub mod sweep;
 pub mod table;

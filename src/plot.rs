@@ -13,7 +13,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use sqt_common::RunConfig;
 
@@ -21,6 +21,7 @@ use crate::cli::{Metric, PlotArgs};
 use crate::record::{read_topic, recording_paths, EVALUATION_TOPIC};
 use crate::run_dir::SUMMARY_FILE;
 use crate::stats;
+use crate::summary::{EvaluationSummary, RunSummary};
 use crate::table::{self, Evaluation};
 
 /// Fonts tried for the labels (plotters draws text with ab_glyph from a TTF file).
@@ -42,24 +43,20 @@ fn run_evaluations(dir: &Path, config: &RunConfig) -> Result<Vec<Evaluation>> {
     let summary = dir.join(SUMMARY_FILE);
     let mut evaluations = vec![];
     if summary.exists() {
-        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)
-            .map_err(|e| anyhow!("{} is not valid JSON: {e}", summary.display()))?;
-        for (i, e) in s["evaluations"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .enumerate()
-        {
-            evaluations.push(Evaluation::from_json(e, i, config.eval_every, &summary)?);
+        for e in RunSummary::read(&summary)?.evaluations {
+            evaluations.push(Evaluation::new(e, config.eval_every));
         }
     } else {
         for path in recording_paths(dir) {
-            for (i, e) in read_topic(&path, EVALUATION_TOPIC)?.iter().enumerate() {
-                evaluations.push(Evaluation::from_json(e, i, config.eval_every, &path)?);
+            for (i, e) in read_topic(&path, EVALUATION_TOPIC)?.into_iter().enumerate() {
+                let e: EvaluationSummary = serde_json::from_value(e).with_context(|| {
+                    format!("{}: /evaluations message {i} does not read", path.display())
+                })?;
+                evaluations.push(Evaluation::new(e, config.eval_every));
             }
         }
     }
-    evaluations.sort_by_key(|e| e.env_steps);
+    evaluations.sort_by_key(|e| e.record.env_steps);
     Ok(evaluations)
 }
 
@@ -130,8 +127,8 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         let curve: Curve = run_evaluations(&dir, &config)?
             .iter()
             .filter_map(|e| match args.metric {
-                Metric::Return => Some((e.at, e.mean)),
-                Metric::QBias => e.q_bias.map(|q| (e.at, q)),
+                Metric::Return => Some((e.at, e.mean())),
+                Metric::QBias => e.record.probe.q_bias.map(|q| (e.at, q)),
             })
             .collect();
         if curve.is_empty() {

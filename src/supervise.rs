@@ -10,7 +10,6 @@
 //! final checkpoint and summary and tells the actors to stop; a second signal (or a learner that
 //! does not exit within the peer timeout) kills every child at once.
 
-use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
@@ -22,6 +21,7 @@ use sqt_transport::ipc::IpcDomain;
 
 use crate::run_dir::SUMMARY_FILE;
 use crate::stop_signal::{self, SecondSignal};
+use crate::summary::RunSummary;
 
 /// How long actors get to exit after the learner did before they are killed.
 const ACTOR_GRACE: Duration = Duration::from_secs(10);
@@ -280,14 +280,9 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
 /// Adds the restart counts to the learner's summary.json.
 fn record_restarts(run_dir: &Path, restarts: &[u64]) -> Result<()> {
     let path = run_dir.join(SUMMARY_FILE);
-    let text = fs::read_to_string(&path).context("reading the learner's summary.json")?;
-    let mut summary: serde_json::Value =
-        serde_json::from_str(&text).context("parsing the learner's summary.json")?;
-    summary["actor_restarts"] = serde_json::json!(restarts);
-    fs::write(
-        &path,
-        format!("{}\n", serde_json::to_string_pretty(&summary)?),
-    )
-    .context("writing summary.json")?;
-    Ok(())
+    let mut summary = RunSummary::read(&path).context("reading the learner's summary.json")?;
+    summary.actor_restarts = Some(restarts.to_vec());
+    summary
+        .write(&path)
+        .with_context(|| format!("writing {}", path.display()))
 }

@@ -4,11 +4,9 @@
 //! transport; the learner writes the summary.
 
 use std::fs;
-use std::io::Write;
 use std::path::Path;
 
 use anyhow::{bail, Result};
-use serde_json::json;
 use sqt_actor::{run_actor, ActorSettings};
 use sqt_common::{fnv1a, EnvSpec, EvaluationReport, PolicyLayout, RunConfig};
 use sqt_envs::make_env;
@@ -19,9 +17,10 @@ use sqt_transport::in_process;
 
 use crate::cli::TrainArgs;
 use crate::learner_session::LearnerSession;
-use crate::record::{evaluation_json, next_recording_path, RunRecorder};
+use crate::record::{next_recording_path, RunRecorder};
 use crate::run_dir::{RunDir, TrainRequest, FINAL_POLICY_FILE, SUMMARY_FILE};
 use crate::stop_signal;
+use crate::summary::{EvaluationSummary, LearnerTimeSummary, PolicyLagSummary, RunSummary};
 
 /// Runs `sqt train`.
 pub fn train(args: &TrainArgs) -> Result<()> {
@@ -76,21 +75,13 @@ pub(crate) fn resolve(config: &mut RunConfig) -> Result<EnvSpec> {
     Ok(spec)
 }
 
-/// The learner's agent, checked to export the policy layout the actors expect.
-pub(crate) fn build_checked_agent(config: &RunConfig, spec: &EnvSpec) -> Result<Box<dyn Agent>> {
+/// The learner's agent, after warning of a precision the machine runs slowly. It exports
+/// [`RunConfig::policy_layout`], the layout the actors load.
+pub(crate) fn build_learner_agent(config: &RunConfig, spec: &EnvSpec) -> Result<Box<dyn Agent>> {
     if let Some(warning) = precision_warning(config) {
         eprintln!("warning: {warning}");
     }
-    let agent = build_agent(config, spec.obs_dim, spec.act_dim)?;
-    let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
-    if agent.policy_layout() != expected {
-        bail!(
-            "internal: the learner exports {} but actors expect {}",
-            agent.policy_layout().describe(),
-            expected.describe()
-        );
-    }
-    Ok(agent)
+    Ok(build_agent(config, spec.obs_dim, spec.act_dim)?)
 }
 
 /// The threaded mode: one actor thread and the learner, joined by the in-process transport;
@@ -101,7 +92,7 @@ fn train_in_process(
     spec: &EnvSpec,
     resume_point: ResumePoint,
 ) -> Result<()> {
-    let agent = build_checked_agent(config, spec)?;
+    let agent = build_learner_agent(config, spec)?;
     let settings = ActorSettings {
         first_episode: resume_point.episodes,
         first_env_step: resume_point.env_steps,
@@ -310,59 +301,66 @@ pub(crate) fn write_results(
         None if outcome.stopped_by_signal => None,
         None => bail!("the run ended without an evaluation"),
     };
-    let summary = json!({
-        "env": config.env,
-        "algo": config.algo.name(),
-        "seed": config.seed,
-        "sync": config.sync,
-        "start_steps": start_steps,
-        "critic_heads": config.critic_heads(),
-        "penalty": config.resolved_penalty().name(),
-        "alpha": config.alpha,
-        "penalty_placement": config.penalty_placement,
-        "clip_order": config.clip_order,
-        "penalty_start": config.penalty_start,
-        "use_checkpoints": config.algo.is_td7() && config.use_checkpoints,
-        "env_steps": outcome.env_steps,
-        "updates": outcome.updates,
-        "episodes": outcome.episodes,
-        "final_eval_return": final_eval.map(EvaluationReport::mean),
-        "final_eval_min": final_eval.map(EvaluationReport::min),
-        "final_eval_max": final_eval.map(EvaluationReport::max),
-        "best_eval_return": outcome.best_eval_return(),
-        "stopped_early": outcome.stopped_early,
-        "stopped_by_signal": outcome.stopped_by_signal,
-        "evaluations": outcome.evaluations.iter().map(evaluation_json).collect::<Vec<_>>(),
-        "rejected_batches": outcome.rejected_batches,
-        "single_process": config.single_process,
-        "actors": if config.single_process { 1 } else { config.actors },
-        "actor_failures": outcome.actor_failures,
-        "training_from_step": outcome.train_from,
-        "measured_utd": outcome.measured_utd(),
-        "target_utd": config.samples_per_insert / config.batch_size as f64,
-        "policy_lag": {
-            "min": outcome.policy_lag.min,
-            "mean": outcome.policy_lag.mean(),
-            "max": outcome.policy_lag.max,
-            "batches": outcome.policy_lag.batches,
+    let summary = RunSummary {
+        env: config.env.clone(),
+        algo: config.algo.name().to_owned(),
+        seed: config.seed,
+        sync: config.sync,
+        start_steps,
+        critic_heads: config.critic_heads(),
+        penalty: config.resolved_penalty().name().to_owned(),
+        alpha: config.alpha,
+        penalty_placement: config.penalty_placement,
+        clip_order: config.clip_order,
+        penalty_start: config.penalty_start,
+        use_checkpoints: config.algo.is_td7() && config.use_checkpoints,
+        env_steps: outcome.env_steps,
+        updates: outcome.updates,
+        episodes: outcome.episodes,
+        final_eval_return: final_eval.map(EvaluationReport::mean),
+        final_eval_min: final_eval.map(EvaluationReport::min),
+        final_eval_max: final_eval.map(EvaluationReport::max),
+        best_eval_return: outcome.best_eval_return(),
+        stopped_early: outcome.stopped_early,
+        stopped_by_signal: outcome.stopped_by_signal,
+        evaluations: outcome
+            .evaluations
+            .iter()
+            .map(EvaluationSummary::from)
+            .collect(),
+        rejected_batches: outcome.rejected_batches,
+        single_process: config.single_process,
+        actors: if config.single_process {
+            1
+        } else {
+            config.actors
         },
-        "policy_layout": expected.describe(),
-        "policy_weights_fnv1a": format!("{:016x}", fnv1a(&policy_bytes)),
-        "learner_time_s": {
-            "waiting": outcome.time.waiting.as_secs_f64(),
-            "ingest": outcome.time.ingest.as_secs_f64(),
-            "update": outcome.time.update.as_secs_f64(),
-            "publish": outcome.time.publish.as_secs_f64(),
-            "other": outcome.time.other.as_secs_f64(),
+        actor_failures: outcome.actor_failures,
+        // The supervisor adds them, once its actors have stopped.
+        actor_restarts: None,
+        training_from_step: outcome.train_from,
+        measured_utd: outcome.measured_utd(),
+        target_utd: config.samples_per_insert / config.batch_size as f64,
+        policy_lag: PolicyLagSummary {
+            min: outcome.policy_lag.min,
+            mean: outcome.policy_lag.mean(),
+            max: outcome.policy_lag.max,
+            batches: outcome.policy_lag.batches,
         },
-        "wall_s": wall_s,
-        "env_steps_per_s": outcome.env_steps as f64 / wall_s,
-        "updates_per_s": outcome.updates as f64 / wall_s,
-    });
-    let text = serde_json::to_string_pretty(&summary)?;
-    if let Err(e) =
-        fs::File::create(run_dir.join(SUMMARY_FILE)).and_then(|mut file| writeln!(file, "{text}"))
-    {
+        policy_layout: expected.describe(),
+        policy_weights_fnv1a: format!("{:016x}", fnv1a(&policy_bytes)),
+        learner_time_s: LearnerTimeSummary {
+            waiting: outcome.time.waiting.as_secs_f64(),
+            ingest: outcome.time.ingest.as_secs_f64(),
+            update: outcome.time.update.as_secs_f64(),
+            publish: outcome.time.publish.as_secs_f64(),
+            other: outcome.time.other.as_secs_f64(),
+        },
+        wall_s,
+        env_steps_per_s: outcome.env_steps as f64 / wall_s,
+        updates_per_s: outcome.updates as f64 / wall_s,
+    };
+    if let Err(e) = summary.write(&run_dir.join(SUMMARY_FILE)) {
         unsaved.push((SUMMARY_FILE, e));
     }
     println!(

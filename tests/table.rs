@@ -8,6 +8,9 @@ mod util;
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
+use sqt::summary::{
+    EvaluationSummary, LearnerTimeSummary, PolicyLagSummary, ProbeSummary, RunSummary,
+};
 use sqt_common::{Algo, RunConfig};
 use util::{fresh_dir, sqt_err, sqt_ok};
 
@@ -18,41 +21,78 @@ type Eval = (u64, f64, Option<f64>, Option<f64>);
 fn write_run(dir: &Path, config: &RunConfig, evals: &[Eval]) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join("config.toml"), config.to_toml()).unwrap();
-    let evaluations: Vec<Value> = evals
+    let evaluations: Vec<EvaluationSummary> = evals
         .iter()
-        .map(|&(steps, mean, wall_s, q_bias)| {
-            json!({
-                "env_steps": steps,
-                "policy_version": steps,
-                "mean": mean,
-                "min": mean - 1.0,
-                "max": mean + 1.0,
-                "returns": [mean - 1.0, mean + 1.0],
-                "wall_s": wall_s,
-                "q_estimate": q_bias.map(|q| 100.0 + q),
-                "mc_return": q_bias.map(|_| 100.0),
-                "q_bias": q_bias,
-                "q_bias_relative": q_bias.map(|q| q / 100.0),
-                "probe_states": q_bias.map(|_| 64),
-            })
+        .map(|&(steps, mean, wall_s, q_bias)| EvaluationSummary {
+            env_steps: steps,
+            policy_version: steps,
+            mean,
+            min: mean - 1.0,
+            max: mean + 1.0,
+            returns: vec![mean - 1.0, mean + 1.0],
+            wall_s,
+            probe: ProbeSummary {
+                q_estimate: q_bias.map(|q| 100.0 + q),
+                mc_return: q_bias.map(|_| 100.0),
+                q_bias,
+                q_bias_relative: q_bias.map(|q| q / 100.0),
+                probe_states: q_bias.map(|_| 64),
+                ..ProbeSummary::default()
+            },
         })
         .collect();
     let last = evals.last().unwrap();
-    let summary = json!({
-        "env": config.env,
-        "algo": config.algo.name(),
-        "seed": config.seed,
-        "env_steps": last.0,
-        "final_eval_return": last.1,
-        "best_eval_return": evals.iter().map(|e| e.1).fold(f64::NEG_INFINITY, f64::max),
-        "stopped_by_signal": false,
-        "evaluations": evaluations,
-    });
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_string_pretty(&summary).unwrap(),
-    )
-    .unwrap();
+    let summary = RunSummary {
+        env: config.env.clone(),
+        algo: config.algo.name().to_owned(),
+        seed: config.seed,
+        sync: config.sync,
+        start_steps: 0,
+        critic_heads: config.critic_heads(),
+        penalty: config.resolved_penalty().name().to_owned(),
+        alpha: config.alpha,
+        penalty_placement: config.penalty_placement,
+        clip_order: config.clip_order,
+        penalty_start: config.penalty_start,
+        use_checkpoints: config.use_checkpoints,
+        env_steps: last.0,
+        updates: last.0,
+        episodes: last.0 / 1000,
+        final_eval_return: Some(last.1),
+        final_eval_min: Some(last.1 - 1.0),
+        final_eval_max: Some(last.1 + 1.0),
+        best_eval_return: evals.iter().map(|e| e.1).reduce(f64::max),
+        stopped_early: false,
+        stopped_by_signal: false,
+        evaluations,
+        rejected_batches: 0,
+        single_process: true,
+        actors: 1,
+        actor_failures: 0,
+        actor_restarts: None,
+        training_from_step: Some(1000),
+        measured_utd: Some(1.0),
+        target_utd: 1.0,
+        policy_lag: PolicyLagSummary {
+            min: 0,
+            mean: 0.0,
+            max: 0,
+            batches: last.0,
+        },
+        policy_layout: "td3:3-1:h256:relu:tanh".to_owned(),
+        policy_weights_fnv1a: "0000000000000000".to_owned(),
+        learner_time_s: LearnerTimeSummary {
+            waiting: 0.0,
+            ingest: 0.0,
+            update: 1.0,
+            publish: 0.0,
+            other: 0.0,
+        },
+        wall_s: last.2.unwrap_or(1.0),
+        env_steps_per_s: 1.0,
+        updates_per_s: 1.0,
+    };
+    summary.write(&dir.join("summary.json")).unwrap();
     dir.to_path_buf()
 }
 

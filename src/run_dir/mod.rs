@@ -25,13 +25,12 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use sqt_common::{
-    config_changes, ConfigChange, ConfigError, RunConfig, RunConfigOverrides, RESUMABLE_FIELDS,
-};
-use sqt_learner::{
-    latest_checkpoint, write_checkpoint, CheckpointLoadError, StateReader, CHECKPOINT_FILE,
-    PREVIOUS_CHECKPOINT_FILE,
-};
+use sqt_common::{config_changes, ConfigChange, RunConfig, RunConfigOverrides};
+use sqt_learner::{write_checkpoint, StateReader};
+
+mod survey;
+
+use survey::{unix_time, Survey};
 
 /// The resolved config of a run.
 pub const CONFIG_FILE: &str = "config.toml";
@@ -162,41 +161,8 @@ impl RunDir {
             return Ok((config, RunDir { path, resume: None }));
         }
 
-        let checkpoint = match std::mem::replace(&mut survey.checkpoint, Checkpoint::None) {
-            Checkpoint::Unreadable(e) => bail!(
-                "no checkpoint of {} can be read, so it cannot be resumed: {e}; pass --force to start the run over ({}), or use a new --run directory",
-                path.display(),
-                force_does(&path)
-            ),
-            Checkpoint::Readable(c) => Some(c),
-            Checkpoint::None => None,
-        };
-        if checkpoint.is_none() && survey.has_results() {
-            bail!(
-                "run {} cannot be resumed: it has run ({}) but has no checkpoint ({CHECKPOINT_FILE} and {PREVIOUS_CHECKPOINT_FILE} are missing); pass --force to start it over from the beginning ({}), or use a new --run directory",
-                path.display(),
-                survey.describe_run(),
-                force_does(&path)
-            );
-        }
-        if saved.is_none() && checkpoint.is_none() {
-            bail!(
-                "{} holds the files of an sqt run ({}) but no {CONFIG_FILE} and no checkpoint; pass --force to start a new run there ({}), or use a new --run directory",
-                path.display(),
-                survey.describe_run(),
-                force_does(&path)
-            );
-        }
-        if !blocking.is_empty() {
-            bail!(
-                "run {} was started with another config; changed: {}. Resuming may change only {}; to resume, put the run's values back{}; to start the run over with the new config, pass --force ({}); or use a new --run directory",
-                path.display(),
-                describe_changes(&changes, checkpoint.as_ref().map(|c| &c.config), saved.as_ref(), &path),
-                RESUMABLE_FIELDS.join(", "),
-                restoring_flags(&changes),
-                force_does(&path)
-            );
-        }
+        let checkpoint =
+            survey.resumable_checkpoint(saved.as_ref(), &changes, blocking.is_empty())?;
 
         // Accepted: from here on the directory changes.
         let Some(checkpoint) = checkpoint else {
@@ -303,264 +269,6 @@ fn restoring_flags(changes: &[ConfigChange]) -> String {
     format!(" ({})", flags.join(" "))
 }
 
-/// What a run directory holds, read before anything in it changes.
-struct Survey {
-    dir: PathBuf,
-    /// `config.toml`, if there is one.
-    config: Option<Result<RunConfig, ConfigError>>,
-    checkpoint: Checkpoint,
-    /// `summary.json`, if there is one (`Null` if it does not parse).
-    summary: Option<serde_json::Value>,
-    final_policy: bool,
-    /// `run.mcap`, `run.N.mcap` and `eval.mcap`, in name order.
-    recordings: Vec<PathBuf>,
-    /// Whether anything but the above (and discarded runs) is there.
-    other_files: bool,
-}
-
-/// The newest whole checkpoint of a run directory.
-enum Checkpoint {
-    /// Neither checkpoint file is there.
-    None,
-    /// One reads.
-    Readable(Box<ReadableCheckpoint>),
-    /// None reads (or the one that reads holds no config).
-    Unreadable(CheckpointLoadError),
-}
-
-struct ReadableCheckpoint {
-    file: PathBuf,
-    reader: StateReader,
-    /// Why the newest file was not used, if it was not.
-    passed_over: Option<CheckpointLoadError>,
-    /// The config the learner wrote it with.
-    config: RunConfig,
-}
-
-impl Survey {
-    fn of(dir: &Path) -> Result<Survey> {
-        let config_path = dir.join(CONFIG_FILE);
-        let config = config_path
-            .exists()
-            .then(|| RunConfig::from_toml_file(&config_path));
-        let checkpoint = match latest_checkpoint(dir) {
-            Ok((file, reader, passed_over)) => match checkpoint_config(&reader) {
-                Ok(config) => Checkpoint::Readable(Box::new(ReadableCheckpoint {
-                    file,
-                    reader,
-                    passed_over,
-                    config,
-                })),
-                Err(e) => Checkpoint::Unreadable(e),
-            },
-            Err(CheckpointLoadError::NoCheckpoint(_)) => Checkpoint::None,
-            Err(e) => Checkpoint::Unreadable(e),
-        };
-        let summary_path = dir.join(SUMMARY_FILE);
-        let summary = summary_path.exists().then(|| {
-            fs::read_to_string(&summary_path)
-                .ok()
-                .and_then(|text| serde_json::from_str(&text).ok())
-                .unwrap_or(serde_json::Value::Null)
-        });
-        let mut recordings = vec![];
-        let mut other_files = false;
-        for entry in fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-            let name = entry
-                .with_context(|| format!("reading {}", dir.display()))?
-                .file_name();
-            let name = name.to_string_lossy();
-            if is_recording(&name) {
-                recordings.push(dir.join(&*name));
-            } else if ![
-                CONFIG_FILE,
-                SUMMARY_FILE,
-                FINAL_POLICY_FILE,
-                CHECKPOINT_FILE,
-                PREVIOUS_CHECKPOINT_FILE,
-                CHECKPOINT_TEMP_FILE,
-            ]
-            .contains(&&*name)
-                && !name.starts_with(DISCARDED_PREFIX)
-            {
-                other_files = true;
-            }
-        }
-        recordings.sort();
-        Ok(Survey {
-            dir: dir.to_path_buf(),
-            config,
-            checkpoint,
-            summary,
-            final_policy: dir.join(FINAL_POLICY_FILE).exists(),
-            recordings,
-            other_files,
-        })
-    }
-
-    /// Nothing but what a run left that is no run (a half-written checkpoint, discarded
-    /// runs): a new run may start there.
-    fn is_empty(&self) -> bool {
-        self.config.is_none() && !self.has_run_files() && !self.other_files
-    }
-
-    fn checkpoint_config(&self) -> Option<&RunConfig> {
-        match &self.checkpoint {
-            Checkpoint::Readable(c) => Some(&c.config),
-            _ => None,
-        }
-    }
-
-    /// `summary.json` or `final_policy.bin`: the run got to its end, or was stopped.
-    fn has_results(&self) -> bool {
-        self.summary.is_some() || self.final_policy
-    }
-
-    /// Anything a run writes besides its config.
-    fn has_run_files(&self) -> bool {
-        self.has_results()
-            || !self.recordings.is_empty()
-            || !matches!(self.checkpoint, Checkpoint::None)
-    }
-
-    /// What shows that the run ran: `summary.json: 3000 env steps, final_policy.bin, run.mcap`.
-    fn describe_run(&self) -> String {
-        let mut what = vec![];
-        if let Some(summary) = &self.summary {
-            what.push(match summary["env_steps"].as_u64() {
-                Some(n) if summary["stopped_by_signal"] == true => {
-                    format!("{SUMMARY_FILE}: stopped by a signal at {n} env steps")
-                }
-                Some(n) => format!("{SUMMARY_FILE}: {n} env steps"),
-                None => SUMMARY_FILE.to_owned(),
-            });
-        }
-        if self.final_policy {
-            what.push(FINAL_POLICY_FILE.to_owned());
-        }
-        what.extend(self.recording_names());
-        what.join(", ")
-    }
-
-    fn recording_names(&self) -> Vec<String> {
-        file_names(&self.recordings)
-    }
-
-    /// `--force`: moves the old run's config, results and recordings into a new
-    /// `dir/discarded-<unix time>/` and deletes its checkpoints.
-    fn discard(&self, dir: &Path) -> Result<()> {
-        let mut moving: Vec<PathBuf> = [CONFIG_FILE, SUMMARY_FILE, FINAL_POLICY_FILE]
-            .iter()
-            .map(|name| dir.join(name))
-            .filter(|p| p.exists())
-            .collect();
-        moving.extend(self.recordings.iter().cloned());
-        if let Some(to) = move_aside(dir, &moving)? {
-            println!(
-                "--force: moved the old run's {} to {}",
-                names(&moving),
-                to.display()
-            );
-        }
-        for name in [
-            CHECKPOINT_FILE,
-            PREVIOUS_CHECKPOINT_FILE,
-            CHECKPOINT_TEMP_FILE,
-        ] {
-            let file = dir.join(name);
-            if file.is_file() {
-                fs::remove_file(&file).with_context(|| format!("removing {}", file.display()))?;
-            }
-        }
-        Ok(())
-    }
-
-    /// A run that starts from the beginning: moves the recordings it left (and its old
-    /// config) aside; returns their names and where they went, if there were any.
-    fn discard_recordings(&self, dir: &Path) -> Result<Option<(String, PathBuf)>> {
-        if self.recordings.is_empty() {
-            return Ok(None);
-        }
-        let mut moving = self.recordings.clone();
-        let recordings = names(&moving);
-        moving.push(dir.join(CONFIG_FILE));
-        let temp = dir.join(CHECKPOINT_TEMP_FILE);
-        if temp.is_file() {
-            fs::remove_file(&temp).with_context(|| format!("removing {}", temp.display()))?;
-        }
-        Ok(move_aside(dir, &moving)?.map(|to| (recordings, to)))
-    }
-}
-
-/// The config a checkpoint was written with.
-fn checkpoint_config(reader: &StateReader) -> Result<RunConfig, CheckpointLoadError> {
-    let text = String::from_utf8_lossy(reader.bytes(CHECKPOINT_CONFIG_ENTRY)?).into_owned();
-    RunConfig::from_toml_str(&text).map_err(CheckpointLoadError::Malformed)
-}
-
-/// `run.mcap`, `run.N.mcap` (a resumed run's segments) and `eval.mcap`.
-fn is_recording(name: &str) -> bool {
-    name == "run.mcap"
-        || name == EVAL_RECORDING
-        || name
-            .strip_prefix("run.")
-            .and_then(|rest| rest.strip_suffix(".mcap"))
-            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
-}
-
-/// The files' names, without their folders.
-fn file_names(files: &[PathBuf]) -> Vec<String> {
-    files
-        .iter()
-        .map(|p| {
-            p.file_name()
-                .unwrap_or_default()
-                .to_string_lossy()
-                .into_owned()
-        })
-        .collect()
-}
-
-/// `a, b and c`: the files' names.
-fn names(files: &[PathBuf]) -> String {
-    let names = file_names(files);
-    match names.split_last() {
-        Some((last, [])) => last.clone(),
-        Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
-        None => String::new(),
-    }
-}
-
-/// Moves `files` (those that exist) into a new `dir/discarded-<unix time>/`; returns it, or
-/// `None` if there was nothing to move.
-fn move_aside(dir: &Path, files: &[PathBuf]) -> Result<Option<PathBuf>> {
-    let files: Vec<&PathBuf> = files.iter().filter(|p| p.exists()).collect();
-    if files.is_empty() {
-        return Ok(None);
-    }
-    let base = format!("{DISCARDED_PREFIX}{}", unix_time());
-    let mut to = dir.join(&base);
-    let mut n = 1;
-    while to.exists() {
-        to = dir.join(format!("{base}-{n}"));
-        n += 1;
-    }
-    fs::create_dir(&to).with_context(|| format!("creating {}", to.display()))?;
-    for file in files {
-        let target = to.join(file.file_name().expect("a file name"));
-        fs::rename(file, &target)
-            .with_context(|| format!("moving {} to {}", file.display(), to.display()))?;
-    }
-    Ok(Some(to))
-}
-
-fn unix_time() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
-}
-
 fn write_config(dir: &Path, config: &RunConfig) -> Result<()> {
     fs::write(dir.join(CONFIG_FILE), config.to_toml())
         .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))
@@ -602,6 +310,7 @@ fn create_empty(dir: &Path) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+    use super::survey::{is_recording, names};
     use super::*;
 
     #[test]

@@ -58,13 +58,14 @@ impl Measure {
 
     /// The measure of one run, if it has one.
     pub fn of(self, run: &Run) -> Option<f64> {
-        let best = |e: &mut dyn Iterator<Item = &Evaluation>| e.map(|e| e.mean).reduce(f64::max);
+        let best =
+            |e: &mut dyn Iterator<Item = &Evaluation>| e.map(Evaluation::mean).reduce(f64::max);
         match self {
             Measure::Best => best(&mut run.evaluations.iter()),
-            Measure::Final => run.evaluations.last().map(|e| e.mean),
+            Measure::Final => run.evaluations.last().map(Evaluation::mean),
             Measure::BestAt(b) => reached(run, b).then(|| best(&mut up_to(run, b)))?,
             Measure::FinalAt(b) => reached(run, b)
-                .then(|| up_to(run, b).last().map(|e| e.mean))
+                .then(|| up_to(run, b).last().map(Evaluation::mean))
                 .flatten(),
         }
     }
@@ -91,7 +92,7 @@ pub(super) fn measures(budgets: &[u64]) -> Vec<Measure> {
 
 /// The first evaluation whose mean reached `target`.
 pub(super) fn first_reaching(run: &Run, target: f64) -> Option<&Evaluation> {
-    run.evaluations.iter().find(|e| e.mean >= target)
+    run.evaluations.iter().find(|e| e.mean() >= target)
 }
 
 /// Probe figures of one run.
@@ -109,7 +110,7 @@ pub(super) fn probe(run: &Run) -> Probe {
     let with: Vec<&Evaluation> = run
         .evaluations
         .iter()
-        .filter(|e| e.q_bias.is_some())
+        .filter(|e| e.record.probe.q_bias.is_some())
         .collect();
     let avg = |f: fn(&Evaluation) -> Option<f64>| {
         let v: Vec<f64> = with.iter().filter_map(|e| f(e)).collect();
@@ -117,8 +118,8 @@ pub(super) fn probe(run: &Run) -> Probe {
     };
     Probe {
         last: with.last().map(|e| (*e).clone()),
-        mean_q_bias: avg(|e| e.q_bias),
-        mean_q_bias_relative: avg(|e| e.q_bias_relative),
+        mean_q_bias: avg(|e| e.record.probe.q_bias),
+        mean_q_bias_relative: avg(|e| e.record.probe.q_bias_relative),
     }
 }
 
@@ -128,6 +129,11 @@ pub(super) fn probe_at(run: &Run, budget: u64) -> Option<(f64, Option<f64>)> {
         return None;
     }
     up_to(run, budget)
-        .filter_map(|e| e.q_bias.map(|q| (q, e.q_bias_relative)))
+        .filter_map(|e| {
+            e.record
+                .probe
+                .q_bias
+                .map(|q| (q, e.record.probe.q_bias_relative))
+        })
         .last()
 }

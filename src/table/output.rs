@@ -406,20 +406,28 @@ pub(super) fn csv(runs: &[Run], budgets: &[u64], target: Option<f64>) -> String 
         if let Some(t) = target {
             let hit = first_reaching(run, t);
             cells.push(hit.is_some().to_string());
-            cells.push(hit.map_or_else(String::new, |e| e.env_steps.to_string()));
-            cells.push(csv_num(hit.and_then(|e| e.wall_s)));
+            cells.push(hit.map_or_else(String::new, |e| e.record.env_steps.to_string()));
+            cells.push(csv_num(hit.and_then(|e| e.record.wall_s)));
         }
         let p = probe(run);
-        cells.push(csv_num(run.evaluations.last().and_then(|e| e.wall_s)));
-        cells.push(csv_num(p.last.as_ref().and_then(|l| l.q_estimate)));
-        cells.push(csv_num(p.last.as_ref().and_then(|l| l.mc_return)));
-        cells.push(csv_num(p.last.as_ref().and_then(|l| l.q_bias)));
-        cells.push(csv_num(p.last.as_ref().and_then(|l| l.q_bias_relative)));
+        cells.push(csv_num(
+            run.evaluations.last().and_then(|e| e.record.wall_s),
+        ));
+        cells.push(csv_num(
+            p.last.as_ref().and_then(|l| l.record.probe.q_estimate),
+        ));
+        cells.push(csv_num(
+            p.last.as_ref().and_then(|l| l.record.probe.mc_return),
+        ));
+        cells.push(csv_num(p.last.as_ref().and_then(|l| l.record.probe.q_bias)));
+        cells.push(csv_num(
+            p.last.as_ref().and_then(|l| l.record.probe.q_bias_relative),
+        ));
         cells.push(csv_num(p.mean_q_bias));
         cells.push(csv_num(p.mean_q_bias_relative));
         cells.push(
             p.last
-                .and_then(|l| l.probe_states)
+                .and_then(|l| l.record.probe.probe_states)
                 .map_or_else(String::new, |n| n.to_string()),
         );
         cells.push(csv_field(&run.dir.display().to_string()));

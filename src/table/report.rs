@@ -386,8 +386,8 @@ pub(super) fn target_stat(runs: &[&Run], target: f64) -> TargetStat {
         .iter()
         .filter_map(|r| first_reaching(r, target))
         .collect();
-    let steps: Vec<f64> = hits.iter().map(|e| e.env_steps as f64).collect();
-    let walls: Vec<f64> = hits.iter().filter_map(|e| e.wall_s).collect();
+    let steps: Vec<f64> = hits.iter().map(|e| e.record.env_steps as f64).collect();
+    let walls: Vec<f64> = hits.iter().filter_map(|e| e.record.wall_s).collect();
     TargetStat {
         reached: hits.len(),
         runs: runs.len(),
@@ -404,8 +404,10 @@ pub(super) fn q_bias_stat(runs: &[&Run], budgets: &[u64]) -> QBiasStat {
     };
     QBiasStat {
         runs_with_probe: probes.iter().filter(|p| p.last.is_some()).count(),
-        final_q_bias: collect(&|p| p.last.as_ref().and_then(|l| l.q_bias)),
-        final_q_bias_relative: collect(&|p| p.last.as_ref().and_then(|l| l.q_bias_relative)),
+        final_q_bias: collect(&|p| p.last.as_ref().and_then(|l| l.record.probe.q_bias)),
+        final_q_bias_relative: collect(&|p| {
+            p.last.as_ref().and_then(|l| l.record.probe.q_bias_relative)
+        }),
         mean_q_bias: collect(&|p| p.mean_q_bias),
         mean_q_bias_relative: collect(&|p| p.mean_q_bias_relative),
         at: budgets

@@ -4,37 +4,24 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Context, Result};
-use serde_json::Value;
+use anyhow::{bail, Context, Result};
 use sqt_common::RunConfig;
 
 use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
+use crate::summary::{EvaluationSummary, RunSummary};
 
 use super::axes::is_axis;
 
-/// One evaluation of a run, from `summary.json` or a recording's `/evaluations`.
+/// One evaluation of a run, from `summary.json` or a recording's `/evaluations`, at its
+/// nominal step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Evaluation {
-    /// Env steps when it was taken.
-    pub env_steps: u64,
     /// Its nominal step: a free-running run evaluates a few steps after each multiple of
     /// `eval_every` (the steps of the batch in flight); an evaluation within `eval_every / 10`
     /// past a multiple counts as taken at the multiple. Budgets (`--at`) and curves use it.
     pub at: u64,
-    /// Mean return over its episodes.
-    pub mean: f64,
-    /// Learner wall-clock seconds since the run began, across resumes (newer runs).
-    pub wall_s: Option<f64>,
-    /// The overestimation probe: the critic's estimate of the evaluated policy's value.
-    pub q_estimate: Option<f64>,
-    /// The discounted return actually obtained from the probe states.
-    pub mc_return: Option<f64>,
-    /// `q_estimate − mc_return`.
-    pub q_bias: Option<f64>,
-    /// `q_bias / mean |mc_return|`.
-    pub q_bias_relative: Option<f64>,
-    /// Probe states used.
-    pub probe_states: Option<u64>,
+    /// What the run recorded.
+    pub record: EvaluationSummary,
 }
 
 /// The nominal step of an evaluation at `env_steps` (see [`Evaluation::at`]).
@@ -49,46 +36,17 @@ pub fn nominal_step(env_steps: u64, eval_every: u64) -> u64 {
 }
 
 impl Evaluation {
-    /// Reads one evaluation object; `from` names the file in errors.
-    ///
-    /// # Errors
-    /// `env_steps` or `mean` missing or of the wrong type, or an optional key present with a
-    /// value that is neither null nor a number.
-    pub fn from_json(e: &Value, index: usize, eval_every: u64, from: &Path) -> Result<Evaluation> {
-        let env_steps = e["env_steps"].as_u64().ok_or_else(|| {
-            anyhow!(
-                "{}: evaluations[{index}].env_steps is missing or not a whole number",
-                from.display()
-            )
-        })?;
-        let mean = e["mean"].as_f64().ok_or_else(|| {
-            anyhow!(
-                "{}: evaluations[{index}].mean is missing or not a number",
-                from.display()
-            )
-        })?;
-        let optional = |key: &str| -> Result<Option<f64>> {
-            match &e[key] {
-                Value::Null => Ok(None),
-                v => v.as_f64().map(Some).ok_or_else(|| {
-                    anyhow!(
-                        "{}: evaluations[{index}].{key} is {v}, not a number",
-                        from.display()
-                    )
-                }),
-            }
-        };
-        Ok(Evaluation {
-            env_steps,
-            at: nominal_step(env_steps, eval_every),
-            mean,
-            wall_s: optional("wall_s")?,
-            q_estimate: optional("q_estimate")?,
-            mc_return: optional("mc_return")?,
-            q_bias: optional("q_bias")?,
-            q_bias_relative: optional("q_bias_relative")?,
-            probe_states: optional("probe_states")?.map(|v| v as u64),
-        })
+    /// `record` at its nominal step, for a run that evaluates every `eval_every` steps.
+    pub fn new(record: EvaluationSummary, eval_every: u64) -> Evaluation {
+        Evaluation {
+            at: nominal_step(record.env_steps, eval_every),
+            record,
+        }
+    }
+
+    /// Mean return over its episodes.
+    pub fn mean(&self) -> f64 {
+        self.record.mean
     }
 }
 
@@ -177,42 +135,24 @@ pub fn read_config(dir: &Path) -> Result<RunConfig> {
 /// has no evaluation.
 ///
 /// # Errors
-/// A `summary.json` that is not JSON or lacks `env_steps` or `evaluations`, or an evaluation in
-/// it that is malformed; the message names the file and the key.
+/// A `summary.json` that does not read ([`RunSummary::read`]: the message names the file and
+/// the key).
 pub fn read_summary(dir: &Path, config: &RunConfig) -> Result<Option<(u64, Vec<Evaluation>)>> {
     let path = dir.join(SUMMARY_FILE);
     if !path.exists() {
         return Ok(None);
     }
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let s: Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not valid JSON", path.display()))?;
-    if !s.is_object() {
-        bail!("{}: expected a JSON object", path.display());
-    }
-    if s["stopped_by_signal"].as_bool() == Some(true) {
+    let summary = RunSummary::read(&path)?;
+    if summary.stopped_by_signal || summary.evaluations.is_empty() {
         return Ok(None);
     }
-    let env_steps = s["env_steps"].as_u64().ok_or_else(|| {
-        anyhow!(
-            "{}: env_steps is missing or not a whole number",
-            path.display()
-        )
-    })?;
-    let list = s["evaluations"]
-        .as_array()
-        .ok_or_else(|| anyhow!("{}: evaluations is missing or not an array", path.display()))?;
-    let mut evaluations = list
-        .iter()
-        .enumerate()
-        .map(|(i, e)| Evaluation::from_json(e, i, config.eval_every, &path))
-        .collect::<Result<Vec<_>>>()?;
-    evaluations.sort_by_key(|e| e.env_steps);
-    if evaluations.is_empty() {
-        return Ok(None);
-    }
-    Ok(Some((env_steps, evaluations)))
+    let mut evaluations: Vec<Evaluation> = summary
+        .evaluations
+        .into_iter()
+        .map(|e| Evaluation::new(e, config.eval_every))
+        .collect();
+    evaluations.sort_by_key(|e| e.record.env_steps);
+    Ok(Some((summary.env_steps, evaluations)))
 }
 
 /// Loads the runs of `dirs` ([`find_run_dirs`]) that have finished, labelled with their cells.

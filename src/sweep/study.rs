@@ -1,38 +1,15 @@
-//! `sqt sweep STUDY.toml`: a grid of ordinary runs, a few at a time.
-//!
-//! A study file holds a base config (any [`RunConfig`] fields), one or more grids (each field
-//! listed there takes each of its values; a grid's cells are the product) and how many runs go
-//! at once. Each cell is an ordinary run directory,
-//! `<dir>/<env>/<algo>[,<field>=<value>...]/s<seed>`, so `sqt train`, `sqt eval`, `sqt plot`,
-//! `sqt export` and `sqt table` work on it. Re-running the command resumes: finished cells are
-//! skipped, interrupted ones resume from their checkpoints (`sqt train` does that), missing
-//! ones start. The study file is kept as `<dir>/study.toml`; a later file may add grid values
-//! and grids, and change what a resumed run may change ([`RESUMABLE_FIELDS`]), but nothing else.
-//!
-//! Each run is a child `sqt train --single-process`-or-not process, as its config says, with
-//! its output in `<dir>/logs/<cell>.log`, in a process group of its own: a Ctrl-C reaches the
-//! sweep, which passes exactly one SIGINT to every run (each stops at its safe point with a
-//! checkpoint), and a second one kills them. A run whose parent dies gets SIGTERM (the same safe
-//! stop). Only one sweep works on a study at a time (a lock file).
+//! The study file, its cells, and where each cell is on disk.
 
-use std::collections::{BTreeSet, HashMap, VecDeque};
-use std::fmt::Write as _;
+use std::collections::{BTreeSet, HashMap};
 use std::fs;
-use std::io::{BufRead, BufReader, IsTerminal, Seek, SeekFrom};
-use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sqt_common::{config_changes, RunConfig, RESUMABLE_FIELDS};
 
-use crate::cli::SweepArgs;
-use crate::progress::{parse_progress_line, ProgressLine};
 use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
-use crate::stop_signal::{self, SecondSignal, StoppedBySignal, STOP_REQUESTED};
+use crate::summary::RunSummary;
 
 /// The study file as the sweep keeps it in the study directory.
 pub const STUDY_FILE: &str = "study.toml";
@@ -41,15 +18,6 @@ pub const STUDY_FILE: &str = "study.toml";
 /// more than one thread each oversubscribes the cores and libtorch's busy-waiting OpenMP
 /// threads spin against each other.
 const DEFAULT_TORCH_THREADS: usize = 1;
-
-/// How often the sweep looks at its runs.
-const POLL: Duration = Duration::from_millis(500);
-
-/// The window a run's rate is measured over.
-const RATE_WINDOW: Duration = Duration::from_secs(180);
-
-/// How often the progress block is printed when stdout is not a terminal.
-const REPORT_PERIOD: Duration = Duration::from_secs(60);
 
 /// A study file.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -223,7 +191,7 @@ impl StudyFile {
     }
 
     /// Runs at once: the file's, else cores / threads per run.
-    fn runs_at_once(&self, cells: &[Cell]) -> usize {
+    pub(super) fn runs_at_once(&self, cells: &[Cell]) -> usize {
         self.runs_at_once.unwrap_or_else(|| {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             let threads = cells.first().map_or(1, |c| c.config.torch_threads.max(1));
@@ -349,415 +317,12 @@ pub fn cell_state(cell: &Cell) -> Result<CellState> {
     if !summary.exists() {
         return Ok(CellState::Started);
     }
-    let s: serde_json::Value = serde_json::from_str(
-        &fs::read_to_string(&summary).with_context(|| format!("reading {}", summary.display()))?,
-    )
-    .with_context(|| format!("{} is not JSON", summary.display()))?;
-    let done = !s["stopped_by_signal"].as_bool().unwrap_or(false)
-        && (s["stopped_early"].as_bool().unwrap_or(false)
-            || s["env_steps"].as_u64().unwrap_or(0) >= cell.config.steps);
+    let done = RunSummary::read(&summary)?.finished(cell.config.steps);
     Ok(if done {
         CellState::Finished
     } else {
         CellState::Started
     })
-}
-
-/// A run the sweep started.
-struct Running {
-    cell: Cell,
-    child: Child,
-    log: PathBuf,
-    /// Bytes of the log read so far.
-    read: u64,
-    started: Instant,
-    latest: ProgressLine,
-    /// (when, env steps) of the progress lines of the last [`RATE_WINDOW`].
-    recent: VecDeque<(Instant, u64)>,
-}
-
-impl Running {
-    /// Reads the log's new lines into `latest`.
-    fn update(&mut self) {
-        let Ok(mut file) = fs::File::open(&self.log) else {
-            return;
-        };
-        if file.seek(SeekFrom::Start(self.read)).is_err() {
-            return;
-        }
-        let mut reader = BufReader::new(file);
-        let mut line = String::new();
-        while let Ok(n) = reader.read_line(&mut line) {
-            if n == 0 || !line.ends_with('\n') {
-                break;
-            }
-            self.read += n as u64;
-            if let Some(p) = parse_progress_line(&line) {
-                self.latest.merge(p);
-                let now = Instant::now();
-                self.recent.push_back((now, self.latest.env_steps));
-                while self
-                    .recent
-                    .front()
-                    .is_some_and(|(t, _)| now.duration_since(*t) > RATE_WINDOW)
-                {
-                    self.recent.pop_front();
-                }
-            }
-            line.clear();
-        }
-    }
-
-    /// Env steps per second over the last [`RATE_WINDOW`] (the random phase's fast steps
-    /// soon drop out of it).
-    fn rate(&self) -> Option<f64> {
-        let (&(t0, s0), &(t1, s1)) = (self.recent.front()?, self.recent.back()?);
-        let dt = t1.duration_since(t0).as_secs_f64();
-        (dt >= 20.0).then(|| s1.saturating_sub(s0) as f64 / dt)
-    }
-}
-
-/// Runs `sqt sweep`.
-pub fn sweep(args: &SweepArgs) -> Result<()> {
-    let study = StudyFile::from_file(&args.study)?;
-    let dir = study.dir();
-    let cells = study.cells()?;
-    let saved_path = dir.join(STUDY_FILE);
-    if saved_path.exists() {
-        let saved = StudyFile::from_file(&saved_path)
-            .with_context(|| format!("the study's saved copy {}", saved_path.display()))?;
-        study.check_unchanged_from(&saved)?;
-    }
-    let mut states = Vec::with_capacity(cells.len());
-    for c in &cells {
-        states.push(cell_state(c)?);
-    }
-    let count = |s: CellState| states.iter().filter(|&&x| x == s).count();
-    let at_once = args
-        .runs_at_once
-        .map_or_else(|| study.runs_at_once(&cells), |n| n as usize);
-    println!(
-        "sqt sweep {}: {} cells in {} ({} finished, {} to resume, {} to start), {} at once, {} libtorch thread(s) each",
-        study.name.as_deref().unwrap_or(""),
-        cells.len(),
-        dir.display(),
-        count(CellState::Finished),
-        count(CellState::Started),
-        count(CellState::New),
-        at_once,
-        cells.first().map_or(1, |c| c.config.torch_threads),
-    );
-    if args.dry_run {
-        for (c, s) in cells.iter().zip(&states) {
-            println!("  {:<9} {}", format!("{s:?}").to_lowercase(), c.id);
-        }
-        return Ok(());
-    }
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let _lock = StudyLock::take(&dir)?;
-    fs::write(
-        &saved_path,
-        toml::to_string(&study).expect("a study serialises"),
-    )
-    .with_context(|| format!("writing {}", saved_path.display()))?;
-
-    let pending: Vec<Cell> = cells
-        .into_iter()
-        .zip(&states)
-        .filter(|(_, s)| **s != CellState::Finished)
-        .map(|(c, _)| c)
-        .collect();
-    let outcome = run_cells(&dir, pending, at_once)?;
-    println!(
-        "sqt sweep: {} finished now, {} failed, {} not started; tables: `sqt table {}`",
-        outcome.finished,
-        outcome.failed.len(),
-        outcome.not_started,
-        dir.display()
-    );
-    if let Some(signal) = stop_signal::first_signal() {
-        return Err(StoppedBySignal {
-            signal,
-            message: format!(
-                "sweep stopped by {}: every run stopped at its safe point; run `sqt sweep {}` again to resume",
-                stop_signal::signal_name(signal),
-                args.study.display()
-            ),
-        }
-        .into());
-    }
-    if !outcome.failed.is_empty() {
-        bail!(
-            "{} run(s) failed: {}",
-            outcome.failed.len(),
-            outcome.failed.join("; ")
-        );
-    }
-    Ok(())
-}
-
-/// What [`run_cells`] did.
-struct SweepOutcome {
-    finished: usize,
-    failed: Vec<String>,
-    not_started: usize,
-}
-
-/// Runs `pending` with at most `at_once` children at a time until all are done or a stop
-/// signal comes.
-fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutcome> {
-    stop_signal::install(SecondSignal::Flag);
-    let exe = std::env::current_exe().context("finding the sqt binary")?;
-    let total_steps: u64 = pending.iter().map(|c| c.config.steps).sum();
-    let mut queue: VecDeque<Cell> = pending.into();
-    let mut running: Vec<Running> = Vec::new();
-    let mut outcome = SweepOutcome {
-        finished: 0,
-        failed: Vec::new(),
-        not_started: 0,
-    };
-    let mut done_steps = 0u64;
-    let started = Instant::now();
-    let mut last_report = Instant::now();
-    let terminal = std::io::stdout().is_terminal();
-    let (mut forwarded, mut killed) = (false, false);
-    loop {
-        let stopping = STOP_REQUESTED.load(Ordering::SeqCst);
-        while !stopping && running.len() < at_once {
-            let Some(cell) = queue.pop_front() else { break };
-            match start(&exe, dir, &cell) {
-                Ok(r) => {
-                    println!("started {} (log {})", cell.id, r.log.display());
-                    running.push(r);
-                }
-                Err(e) => {
-                    eprintln!("error: {} could not start: {e:#}", cell.id);
-                    outcome.failed.push(format!("{}: {e:#}", cell.id));
-                }
-            }
-        }
-        if stopping && !forwarded {
-            forwarded = true;
-            println!(
-                "stopping: each run stops at its safe point (a checkpoint); a second Ctrl-C kills them"
-            );
-            for r in &running {
-                signal_child(&r.child, libc::SIGINT);
-            }
-        }
-        if stop_signal::second_signal() && !killed {
-            killed = true;
-            for r in &running {
-                signal_child(&r.child, libc::SIGKILL);
-            }
-        }
-        if running.is_empty() && (queue.is_empty() || stopping) {
-            break;
-        }
-        std::thread::sleep(POLL);
-        let mut i = 0;
-        while i < running.len() {
-            running[i].update();
-            match running[i].child.try_wait() {
-                Ok(None) => i += 1,
-                Ok(Some(status)) => {
-                    let r = running.remove(i);
-                    let steps = r.latest.env_steps;
-                    if status.success() {
-                        outcome.finished += 1;
-                        done_steps += r.cell.config.steps;
-                        println!(
-                            "finished {} in {:.0} s{}",
-                            r.cell.id,
-                            r.started.elapsed().as_secs_f64(),
-                            r.latest
-                                .eval_return
-                                .map_or_else(String::new, |e| format!(", last eval {e:.1}"))
-                        );
-                    } else if stopping && status.code().is_some_and(|c| c > 128) {
-                        println!("stopped {} at {steps} env steps", r.cell.id);
-                    } else {
-                        let how = match (status.code(), status.signal()) {
-                            (Some(c), _) => format!("exit code {c}"),
-                            (None, Some(s)) => format!("killed by signal {s}"),
-                            _ => "ended".to_owned(),
-                        };
-                        eprintln!(
-                            "error: {} failed ({how}); see {}",
-                            r.cell.id,
-                            r.log.display()
-                        );
-                        outcome.failed.push(format!(
-                            "{} ({how}, log {})",
-                            r.cell.id,
-                            r.log.display()
-                        ));
-                    }
-                }
-                Err(e) => {
-                    let r = running.remove(i);
-                    outcome.failed.push(format!("{}: {e}", r.cell.id));
-                }
-            }
-        }
-        let period = if terminal {
-            Duration::from_secs(10)
-        } else {
-            REPORT_PERIOD
-        };
-        if last_report.elapsed() >= period && !running.is_empty() {
-            last_report = Instant::now();
-            let running_steps: u64 = running.iter().map(|r| r.latest.env_steps).sum();
-            print!(
-                "{}",
-                status_block(
-                    &running,
-                    &outcome,
-                    queue.len(),
-                    started,
-                    total_steps,
-                    done_steps,
-                    running_steps
-                )
-            );
-        }
-    }
-    outcome.not_started = queue.len();
-    Ok(outcome)
-}
-
-/// The study's progress: each running cell, and the ETA from the rates of the running ones.
-fn status_block(
-    running: &[Running],
-    outcome: &SweepOutcome,
-    waiting: usize,
-    started: Instant,
-    total_steps: u64,
-    done_steps: u64,
-    running_steps: u64,
-) -> String {
-    let mut s = String::new();
-    let rate: f64 = running.iter().filter_map(Running::rate).sum();
-    let left = total_steps.saturating_sub(done_steps + running_steps);
-    let eta = if rate > 0.0 {
-        format_duration(left as f64 / rate)
-    } else {
-        "-".to_owned()
-    };
-    let _ = writeln!(
-        s,
-        "[sweep {}] {} finished, {} running, {} waiting, {} failed; ETA {eta} at the running runs' rate",
-        format_duration(started.elapsed().as_secs_f64()),
-        outcome.finished,
-        running.len(),
-        waiting,
-        outcome.failed.len()
-    );
-    for r in running {
-        let _ = writeln!(
-            s,
-            "  {}: {}/{} env steps, eval {}, {}",
-            r.cell.id,
-            r.latest.env_steps,
-            r.cell.config.steps,
-            r.latest
-                .eval_return
-                .map_or_else(|| "-".to_owned(), |e| format!("{e:.1}")),
-            r.rate()
-                .map_or_else(|| "rate -".to_owned(), |v| format!("{v:.0} env steps/s")),
-        );
-    }
-    s
-}
-
-fn format_duration(secs: f64) -> String {
-    let s = secs.max(0.0) as u64;
-    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-}
-
-fn signal_child(child: &Child, signal: i32) {
-    // SAFETY: kill(2) on a child's pid (still ours: not yet waited for).
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, signal);
-    }
-}
-
-/// Starts `sqt train` on `cell`: a new run from the cell's config, or the run's resume.
-fn start(exe: &Path, dir: &Path, cell: &Cell) -> Result<Running> {
-    let configs = dir.join("configs");
-    let logs = dir.join("logs");
-    let name = cell.id.replace('/', "__");
-    fs::create_dir_all(&configs).with_context(|| format!("creating {}", configs.display()))?;
-    fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-    let config_path = configs.join(format!("{name}.toml"));
-    fs::write(&config_path, cell.config.to_toml())
-        .with_context(|| format!("writing {}", config_path.display()))?;
-    let log = logs.join(format!("{name}.log"));
-    let out = fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log)
-        .with_context(|| format!("opening {}", log.display()))?;
-    let read = out.metadata().map_or(0, |m| m.len());
-    let err = out.try_clone()?;
-    let mut command = Command::new(exe);
-    command
-        .arg("train")
-        .arg("--run")
-        .arg(&cell.dir)
-        .arg("--config")
-        .arg(&config_path)
-        .stdin(Stdio::null())
-        .stdout(out)
-        .stderr(err)
-        .process_group(0);
-    // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
-    unsafe {
-        command.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
-        });
-    }
-    let child = command
-        .spawn()
-        .with_context(|| format!("starting {}", exe.display()))?;
-    Ok(Running {
-        cell: cell.clone(),
-        child,
-        log,
-        read,
-        started: Instant::now(),
-        latest: ProgressLine::default(),
-        recent: VecDeque::new(),
-    })
-}
-
-/// `<study>/.sweep.lock`, held (flock) while a sweep works on the study.
-struct StudyLock {
-    _file: fs::File,
-}
-
-impl StudyLock {
-    fn take(dir: &Path) -> Result<Self> {
-        let path = dir.join(".sweep.lock");
-        let file = fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        use std::os::fd::AsRawFd;
-        // SAFETY: flock(2) on a file descriptor we own.
-        let locked = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
-        if !locked {
-            bail!(
-                "another `sqt sweep` is working on {} (it holds {}); wait for it or stop it first",
-                dir.display(),
-                path.display()
-            );
-        }
-        Ok(StudyLock { _file: file })
-    }
 }
 
 #[cfg(test)]
@@ -880,11 +445,21 @@ seed = [0]
         fs::create_dir_all(&tmp).unwrap();
         fs::write(tmp.join(CONFIG_FILE), cell.config.to_toml()).unwrap();
         assert_eq!(cell_state(&cell).unwrap(), CellState::Started);
+        // A finished run's summary from the committed study, edited.
+        let template = RunSummary::read(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("experiments/td7-vs-sqt-td7-mujoco/hopper/td7/s0")
+                .join(SUMMARY_FILE),
+        )
+        .unwrap();
         let summary = |steps: u64, signal: bool| {
-            fs::write(
-                tmp.join("summary.json"),
-                format!(r#"{{"env_steps": {steps}, "stopped_by_signal": {signal}, "stopped_early": false}}"#),
-            )
+            RunSummary {
+                env_steps: steps,
+                stopped_by_signal: signal,
+                stopped_early: false,
+                ..template.clone()
+            }
+            .write(&tmp.join(SUMMARY_FILE))
             .unwrap();
         };
         summary(3000, true);

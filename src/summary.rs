@@ -1,0 +1,395 @@
+//! `summary.json`: what a finished (or signal-stopped) run reports, as one typed record that
+//! `sqt train` writes, the supervisor completes with the actors' restarts, and `sqt table`,
+//! `sqt plot`, `sqt sweep` and the run-directory checks read back.
+//!
+//! The file is JSON for the user's own tools (jq, pandas); reading it back goes through
+//! [`RunSummary::read`], whose errors name the file and the key path that is wrong
+//! (`evaluations[1].mean: invalid type: string "x", expected f64`).
+
+use std::fs;
+use std::io::Write as _;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use sqt_common::{ClipOrder, EvaluationReport, PenaltyPlacement};
+use thiserror::Error;
+
+/// One evaluation, as `summary.json`'s `evaluations` and the recordings' `/evaluations` topic
+/// hold it: the returns, and the overestimation probe where one was taken.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvaluationSummary {
+    /// Total env steps of the run when it was requested.
+    pub env_steps: u64,
+    /// Policy version evaluated.
+    pub policy_version: u64,
+    /// Mean return over the episodes.
+    pub mean: f64,
+    /// Lowest return.
+    pub min: f64,
+    /// Highest return.
+    pub max: f64,
+    /// One return per episode.
+    pub returns: Vec<f64>,
+    /// Learner wall-clock seconds since the run began, across resumes (absent in runs made
+    /// before it was recorded).
+    #[serde(default)]
+    pub wall_s: Option<f64>,
+    /// The overestimation probe; its keys sit beside the returns' (`q_estimate`, `q_bias`, …)
+    /// and are absent where no probe was taken.
+    #[serde(flatten)]
+    pub probe: ProbeSummary,
+}
+
+/// The overestimation probe of one evaluation (`docs/statistics.md`): every field is `None`
+/// together, where no state was eligible or the run predates the probe.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProbeSummary {
+    /// Mean over the probe states of min over the heads of Q(s, π(s)).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_estimate: Option<f64>,
+    /// Mean over the states and the heads of Q(s, π(s)).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_estimate_mean_heads: Option<f64>,
+    /// Mean discounted return obtained from the states.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mc_return: Option<f64>,
+    /// `q_estimate − mc_return`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_bias: Option<f64>,
+    /// `q_bias / mean |mc_return|`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_bias_relative: Option<f64>,
+    /// States the estimate averages over.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_states: Option<u64>,
+    /// States far enough from a truncation (before thinning).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_eligible: Option<u64>,
+    /// States the evaluation visited.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_visited: Option<u64>,
+}
+
+impl From<&EvaluationReport> for EvaluationSummary {
+    fn from(e: &EvaluationReport) -> Self {
+        let probe = e
+            .q_probe
+            .as_ref()
+            .map_or_else(ProbeSummary::default, |p| ProbeSummary {
+                q_estimate: Some(p.q_estimate),
+                q_estimate_mean_heads: Some(p.q_estimate_mean_heads),
+                mc_return: Some(p.mc_return),
+                q_bias: Some(p.q_bias()),
+                q_bias_relative: Some(p.q_bias_relative()),
+                probe_states: Some(p.states),
+                probe_eligible: Some(p.eligible),
+                probe_visited: Some(p.visited),
+            });
+        EvaluationSummary {
+            env_steps: e.env_steps,
+            policy_version: e.policy_version,
+            mean: e.mean(),
+            min: e.min(),
+            max: e.max(),
+            returns: e.returns.clone(),
+            wall_s: e.wall_s,
+            probe,
+        }
+    }
+}
+
+/// The learner's policy lag: how many versions behind the newest the policy that acted a
+/// batch was.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyLagSummary {
+    /// Smallest lag.
+    pub min: u64,
+    /// Mean lag over the batches.
+    pub mean: f64,
+    /// Largest lag.
+    pub max: u64,
+    /// Batches measured.
+    pub batches: u64,
+}
+
+/// Where the learner's wall-clock time went, in seconds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnerTimeSummary {
+    /// Blocked in the transport, waiting for transitions or reports.
+    pub waiting: f64,
+    /// Taking queued messages, validating batches and storing their rows.
+    pub ingest: f64,
+    /// Training iterations.
+    pub update: f64,
+    /// Exporting and broadcasting policy weights.
+    pub publish: f64,
+    /// Everything else.
+    pub other: f64,
+}
+
+/// A run's `summary.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Env name.
+    pub env: String,
+    /// Algorithm name (`td3`, `sqt-td7`, …).
+    pub algo: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Whether the actors and the learner were step-locked (`--sync`).
+    pub sync: bool,
+    /// Uniform-random steps before the policy acts (`0`: the env's default).
+    pub start_steps: u64,
+    /// Critic heads.
+    pub critic_heads: usize,
+    /// Target penalty name (`none`, `sqt`, …).
+    pub penalty: String,
+    /// SQT's α.
+    pub alpha: f64,
+    /// Where SQT's penalty enters the target.
+    pub penalty_placement: PenaltyPlacement,
+    /// Whether SQT's penalty comes before or after the clip.
+    pub clip_order: ClipOrder,
+    /// Env step from which the penalty applies.
+    pub penalty_start: u64,
+    /// Whether TD7's policy checkpoints were used.
+    pub use_checkpoints: bool,
+    /// Env steps at the end.
+    pub env_steps: u64,
+    /// Updates at the end.
+    pub updates: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// The last evaluation's mean return (`None`: stopped by a signal before any).
+    pub final_eval_return: Option<f64>,
+    /// The last evaluation's lowest return.
+    pub final_eval_min: Option<f64>,
+    /// The last evaluation's highest return.
+    pub final_eval_max: Option<f64>,
+    /// The best evaluation's mean return.
+    pub best_eval_return: Option<f64>,
+    /// Stopped at the return threshold before its steps.
+    pub stopped_early: bool,
+    /// Stopped by a signal: resumable, not finished.
+    pub stopped_by_signal: bool,
+    /// Every evaluation, in the order taken.
+    pub evaluations: Vec<EvaluationSummary>,
+    /// Transition batches the learner refused (malformed rows).
+    pub rejected_batches: u64,
+    /// Run in one process.
+    pub single_process: bool,
+    /// Actor processes (1 in one process).
+    pub actors: usize,
+    /// Actor processes that died.
+    pub actor_failures: u64,
+    /// Restarts per actor (multi-process runs; written by the supervisor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_restarts: Option<Vec<u64>>,
+    /// Env step from which the learner trained.
+    pub training_from_step: Option<u64>,
+    /// Samples drawn per inserted transition, measured.
+    pub measured_utd: Option<f64>,
+    /// Samples drawn per inserted transition, asked for.
+    pub target_utd: f64,
+    /// The policy lag.
+    pub policy_lag: PolicyLagSummary,
+    /// The policy weights' layout (`final_policy.bin`).
+    pub policy_layout: String,
+    /// FNV-1a hash of `final_policy.bin`, for bit-identical comparisons.
+    pub policy_weights_fnv1a: String,
+    /// Where the learner's time went.
+    pub learner_time_s: LearnerTimeSummary,
+    /// Wall-clock seconds of the run's last segment.
+    pub wall_s: f64,
+    /// Env steps per wall-clock second.
+    pub env_steps_per_s: f64,
+    /// Updates per wall-clock second.
+    pub updates_per_s: f64,
+}
+
+/// A `summary.json` that could not be read or written.
+#[derive(Debug, Error)]
+pub enum SummaryError {
+    /// The file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Not JSON at all.
+    #[error("{path} is not valid JSON: {source}")]
+    NotJson {
+        /// The file.
+        path: String,
+        /// Where parsing stopped.
+        source: serde_json::Error,
+    },
+    /// JSON, but a key is missing or of the wrong type.
+    #[error("{path}: {}{message}", if key.is_empty() { String::new() } else { format!("{key}: ") })]
+    Malformed {
+        /// The file.
+        path: String,
+        /// The key path that is wrong (`evaluations[1].mean`); empty for the top level (a
+        /// missing key).
+        key: String,
+        /// What is wrong with it.
+        message: String,
+    },
+}
+
+impl RunSummary {
+    /// Reads `path`.
+    ///
+    /// # Errors
+    /// The file cannot be read, is not JSON, or a key is missing or of the wrong type (the
+    /// error names the key's path).
+    pub fn read(path: &Path) -> Result<RunSummary, SummaryError> {
+        let text = fs::read_to_string(path).map_err(|source| SummaryError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses `text`, read from `path` (named in errors).
+    ///
+    /// # Errors
+    /// See [`RunSummary::read`].
+    pub fn parse(text: &str, path: &Path) -> Result<RunSummary, SummaryError> {
+        let path = path.display().to_string();
+        // Syntax first, so that a truncated file says so rather than naming a key.
+        let value: serde_json::Value =
+            serde_json::from_str(text).map_err(|source| SummaryError::NotJson {
+                path: path.clone(),
+                source,
+            })?;
+        serde_path_to_error::deserialize(value).map_err(|e| {
+            let key = e.path().to_string();
+            SummaryError::Malformed {
+                path,
+                key: if key == "." { String::new() } else { key },
+                message: e.into_inner().to_string(),
+            }
+        })
+    }
+
+    /// Writes it to `path`, pretty-printed, with a closing newline.
+    ///
+    /// # Errors
+    /// The file cannot be written.
+    pub fn write(&self, path: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("a summary serialises to JSON");
+        fs::File::create(path).and_then(|mut file| writeln!(file, "{text}"))
+    }
+
+    /// Whether the run ran its `steps` (or stopped early at its return threshold), rather
+    /// than being stopped by a signal to be resumed.
+    pub fn finished(&self, steps: u64) -> bool {
+        !self.stopped_by_signal && (self.stopped_early || self.env_steps >= steps)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn evaluation(env_steps: u64, mean: f64) -> EvaluationSummary {
+        EvaluationSummary {
+            env_steps,
+            policy_version: env_steps,
+            mean,
+            min: mean - 1.0,
+            max: mean + 1.0,
+            returns: vec![mean - 1.0, mean + 1.0],
+            wall_s: Some(1.5),
+            probe: ProbeSummary::default(),
+        }
+    }
+
+    #[test]
+    fn an_evaluation_without_a_probe_has_no_probe_keys() {
+        let v = serde_json::to_value(evaluation(100, 3.0)).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            [
+                "env_steps",
+                "max",
+                "mean",
+                "min",
+                "policy_version",
+                "returns",
+                "wall_s"
+            ]
+        );
+        let back: EvaluationSummary = serde_json::from_value(v).unwrap();
+        assert_eq!(back, evaluation(100, 3.0));
+    }
+
+    #[test]
+    fn a_probe_round_trips_beside_the_returns() {
+        let mut e = evaluation(100, 3.0);
+        e.probe = ProbeSummary {
+            q_estimate: Some(12.0),
+            q_estimate_mean_heads: Some(13.0),
+            mc_return: Some(10.0),
+            q_bias: Some(2.0),
+            q_bias_relative: Some(0.2),
+            probe_states: Some(64),
+            probe_eligible: Some(80),
+            probe_visited: Some(100),
+        };
+        let v = serde_json::to_value(&e).unwrap();
+        assert_eq!(v["q_bias"], 2.0);
+        assert_eq!(v["probe_visited"], 100);
+        assert_eq!(serde_json::from_value::<EvaluationSummary>(v).unwrap(), e);
+    }
+
+    #[test]
+    fn a_wrong_key_is_named_with_its_path() {
+        let text = r#"{"evaluations": [{"env_steps": 1, "mean": "x"}]}"#;
+        let err = RunSummary::parse(text, Path::new("run/summary.json")).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.starts_with("run/summary.json: evaluations[0].mean: invalid type: string"),
+            "{msg}"
+        );
+        assert!(matches!(err, SummaryError::Malformed { .. }), "{msg}");
+        let err = RunSummary::parse("{}", Path::new("s.json")).unwrap_err();
+        assert!(
+            err.to_string().starts_with("s.json: missing field `env`"),
+            "{err}"
+        );
+        let err = RunSummary::parse("{\"env\": ", Path::new("s.json")).unwrap_err();
+        assert!(
+            err.to_string().contains("s.json is not valid JSON"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn every_committed_summary_reads() {
+        // The studies' summaries were written by earlier builds: the type must read them all.
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+        let mut stack = vec![root];
+        let mut read = 0;
+        while let Some(dir) = stack.pop() {
+            for entry in fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    stack.push(path);
+                } else if path.file_name() == Some("summary.json".as_ref()) {
+                    let s = RunSummary::read(&path).unwrap_or_else(|e| panic!("{e}"));
+                    assert!(!s.evaluations.is_empty(), "{}", path.display());
+                    // Written again, it reads back the same.
+                    let again = serde_json::to_string(&s).unwrap();
+                    assert_eq!(RunSummary::parse(&again, &path).unwrap(), s);
+                    read += 1;
+                }
+            }
+        }
+        assert!(read >= 20, "only {read} committed summaries found");
+    }
+}
