@@ -124,53 +124,56 @@ impl Survey {
         self.summary.is_some() || self.final_policy
     }
 
-    /// The checkpoint to resume from, once the run is found resumable with `changes` (none of
-    /// them blocking unless `all_resumable` is false); `None`: the run stopped before its first
-    /// checkpoint and starts over. `saved`: its `config.toml`.
+    /// The checkpoint to resume from, or why the run cannot be resumed, with what to do.
+    /// `saved`: its `config.toml`; `changes`: how the new config differs from the
+    /// run's; `all_resumable`: whether a resume may make every one of them. `None`: the run
+    /// stopped before its first checkpoint and starts over.
     ///
     /// # Errors
-    /// Every reason the run cannot be resumed, each with what to do.
+    /// No readable checkpoint, results without a checkpoint, neither config nor checkpoint,
+    /// or a change a resume may not make.
     pub(super) fn resumable_checkpoint(
         &mut self,
         saved: Option<&RunConfig>,
         changes: &[ConfigChange],
         all_resumable: bool,
     ) -> Result<Option<Box<ReadableCheckpoint>>> {
-        let path = &self.dir.clone();
+        let path = self.dir.clone();
+        let path = path.as_path();
         let checkpoint = match std::mem::replace(&mut self.checkpoint, Checkpoint::None) {
-                Checkpoint::Unreadable(e) => bail!(
-                    "no checkpoint of {} can be read, so it cannot be resumed: {e}; pass --force to start the run over ({}), or use a new --run directory",
-                    path.display(),
-                    force_does(path)
-                ),
-                Checkpoint::Readable(c) => Some(c),
-                Checkpoint::None => None,
-            };
+            Checkpoint::Unreadable(e) => bail!(
+                "no checkpoint of {} can be read, so it cannot be resumed: {e}; pass --force to start the run over ({}), or use a new --run directory",
+                path.display(),
+                force_does(path)
+            ),
+            Checkpoint::Readable(c) => Some(c),
+            Checkpoint::None => None,
+        };
         if checkpoint.is_none() && self.has_results() {
             bail!(
-                    "run {} cannot be resumed: it has run ({}) but has no checkpoint ({CHECKPOINT_FILE} and {PREVIOUS_CHECKPOINT_FILE} are missing); pass --force to start it over from the beginning ({}), or use a new --run directory",
-                    path.display(),
-                    self.describe_run(),
-                    force_does(path)
-                );
+                "run {} cannot be resumed: it has run ({}) but has no checkpoint ({CHECKPOINT_FILE} and {PREVIOUS_CHECKPOINT_FILE} are missing); pass --force to start it over from the beginning ({}), or use a new --run directory",
+                path.display(),
+                self.describe_run(),
+                force_does(path)
+            );
         }
         if saved.is_none() && checkpoint.is_none() {
             bail!(
-                    "{} holds the files of an sqt run ({}) but no {CONFIG_FILE} and no checkpoint; pass --force to start a new run there ({}), or use a new --run directory",
-                    path.display(),
-                    self.describe_run(),
-                    force_does(path)
-                );
+                "{} holds the files of an sqt run ({}) but no {CONFIG_FILE} and no checkpoint; pass --force to start a new run there ({}), or use a new --run directory",
+                path.display(),
+                self.describe_run(),
+                force_does(path)
+            );
         }
         if !all_resumable {
             bail!(
-                    "run {} was started with another config; changed: {}. Resuming may change only {}; to resume, put the run's values back{}; to start the run over with the new config, pass --force ({}); or use a new --run directory",
-                    path.display(),
-                    describe_changes(changes, checkpoint.as_ref().map(|c| &c.config), saved, path),
-                    RESUMABLE_FIELDS.join(", "),
-                    restoring_flags(changes),
-                    force_does(path)
-                );
+                "run {} was started with another config; changed: {}. Resuming may change only {}; to resume, put the run's values back{}; to start the run over with the new config, pass --force ({}); or use a new --run directory",
+                path.display(),
+                describe_changes(changes, checkpoint.as_ref().map(|c| &c.config), saved, path),
+                RESUMABLE_FIELDS.join(", "),
+                restoring_flags(changes),
+                force_does(path)
+            );
         }
         Ok(checkpoint)
     }
