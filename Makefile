@@ -49,10 +49,12 @@ test: $(TORCH_STAMP)
 	$(CARGO) test --release --workspace
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1 ci_
 	$(CARGO) test --release --test multiprocess -- --ignored --test-threads 1 ci_
+	$(CARGO) test --release --test remote -- --ignored --test-threads 1 ci_
 
 test-learning: $(TORCH_STAMP)
 	$(CARGO) test --release --test learning -- --ignored --test-threads 1
 	$(CARGO) test --release --test multiprocess -- --ignored --test-threads 1
+	$(CARGO) test --release --test remote -- --ignored --test-threads 1
 
 bench: $(TORCH_STAMP)
 	$(CARGO) bench --bench envs --bench learner --bench transport

@@ -2,11 +2,13 @@
 //!
 //! Transitions per second to the learner in batches of Hopper-size rows (11 obs, 3 act: 28
 //! floats), of 32 rows (`transitions_per_batch`'s default: what a run's actors send) and of
-//! 256, over three transports: iceoryx2 from 2 actor processes through the real
+//! 256, over four transports: iceoryx2 from 2 actor processes through the real
 //! `IpcActor`/`IpcLearner` (lossless, event wake-ups, rows lent straight from shared memory by
-//! `recv_lent`), the crossbeam in-process transport from 2 threads (`recv_lent`, the batch
-//! moved, not copied), and a Unix-domain-socket baseline from 2 processes (the kernel copies
-//! each batch into the learner's buffer, which `read_exact` fills in place). Groups:
+//! `recv_lent`), zenoh over loopback TCP from 2 remote actor processes through the real
+//! `ZenohActor`/`ZenohLearner` (every frame sealed and checked with the run key, rows decoded
+//! into the learner's buffer), the crossbeam in-process transport from 2 threads (`recv_lent`,
+//! the batch moved, not copied), and a Unix-domain-socket baseline from 2 processes (the kernel
+//! copies each batch into the learner's buffer, which `read_exact` fills in place). Groups:
 //! - `transport/read_11obs_3act`: the learner reads every value of every batch, validating it
 //!   with `RowCheck` (finite, actions in [−1, 1], flags 0 or 1), and keeps nothing: what the
 //!   transport itself delivers.
@@ -19,7 +21,7 @@
 //! - `transport/row_check_11obs_3act`: that validation alone, on a batch in the learner's cache.
 //! - After criterion: policy broadcast latency of a 1 MB weight vector (262,144 f32) to 4
 //!   subscriber processes, from before the learner writes the sample to after each subscriber
-//!   has copied it out, p50 and p99 over 200 broadcasts; then a cache line's round trip
+//!   has copied it out, p50 and p99 over 200 broadcasts, over iceoryx2 and over zenoh; then a cache line's round trip
 //!   between two cores, which tells which placement a VM's vCPUs had during the run.
 //!
 //! The actor processes are this bench binary re-run with `SQT_TRANSPORT_BENCH_CHILD` set.
@@ -38,6 +40,9 @@ use crossbeam::utils::CachePadded;
 use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
 use sqt_learner::{ReplayBuffer, RowCheck};
 use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
+use sqt_transport::remote::{
+    RunKey, ZenohActor, ZenohActorEndpoint, ZenohLearner, ZenohLearnerEndpoint, ZenohLink, KEY_FILE,
+};
 use sqt_transport::{in_process, ActorTransport, LearnerTransport, Lent, LentBatch};
 
 const ROWS: RowLayout = RowLayout {
@@ -183,6 +188,20 @@ fn child(role: &str) {
             // parent.
             while actor.send_transitions(LentBatch::from(&b)).is_ok() {}
         }
+        "zenoh" => {
+            let mut actor = zenoh_actor(&path, id).into_actor(ROWS);
+            let b = batch(id, batch_rows);
+            // Lossless like iceoryx2: a full learner buffer stops zenoh reading the link, and
+            // the put blocks. Killed by the parent.
+            while actor.send_transitions(LentBatch::from(&b)).is_ok() {}
+        }
+        "zenoh-policy" => {
+            let mut actor = zenoh_actor(&path, id).into_actor(RowLayout {
+                obs_dim: 1,
+                act_dim: 1,
+            });
+            time_broadcasts(&mut actor);
+        }
         "socket" => {
             let mut stream = UnixStream::connect(&path).unwrap();
             let mut message = socket_message(&batch(id, batch_rows).rows);
@@ -195,20 +214,71 @@ fn child(role: &str) {
                 act_dim: 1,
             };
             let mut actor = IpcActor::open(endpoint).unwrap();
-            let mut out = std::io::stdout().lock();
-            let mut next = 1;
-            while next <= BROADCASTS {
-                let Ok(p) = actor.wait_policy(next, Duration::from_secs(30)) else {
-                    break;
-                };
-                let copied = consume(&p.weights);
-                let now = unix_nanos();
-                writeln!(out, "{} {copied}", now.saturating_sub(p.learner_step)).unwrap();
-                next = p.version + 1;
-            }
+            time_broadcasts(&mut actor);
         }
         other => panic!("unknown bench child role {other}"),
     }
+}
+
+/// Prints, for every broadcast `actor` takes, the nanoseconds since the learner stamped it.
+fn time_broadcasts(actor: &mut impl ActorTransport) {
+    let mut out = std::io::stdout().lock();
+    let mut next = 1;
+    while next <= BROADCASTS {
+        let Ok(p) = actor.wait_policy(next, Duration::from_secs(30)) else {
+            break;
+        };
+        let copied = consume(&p.weights);
+        let now = unix_nanos();
+        writeln!(out, "{} {copied}", now.saturating_sub(p.learner_step)).unwrap();
+        next = p.version + 1;
+    }
+}
+
+/// A zenoh bench run in `dir`: its loopback endpoint (in `endpoint.txt`) and run key.
+fn zenoh_run(dir: &Path) -> (String, RunKey) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    std::fs::write(dir.join("endpoint.txt"), &endpoint).unwrap();
+    (
+        endpoint,
+        RunKey::read_or_create(&dir.join(KEY_FILE)).unwrap(),
+    )
+}
+
+fn zenoh_learner(dir: &Path, num_actors: usize, rows: RowLayout) -> ZenohLearner {
+    let (endpoint, key) = zenoh_run(dir);
+    ZenohLearner::open(ZenohLearnerEndpoint {
+        link: ZenohLink {
+            endpoints: vec![endpoint],
+            config_file: None,
+        },
+        key,
+        num_actors,
+        rows,
+        config_text: String::new(),
+    })
+    .unwrap()
+}
+
+/// A remote actor of the zenoh bench run in `dir`, admitted.
+fn zenoh_actor(dir: &Path, id: u32) -> sqt_transport::remote::Admission {
+    let endpoint = std::fs::read_to_string(dir.join("endpoint.txt")).unwrap();
+    ZenohActor::join(ZenohActorEndpoint {
+        link: ZenohLink {
+            endpoints: vec![endpoint],
+            config_file: None,
+        },
+        key: RunKey::read(&dir.join(KEY_FILE)).unwrap(),
+        actor_id: id,
+        incarnation: 0,
+        peer_timeout: Duration::from_secs(30),
+    })
+    .unwrap()
 }
 
 fn unix_nanos() -> u64 {
@@ -263,6 +333,29 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
     }
     drop(learner);
     domain.remove_all();
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // zenoh: 2 remote actor processes -> this process over loopback TCP. Their joins are
+    // answered inside `recv_lent`, during criterion's warm-up.
+    let dir = domain_dir(&format!("zenoh-{sink:?}-{batch_rows}"));
+    let mut learner = zenoh_learner(&dir, 2, ROWS);
+    let mut children: Vec<Child> = (0..2)
+        .map(|actor| spawn_child(&format!("zenoh:{actor}:{batch_rows}:{}", dir.display())))
+        .collect();
+    group.bench_function(id("zenoh_tcp_2_processes"), |b| {
+        b.iter(|| loop {
+            match learner.recv_lent(Duration::from_secs(30)).unwrap() {
+                Some(Lent::Transitions(t)) => break Sink::take(&check, &mut stored, t.rows),
+                Some(_) => {}
+                None => panic!("no batch from the remote actor processes"),
+            }
+        })
+    });
+    for mut c in children.drain(..) {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    drop(learner);
     let _ = std::fs::remove_dir_all(&dir);
 
     // crossbeam: 2 actor threads -> this thread, each iteration batch sent then taken.
@@ -425,11 +518,12 @@ fn core_round_trip() {
     );
 }
 
-/// 1 MB policy broadcasts to 4 subscriber processes; prints p50 and p99.
+/// 1 MB policy broadcasts to 4 subscriber processes over iceoryx2 and over zenoh; prints p50
+/// and p99 of each.
 fn policy_latency() {
     let dir = domain_dir("policy");
     let domain = IpcDomain::for_run_dir(&dir).unwrap();
-    let mut learner = IpcLearner::open(LearnerEndpoint {
+    let learner = IpcLearner::open(LearnerEndpoint {
         domain: domain.clone(),
         num_actors: 4,
         rows: RowLayout {
@@ -439,8 +533,24 @@ fn policy_latency() {
         policy_params: POLICY_FLOATS,
     })
     .unwrap();
+    broadcasts("iceoryx2", learner, "policy", &dir);
+    domain.remove_all();
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let dir = domain_dir("zenoh-policy");
+    let rows = RowLayout {
+        obs_dim: 1,
+        act_dim: 1,
+    };
+    let learner = zenoh_learner(&dir, 4, rows);
+    broadcasts("zenoh_tcp", learner, "zenoh-policy", &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Times [`BROADCASTS`] policies from `learner` to 4 children of `role` in `dir`.
+fn broadcasts(transport: &str, mut learner: impl LearnerTransport, role: &str, dir: &Path) {
     let weights = std::sync::Arc::new(vec![0.25f32; POLICY_FLOATS]);
-    let publish = |learner: &mut IpcLearner, version: u64| {
+    let publish = |learner: &mut dyn LearnerTransport, version: u64| {
         learner.publish_policy(PolicyMessage {
             version,
             learner_step: unix_nanos(),
@@ -451,10 +561,10 @@ fn policy_latency() {
     };
     publish(&mut learner, 0);
     let mut children: Vec<Child> = (0..4)
-        .map(|id| spawn_child(&format!("policy:{id}:1:{}", dir.display())))
+        .map(|id| spawn_child(&format!("{role}:{id}:1:{}", dir.display())))
         .collect();
-    // Let every subscriber connect and take version 0.
-    let settle = Instant::now() + Duration::from_secs(2);
+    // Let every subscriber connect (and join) and take version 0.
+    let settle = Instant::now() + Duration::from_secs(3);
     while Instant::now() < settle {
         let _ = learner.try_recv();
         std::thread::sleep(Duration::from_millis(10));
@@ -478,12 +588,10 @@ fn policy_latency() {
         let _ = c.wait();
     }
     drop(learner);
-    domain.remove_all();
-    let _ = std::fs::remove_dir_all(&dir);
     latencies.sort_unstable();
     let pct = |p: f64| latencies[((latencies.len() - 1) as f64 * p).round() as usize] as f64 / 1e3;
     println!(
-        "transport/policy_broadcast_1MB_4_subscribers: {} deliveries, p50 {:.1} µs, p99 {:.1} µs",
+        "transport/policy_broadcast_1MB_4_subscribers/{transport}: {} deliveries, p50 {:.1} µs, p99 {:.1} µs",
         latencies.len(),
         pct(0.5),
         pct(0.99)

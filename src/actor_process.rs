@@ -1,15 +1,17 @@
 //! `sqt-actor`: wait for the run's config, join its iceoryx2 services as actor K, and act
-//! until the learner says stop (or disappears).
+//! until the learner says stop (or disappears); or, with `--connect`, join a learner on another
+//! machine over zenoh, act, and rejoin when the link to it breaks.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use sqt_actor::{run_actor, ActorSettings};
+use sqt_actor::{run_actor, ActorError, ActorSettings, ActorStats};
 use sqt_common::{RowLayout, RunConfig};
 use sqt_envs::make_env;
 use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain};
-use sqt_transport::seconds;
+use sqt_transport::remote::{RemoteOpenError, RunKey, ZenohActor, ZenohActorEndpoint, ZenohLink};
+use sqt_transport::{seconds, TransportError};
 
 use crate::cli::ActorArgs;
 
@@ -19,7 +21,16 @@ use crate::cli::ActorArgs;
 /// No config within the deadline, a bad id or env, no learner within the peer timeout, a
 /// learner that went away, or a policy that does not fit this actor's env.
 pub fn run(args: &ActorArgs) -> Result<()> {
-    let mut config = wait_for_config(&args.run, Duration::from_secs_f64(args.config_timeout_s))?;
+    match (&args.connect, &args.run) {
+        (Some(endpoint), _) => run_remote(args, endpoint),
+        (None, Some(run)) => run_local(args, run),
+        (None, None) => bail!("give the run directory (`--run DIR`) or a learner to join (`--connect tcp/HOST:PORT --key-file run.key`)"),
+    }
+}
+
+/// A local actor: the run's config from its directory, iceoryx2 to the learner.
+fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
+    let mut config = wait_for_config(run, Duration::from_secs_f64(args.config_timeout_s))?;
     if let Some(env) = &args.env {
         config.env.clone_from(env);
     }
@@ -27,7 +38,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         bail!(
             "actor id {} is out of range: run {} is configured for {} actor(s) (ids 0 to {})",
             args.id,
-            args.run.display(),
+            run.display(),
             config.actors,
             config.actors - 1
         );
@@ -38,8 +49,8 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         first_env_step: args.first_env_step,
         ..ActorSettings::from_config(&config, &spec, args.id, args.restart)
     };
-    let domain = IpcDomain::for_run_dir(&args.run)
-        .with_context(|| format!("resolving run directory {}", args.run.display()))?;
+    let domain = IpcDomain::for_run_dir(run)
+        .with_context(|| format!("resolving run directory {}", run.display()))?;
     let mut transport = IpcActor::open(ActorEndpoint {
         domain,
         num_actors: config.actors,
@@ -58,22 +69,102 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         spec.name,
         args.restart,
         seconds(settings.peer_timeout),
-        args.run.display()
+        run.display()
     );
     let result = run_actor(&mut transport, &settings);
     // Keep the ports alive a moment so the last batch and report (a failure report too) reach
     // the learner: a publisher that exits right after sending can lose the sample.
     std::thread::sleep(Duration::from_millis(300));
+    stopped(args.id, result)
+}
+
+/// A remote actor: admitted by the learner at `endpoint` under the run key, which sends it
+/// the run's config. When the link breaks (or the learner restarts), it joins again as its
+/// next incarnation, with fresh seeds, for up to the run's `peer_timeout_s`; a learner that
+/// stays away ends it with the same message as a local actor's.
+fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
+    let key_file = args
+        .key_file
+        .as_deref()
+        .ok_or_else(|| anyhow!("--connect needs --key-file: the `run.key` of the learner's run directory, copied to this machine"))?;
+    let key = RunKey::read(key_file)?;
+    let link = ZenohLink {
+        endpoints: vec![endpoint.to_owned()],
+        config_file: args.zenoh_config.clone(),
+    };
+    let mut incarnation = args.restart;
+    let mut wait = Duration::from_secs_f64(args.config_timeout_s);
+    loop {
+        let admission = ZenohActor::join(ZenohActorEndpoint {
+            link: link.clone(),
+            key: key.clone(),
+            actor_id: args.id,
+            incarnation,
+            peer_timeout: wait,
+        })
+        .map_err(|e| match e {
+            RemoteOpenError::NoLearner { .. } | RemoteOpenError::Session { .. }
+                if incarnation > args.restart =>
+            {
+                anyhow!(
+                "the link to the learner at {endpoint} broke and it did not take the actor back within {}: {e}",
+                    seconds(wait)
+                )
+            }
+            e => e.into(),
+        })?;
+        let mut config = RunConfig::from_toml_str(&admission.config_text).map_err(|e| {
+            anyhow!("the learner at {endpoint} sent a config this sqt cannot read: {e}")
+        })?;
+        if let Some(env) = &args.env {
+            config.env.clone_from(env);
+        }
+        let spec = make_env(&config.env, config.physics)?.spec().clone();
+        let settings = ActorSettings {
+            first_episode: args.first_episode,
+            first_env_step: args.first_env_step,
+            ..ActorSettings::from_config(&config, &spec, args.id, incarnation)
+        };
+        let mut transport = admission.into_actor(RowLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        });
+        eprintln!(
+            "sqt-actor {}: {} (restart {incarnation}), joined the learner at {endpoint} as a remote actor",
+            args.id, spec.name
+        );
+        let result = run_actor(&mut transport, &settings);
+        std::thread::sleep(Duration::from_millis(300));
+        match result {
+            Err(ActorError::Transport {
+                source: TransportError::PeerGone { .. },
+                ..
+            }) => {
+                wait = settings.peer_timeout;
+                incarnation += 1;
+                eprintln!(
+                    "sqt-actor {}: lost the learner at {endpoint}; joining again as restart {incarnation} for up to {}",
+                    args.id,
+                    seconds(wait)
+                );
+            }
+            result => return stopped(args.id, result),
+        }
+    }
+}
+
+/// The actor's last word: its counts, or its error without the `actor K:` its line starts with.
+fn stopped(actor_id: u32, result: Result<ActorStats, ActorError>) -> Result<()> {
     // The message already holds its cause's text (as a chain it would say it twice), and
     // `sqt-actor K:` starts the line already.
     let stats = result.map_err(|e| {
         let text = e.to_string();
-        let prefix = format!("actor {}: ", args.id);
+        let prefix = format!("actor {actor_id}: ");
         anyhow!("{}", text.strip_prefix(&prefix).unwrap_or(&text))
     })?;
     eprintln!(
-        "sqt-actor {}: stopped by the learner after {} env steps, {} episodes, {} evaluations",
-        args.id, stats.env_steps, stats.episodes, stats.evaluations
+        "sqt-actor {actor_id}: stopped by the learner after {} env steps, {} episodes, {} evaluations",
+        stats.env_steps, stats.episodes, stats.evaluations
     );
     Ok(())
 }

@@ -248,19 +248,34 @@ pub struct LearnerArgs {
     /// TOML file with config fields (only when the run directory has no `config.toml` yet).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Config fields (only when the run directory has no `config.toml` yet).
+    /// Config fields (only when the run directory has no `config.toml` yet). `--listen
+    /// ENDPOINT` also serves remote actors over zenoh.
     #[command(flatten)]
     pub overrides: RunConfigOverrides,
+    /// zenoh configuration file (JSON5) for the `listen` endpoint: TLS certificates, lease.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 /// `sqt-actor`: one actor process of a multi-process run.
 #[derive(Debug, Parser)]
 #[command(name = "sqt-actor", version, about, long_about = None)]
 pub struct ActorArgs {
-    /// Run directory; the actor waits for its `config.toml` (written by `sqt train` or
-    /// `sqt-learner`).
+    /// Run directory of a local actor; it waits for its `config.toml` (written by `sqt train`
+    /// or `sqt-learner`). Not with `--connect`.
+    #[arg(long, required_unless_present = "connect", conflicts_with = "connect")]
+    pub run: Option<PathBuf>,
+    /// zenoh endpoint of a learner on another machine (`sqt-learner --listen`), e.g.
+    /// `tcp/HOST:7447`: the actor joins it as a remote actor and gets the run's config from
+    /// it.
+    #[arg(long, requires = "key_file")]
+    pub connect: Option<String>,
+    /// The run key of the learner's run directory (`run.key`, copied here), with `--connect`.
     #[arg(long)]
-    pub run: PathBuf,
+    pub key_file: Option<PathBuf>,
+    /// zenoh configuration file (JSON5) for `--connect`: TLS certificates, lease.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
     /// Actor id, from 0 to the config's `actors` − 1; actor 0 also runs the evaluations.
     #[arg(long)]
     pub id: u32,
@@ -271,7 +286,8 @@ pub struct ActorArgs {
     /// refused when it receives the first policy).
     #[arg(long)]
     pub env: Option<String>,
-    /// Seconds to wait for the run's `config.toml` to appear.
+    /// Seconds to wait for the run's `config.toml` to appear (or, with `--connect`, for the
+    /// learner to admit the actor).
     #[arg(long, default_value_t = 60.0)]
     pub config_timeout_s: f64,
     /// Number of this actor's first episode (a resumed run's episodes so far).

@@ -1,5 +1,6 @@
 //! `sqt-learner`: load or write the run's config, serve the run's iceoryx2 services as its
-//! learner, train, and write the summary like a single-process run.
+//! learner (and, with `listen`, remote actors over zenoh), train, and write the summary like a
+//! single-process run.
 
 use std::fs;
 
@@ -7,11 +8,19 @@ use anyhow::{bail, Context, Result};
 use sqt_common::{RowLayout, RunConfig};
 use sqt_learner::{latest_checkpoint, CheckpointLoadError, ResumePoint};
 use sqt_transport::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
+use sqt_transport::remote::{
+    RemoteCensus, RunKey, ZenohLearner, ZenohLearnerEndpoint, ZenohLink, KEY_FILE,
+};
+use sqt_transport::LocalAndRemote;
 
 use crate::cli::LearnerArgs;
 use crate::learner_session::LearnerSession;
 use crate::run_dir::RunDir;
+use crate::summary::{RemoteSummary, RunSummary};
 use crate::train::{build_learner_agent, resolve, stopped_by_signal_error};
+
+/// How long a finished learner waits for its remote actors to leave.
+const REMOTE_DEPARTURES: std::time::Duration = std::time::Duration::from_secs(3);
 
 /// Runs the learner process.
 ///
@@ -52,15 +61,38 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     let layout = agent.policy_layout();
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;
-    let mut transport = IpcLearner::open(LearnerEndpoint {
+    let rows = RowLayout {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+    };
+    let local = IpcLearner::open(LearnerEndpoint {
         domain,
         num_actors: config.actors,
-        rows: RowLayout {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-        },
+        rows,
         policy_params: layout.num_params(),
     })?;
+    let remote = if config.listen.is_empty() {
+        None
+    } else {
+        let key_path = args.run.join(KEY_FILE);
+        let key = RunKey::read_or_create(&key_path)?;
+        let zenoh = ZenohLearner::open(ZenohLearnerEndpoint {
+            link: ZenohLink {
+                endpoints: vec![config.listen.clone()],
+                config_file: args.zenoh_config.clone(),
+            },
+            key,
+            num_actors: config.actors,
+            rows,
+            config_text: config.to_toml(),
+        })?;
+        println!(
+            "sqt-learner: serving remote actors at {}: on their machines, `sqt-actor --connect tcp/THIS_HOST:PORT --key-file run.key --id K` with a copy of {}",
+            config.listen,
+            key_path.display()
+        );
+        Some(zenoh)
+    };
     println!(
         "sqt-learner: {} on {}, serving {} actor(s) for run {}",
         config.algo,
@@ -99,10 +131,37 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     // The supervisor's SIGTERM (or a Ctrl-C of a learner started by hand) stops the run at the
     // next safe point with a final checkpoint and summary.
     let mut session = LearnerSession::new(&run, &config, &spec, agent, first_env_steps, false)?;
-    let outcome = session.run(&mut transport)?;
-    session.finish(&outcome)?;
+    let outcome = match remote {
+        None => {
+            let mut transport = local;
+            let outcome = session.run(&mut transport)?;
+            session.finish(&outcome)?;
+            outcome
+        }
+        Some(remote) => {
+            let mut transport = LocalAndRemote::new(local, remote);
+            let outcome = session.run(&mut transport)?;
+            session.finish(&outcome)?;
+            // The Stop commands travel over TCP: keep the session until the remote actors
+            // have taken them and left.
+            transport.wait_remote_departures(REMOTE_DEPARTURES);
+            record_remote(&args.run, transport.census())?;
+            outcome
+        }
+    };
     // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
     // exits right after sending can lose the sample).
     std::thread::sleep(std::time::Duration::from_millis(200));
     stopped_by_signal_error(&args.run, &outcome)
+}
+
+/// Adds who joined over zenoh to the learner's summary.json.
+fn record_remote(run_dir: &std::path::Path, census: &RemoteCensus) -> Result<()> {
+    RunSummary::amend(run_dir, |summary| {
+        summary.remote = Some(RemoteSummary {
+            actors: census.joined.iter().copied().collect(),
+            refused_joins: census.refused_joins,
+            refused_messages: census.refused_messages,
+        });
+    })
 }

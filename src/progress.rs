@@ -107,6 +107,11 @@ impl ProgressPrinter {
             LearnerEvent::Rejected { actor_id, reason } => {
                 eprintln!("warning: rejected a batch from actor {actor_id}: {reason}")
             }
+            LearnerEvent::Refused { actor_id, reason } => {
+                eprintln!(
+                    "warning: refused a remote peer claiming to be actor {actor_id}: {reason}"
+                )
+            }
             LearnerEvent::ActorFailed { actor_id, message } => {
                 eprintln!("warning: actor {actor_id} failed: {message}")
             }

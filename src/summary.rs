@@ -98,6 +98,18 @@ impl From<&EvaluationReport> for EvaluationSummary {
     }
 }
 
+/// The remote actors of a run served by `sqt-learner --listen`, as its last learner process
+/// counted them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RemoteSummary {
+    /// Actor ids that joined over zenoh.
+    pub actors: Vec<u32>,
+    /// Joins refused (a wrong key, another sqt version, an id out of range or taken).
+    pub refused_joins: u64,
+    /// Messages dropped unread (a code that does not check, a replay, a sender not in the run).
+    pub refused_messages: u64,
+}
+
 /// The learner's policy lag: how many versions behind the newest the policy that acted a
 /// batch was.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -185,6 +197,9 @@ pub struct RunSummary {
     /// Restarts per actor (multi-process runs; written by the supervisor).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actor_restarts: Option<Vec<u64>>,
+    /// Actors that joined over zenoh (runs of `sqt-learner --listen`; written by it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteSummary>,
     /// Env step from which the learner trained.
     pub training_from_step: Option<u64>,
     /// Samples drawn per inserted transition, measured.
@@ -282,6 +297,22 @@ impl RunSummary {
     pub fn write(&self, path: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).expect("a summary serialises to JSON");
         fs::File::create(path).and_then(|mut file| writeln!(file, "{text}"))
+    }
+
+    /// Reads the summary of run directory `run_dir`, lets `change` add to it what another
+    /// process knows (the supervisor its restarts, a listening learner its remote actors) and
+    /// writes it back.
+    ///
+    /// # Errors
+    /// The summary cannot be read or written.
+    pub fn amend(run_dir: &Path, change: impl FnOnce(&mut RunSummary)) -> anyhow::Result<()> {
+        use anyhow::Context as _;
+        let path = run_dir.join(crate::run_dir::SUMMARY_FILE);
+        let mut summary = Self::read(&path).context("reading the learner's summary.json")?;
+        change(&mut summary);
+        summary
+            .write(&path)
+            .with_context(|| format!("writing {}", path.display()))
     }
 
     /// Whether the run ran its `steps` (or stopped early at its return threshold), rather

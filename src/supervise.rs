@@ -279,10 +279,7 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
 
 /// Adds the restart counts to the learner's summary.json.
 fn record_restarts(run_dir: &Path, restarts: &[u64]) -> Result<()> {
-    let path = run_dir.join(SUMMARY_FILE);
-    let mut summary = RunSummary::read(&path).context("reading the learner's summary.json")?;
-    summary.actor_restarts = Some(restarts.to_vec());
-    summary
-        .write(&path)
-        .with_context(|| format!("writing {}", path.display()))
+    RunSummary::amend(run_dir, |summary| {
+        summary.actor_restarts = Some(restarts.to_vec());
+    })
 }

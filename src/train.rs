@@ -30,7 +30,15 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         overrides: &args.overrides,
         force: args.force,
     };
-    let (config, run) = RunDir::open_for_training(&request, |config| resolve(config).map(drop))?;
+    let (config, run) = RunDir::open_for_training(&request, |config| {
+        if !config.listen.is_empty() {
+            bail!(
+                "`listen` ({}) is for `sqt-learner --run DIR --listen ENDPOINT`, which serves remote actors beside the local ones you start; `sqt train` starts every actor of its run itself",
+                config.listen
+            );
+        }
+        resolve(config).map(drop)
+    })?;
     let spec = make_env(&config.env, config.physics)?.spec().clone();
     println!(
         "sqt train: {} on {} (obs {}, act {}), seed {}, {} env steps{}, {}, run dir {}",
@@ -338,6 +346,7 @@ pub(crate) fn write_results(
         actor_failures: outcome.actor_failures,
         // The supervisor adds them, once its actors have stopped.
         actor_restarts: None,
+        remote: None,
         training_from_step: outcome.train_from,
         measured_utd: outcome.measured_utd(),
         target_utd: config.samples_per_insert / config.batch_size as f64,

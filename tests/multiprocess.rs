@@ -4,16 +4,16 @@
 
 mod util;
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use sqt_common::{BatchHeader, RowLayout};
 use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain};
 use sqt_transport::{ActorTransport, LentBatch};
-use util::{fresh_dir, sqt_ok, summary, wait_exit};
+use util::{
+    drain, env_steps_seen, fresh_dir, kill9, lines, spawn, sqt_ok, summary, wait_exit, wait_line,
+};
 
 /// Small, fast runs: a narrow network, short evaluations.
 const TINY: &[&str] = &[
@@ -24,66 +24,6 @@ const TINY: &[&str] = &[
     "--peer-timeout-s",
     "20",
 ];
-
-fn spawn(exe: &str, args: &[&str]) -> Child {
-    Command::new(exe)
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("binary starts")
-}
-
-/// Collects a child's stdout and stderr lines (both) on a channel.
-fn lines(child: &mut Child) -> mpsc::Receiver<String> {
-    let (tx, rx) = mpsc::channel();
-    let out = child.stdout.take().unwrap();
-    let err = child.stderr.take().unwrap();
-    let tx2 = tx.clone();
-    std::thread::spawn(move || {
-        for line in BufReader::new(out).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    std::thread::spawn(move || {
-        for line in BufReader::new(err).lines().map_while(Result::ok) {
-            let _ = tx2.send(line);
-        }
-    });
-    rx
-}
-
-/// Reads lines until one satisfies `pred` (returned) or `timeout` passes (panics with all seen).
-fn wait_line(
-    rx: &mpsc::Receiver<String>,
-    seen: &mut Vec<String>,
-    timeout: Duration,
-    pred: impl Fn(&str) -> bool,
-) -> String {
-    let deadline = Instant::now() + timeout;
-    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
-        match rx.recv_timeout(left) {
-            Ok(line) => {
-                seen.push(line.clone());
-                if pred(&line) {
-                    return line;
-                }
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => break,
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        }
-    }
-    panic!(
-        "no matching line within {timeout:?}; output so far:\n{}",
-        seen.join("\n")
-    );
-}
-
-fn drain(rx: &mpsc::Receiver<String>, seen: &mut Vec<String>) {
-    while let Ok(line) = rx.recv_timeout(Duration::from_millis(200)) {
-        seen.push(line);
-    }
-}
 
 /// The child processes of `pid` whose command line contains `name`.
 fn children_named(pid: u32, name: &str) -> Vec<u32> {
@@ -109,27 +49,6 @@ fn children_named(pid: u32, name: &str) -> Vec<u32> {
         }
     }
     found
-}
-
-fn kill9(pid: u32) {
-    let status = Command::new("kill")
-        .args(["-9", &pid.to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
-}
-
-/// Env steps of the progress and evaluation lines, in order.
-fn env_steps_seen(lines: &[String]) -> Vec<u64> {
-    lines
-        .iter()
-        .filter_map(|l| {
-            let rest = l.strip_prefix('[')?;
-            let (n, tail) = rest.split_once(" env steps")?;
-            tail.starts_with(" |").then_some(())?;
-            n.trim().parse().ok()
-        })
-        .collect()
 }
 
 fn no_shm_left(run: &Path) {

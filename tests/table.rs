@@ -70,6 +70,7 @@ fn write_run(dir: &Path, config: &RunConfig, evals: &[Eval]) -> PathBuf {
         actors: 1,
         actor_failures: 0,
         actor_restarts: None,
+        remote: None,
         training_from_step: Some(1000),
         measured_utd: Some(1.0),
         target_utd: 1.0,

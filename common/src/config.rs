@@ -281,6 +281,9 @@ run_config! {
     /// Seconds any process waits for a peer before giving up with an error (default 60).
     #[check(peer_timeout_s > 0.0 && peer_timeout_s.is_finite(), POSITIVE)]
     peer_timeout_s: f64 = 60.0;
+    /// zenoh endpoint where `sqt-learner` also serves remote actors (`sqt-actor --connect`),
+    /// e.g. `tcp/0.0.0.0:7447`; empty: local actors only (default empty).
+    listen: String = String::new();
 }
 
 /// A configuration that cannot run.

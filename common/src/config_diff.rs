@@ -12,6 +12,7 @@ pub const RESUMABLE_FIELDS: &[&str] = &[
     "save_replay",
     "record",
     "peer_timeout_s",
+    "listen",
 ];
 
 /// One field whose value differs.

@@ -410,6 +410,7 @@ impl RunRecorder {
             LearnerEvent::Evaluation(e) => self.recorder.evaluation(e),
             LearnerEvent::EvaluatedPolicy { weights, .. } => self.rollout(weights),
             LearnerEvent::Rejected { .. }
+            | LearnerEvent::Refused { .. }
             | LearnerEvent::Checkpoint { .. }
             | LearnerEvent::Joined { .. }
             | LearnerEvent::Left { .. }

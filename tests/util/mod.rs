@@ -2,9 +2,11 @@
 //! `sqt` binary, as ripgrep's `tests/util.rs` does.
 #![allow(dead_code)]
 
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Output};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 /// Training flags of the small runs most tests make: narrow networks, small batches, one
@@ -98,4 +100,85 @@ pub fn wait_exit(child: &mut Child, timeout: Duration, what: &str) -> ExitStatus
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+pub fn spawn(exe: &str, args: &[&str]) -> Child {
+    Command::new(exe)
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("binary starts")
+}
+
+/// Collects a child's stdout and stderr lines (both) on a channel.
+pub fn lines(child: &mut Child) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    let out = child.stdout.take().unwrap();
+    let err = child.stderr.take().unwrap();
+    let tx2 = tx.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    std::thread::spawn(move || {
+        for line in BufReader::new(err).lines().map_while(Result::ok) {
+            let _ = tx2.send(line);
+        }
+    });
+    rx
+}
+
+/// Reads lines until one satisfies `pred` (returned) or `timeout` passes (panics with all seen).
+pub fn wait_line(
+    rx: &mpsc::Receiver<String>,
+    seen: &mut Vec<String>,
+    timeout: Duration,
+    pred: impl Fn(&str) -> bool,
+) -> String {
+    let deadline = Instant::now() + timeout;
+    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        match rx.recv_timeout(left) {
+            Ok(line) => {
+                seen.push(line.clone());
+                if pred(&line) {
+                    return line;
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => break,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    panic!(
+        "no matching line within {timeout:?}; output so far:\n{}",
+        seen.join("\n")
+    );
+}
+
+pub fn drain(rx: &mpsc::Receiver<String>, seen: &mut Vec<String>) {
+    while let Ok(line) = rx.recv_timeout(Duration::from_millis(200)) {
+        seen.push(line);
+    }
+}
+
+pub fn kill9(pid: u32) {
+    let status = Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+/// Env steps of the progress and evaluation lines, in order.
+pub fn env_steps_seen(lines: &[String]) -> Vec<u64> {
+    lines
+        .iter()
+        .filter_map(|l| {
+            let rest = l.strip_prefix('[')?;
+            let (n, tail) = rest.split_once(" env steps")?;
+            tail.starts_with(" |").then_some(())?;
+            n.trim().parse().ok()
+        })
+        .collect()
 }

@@ -1,5 +1,6 @@
 //! What every transport must do, written once against the two traits and run for each
-//! implementation ([`conformance_tests!`]): in `in_process.rs`'s tests and in `ipc/tests.rs`. A behaviour only one transport has (iceoryx2's late joiners, dead-process
+//! implementation ([`conformance_tests!`]): in `in_process.rs`'s tests, in `ipc/tests.rs` and in
+//! `remote/tests.rs`. A behaviour only one transport has (iceoryx2's late joiners, dead-process
 //! census, row-shape refusals) is tested next to that transport instead.
 
 use std::sync::Arc;
@@ -92,9 +93,10 @@ pub(crate) fn commands_arrive_in_order<P: Pair>(p: &P) {
     for c in sent {
         learner.send_control(1, c).unwrap();
     }
-    assert_eq!(actor.recv_control(Duration::from_secs(5)).unwrap(), sent[0]);
-    for c in &sent[1..] {
-        assert_eq!(actor.try_recv_control().unwrap(), Some(*c));
+    // Each waited for: over a network the later ones may still be on their way when the
+    // first arrives.
+    for c in sent {
+        assert_eq!(actor.recv_control(Duration::from_secs(5)).unwrap(), c);
     }
     assert_eq!(actor.try_recv_control().unwrap(), None);
     assert!(learner.send_control(ACTORS as u32, Control::Stop).is_err());

@@ -31,6 +31,28 @@ pub enum TransportError {
     },
 }
 
+impl TransportError {
+    /// The learner is gone.
+    pub fn learner_gone() -> Self {
+        TransportError::PeerGone {
+            peer: "learner".to_owned(),
+        }
+    }
+
+    /// An actor's wait for policy weights ran out: for its first ones if `had_one` is false.
+    pub fn no_policy_within(had_one: bool, waited: Duration) -> Self {
+        TransportError::Timeout {
+            what: if had_one {
+                "newer policy weights"
+            } else {
+                "the first policy weights"
+            },
+            peer: "learner".into(),
+            waited,
+        }
+    }
+}
+
 /// A duration as a wait's message says it: `3 s`, `0.25 s`, `1.5 s`.
 pub fn seconds(d: Duration) -> String {
     let s = d.as_secs_f64();

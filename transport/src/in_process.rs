@@ -73,12 +73,6 @@ pub fn in_process(num_actors: usize) -> (InProcessLearner, Vec<InProcessActor>) 
     )
 }
 
-fn learner_gone() -> TransportError {
-    TransportError::PeerGone {
-        peer: "learner".to_owned(),
-    }
-}
-
 fn actors_gone() -> TransportError {
     TransportError::PeerGone {
         peer: "actors (all of them)".to_owned(),
@@ -165,13 +159,13 @@ impl ActorTransport for InProcessActor {
     fn send_transitions(&mut self, batch: LentBatch<'_>) -> Result<(), TransportError> {
         self.outgoing
             .send(Lent::Transitions(batch).into_owned())
-            .map_err(|_| learner_gone())
+            .map_err(|_| TransportError::learner_gone())
     }
 
     fn send_report(&mut self, report: ActorReport) -> Result<(), TransportError> {
         self.outgoing
             .send(Incoming::Report(report))
-            .map_err(|_| learner_gone())
+            .map_err(|_| TransportError::learner_gone())
     }
 
     fn latest_policy(
@@ -182,7 +176,7 @@ impl ActorTransport for InProcessActor {
         match &state.latest {
             Some(p) if newer_than.is_none_or(|v| p.version > v) => Ok(Some(p.clone())),
             Some(_) => Ok(None),
-            None if state.learner_gone => Err(learner_gone()),
+            None if state.learner_gone => Err(TransportError::learner_gone()),
             None => Ok(None),
         }
     }
@@ -199,15 +193,14 @@ impl ActorTransport for InProcessActor {
                 return Ok(p.clone());
             }
             if state.learner_gone {
-                return Err(learner_gone());
+                return Err(TransportError::learner_gone());
             }
             let now = Instant::now();
             if now >= deadline {
-                return Err(TransportError::Timeout {
-                    what: "policy weights",
-                    peer: "learner".into(),
-                    waited: timeout,
-                });
+                return Err(TransportError::no_policy_within(
+                    state.latest.is_some(),
+                    timeout,
+                ));
             }
             state = self
                 .policy
@@ -225,7 +218,7 @@ impl ActorTransport for InProcessActor {
                 peer: "learner".into(),
                 waited: timeout,
             },
-            RecvTimeoutError::Disconnected => learner_gone(),
+            RecvTimeoutError::Disconnected => TransportError::learner_gone(),
         })
     }
 
@@ -233,7 +226,7 @@ impl ActorTransport for InProcessActor {
         match self.control.try_recv() {
             Ok(c) => Ok(Some(c)),
             Err(TryRecvError::Empty) => Ok(None),
-            Err(TryRecvError::Disconnected) => Err(learner_gone()),
+            Err(TryRecvError::Disconnected) => Err(TransportError::learner_gone()),
         }
     }
 }

@@ -24,6 +24,15 @@ pub enum Incoming {
         /// The actor.
         actor_id: u32,
     },
+    /// A remote peer's join or message was refused before anything in it was read: its code
+    /// does not check under the run key, or it was replayed. Nothing of it is stored; the
+    /// learner logs and counts it.
+    Refused {
+        /// The actor id it claims (`u32::MAX` if it names none).
+        actor_id: u32,
+        /// Why it was refused.
+        reason: String,
+    },
     /// A message that could not be read as a batch (wrong length, another row format); it is
     /// dropped and counted like a batch that fails validation.
     Malformed {

@@ -47,6 +47,13 @@ pub enum LearnerEvent<'a> {
         /// Why.
         reason: &'a str,
     },
+    /// A remote peer's join or message was refused unread (a wrong run key, a replay).
+    Refused {
+        /// The actor id it claims.
+        actor_id: u32,
+        /// Why.
+        reason: &'a str,
+    },
     /// An actor (re)joined the run.
     Joined {
         /// The actor.

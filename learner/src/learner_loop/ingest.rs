@@ -27,7 +27,7 @@ pub(super) enum Taken {
 }
 
 impl Learner<'_> {
-    /// Transport-level messages: joins and unreadable batches. Returns the message back if it
+    /// Transport-level messages: joins, departures, refused and unreadable batches. Returns the message back if it
     /// is a batch or a report.
     pub(super) fn transport_message<T: LearnerTransport>(
         &mut self,
@@ -60,6 +60,14 @@ impl Learner<'_> {
                     *a = ActorCredits::default();
                     on_event(&LearnerEvent::Left { actor_id });
                 }
+                Ok(None)
+            }
+            // Nothing of it was read, so no credits were used: the transport counts it.
+            Incoming::Refused { actor_id, reason } => {
+                on_event(&LearnerEvent::Refused {
+                    actor_id,
+                    reason: &reason,
+                });
                 Ok(None)
             }
             Incoming::Malformed {

@@ -122,12 +122,6 @@ impl IpcActor {
         })
     }
 
-    fn learner_gone() -> TransportError {
-        TransportError::PeerGone {
-            peer: "learner".to_owned(),
-        }
-    }
-
     /// Whether the learner's policy publisher still exists, after removing dead nodes (a
     /// learner killed with `kill -9` keeps counting as a publisher until someone cleans up).
     /// A learner counts as gone once its publisher was seen, by this check or through a
@@ -143,7 +137,7 @@ impl IpcActor {
         if present {
             self.learner_seen = true;
         } else if self.learner_seen {
-            return Err(Self::learner_gone());
+            return Err(TransportError::learner_gone());
         }
         Ok(())
     }
@@ -197,12 +191,12 @@ impl IpcActor {
             let mut sample = self
                 .reports
                 .loan_slice_uninit(bytes.len())
-                .map_err(|_| Self::learner_gone())?;
+                .map_err(|_| TransportError::learner_gone())?;
             *sample.user_header_mut() = header;
             let reached = sample
                 .write_from_slice(bytes)
                 .send()
-                .map_err(|_| Self::learner_gone())?;
+                .map_err(|_| TransportError::learner_gone())?;
             if reached > 0 {
                 let _ = self.wake_learner.notify();
                 return Ok(());
@@ -254,7 +248,7 @@ impl ActorTransport for IpcActor {
             let mut sample = self
                 .transitions
                 .loan_slice_uninit(batch.rows.len())
-                .map_err(|_| Self::learner_gone())?;
+                .map_err(|_| TransportError::learner_gone())?;
             *sample.user_header_mut() = header;
             let reached = sample.write_from_slice(batch.rows).send().map_err(|_| {
                 TransportError::Timeout {
@@ -317,15 +311,10 @@ impl ActorTransport for IpcActor {
             self.check_learner(false)?;
             let now = Instant::now();
             if now >= deadline {
-                return Err(TransportError::Timeout {
-                    what: if self.latest.is_none() {
-                        "the first policy weights"
-                    } else {
-                        "newer policy weights"
-                    },
-                    peer: "learner".into(),
-                    waited: timeout,
-                });
+                return Err(TransportError::no_policy_within(
+                    self.latest.is_some(),
+                    timeout,
+                ));
             }
             sleep_on(&self.policy_events, (deadline - now).min(LIVENESS_PERIOD));
         }

@@ -265,6 +265,18 @@ impl IpcLearner {
     }
 }
 
+impl IpcLearner {
+    /// Whether a message can be taken now ([`crate::LocalAndRemote`] asks both its sides).
+    pub(crate) fn ready_now(&mut self) -> bool {
+        self.poll()
+    }
+
+    /// Sleeps until an actor wakes the learner or `timeout` has passed.
+    pub(crate) fn nap(&self, timeout: Duration) {
+        sleep_on(&self.wake, timeout);
+    }
+}
+
 impl LearnerTransport for IpcLearner {
     fn num_actors(&self) -> usize {
         self.endpoint.num_actors

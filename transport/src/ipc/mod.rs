@@ -30,7 +30,7 @@
 //! `services` (the iceoryx2 services both sides open), `actor` and `learner` (the two ends).
 
 mod actor;
-mod codec;
+pub(crate) mod codec;
 mod domain;
 mod learner;
 mod services;

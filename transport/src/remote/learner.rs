@@ -1,0 +1,563 @@
+//! The learner's end of the zenoh transport: it admits actors whose join checks under the run
+//! key, takes their batches and reports from one stream per actor, and broadcasts policies and
+//! sends commands back, every message sealed with the run key.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::time::{Duration, Instant};
+
+use rand::RngCore;
+use sqt_common::{BatchHeader, Control, PolicyMessage, RowLayout};
+use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::query::{Query, Queryable};
+use zenoh::sample::{Sample, SampleKind};
+use zenoh::{Session, Wait};
+
+use super::frame::{
+    get_batch, get_report, put_control, put_policy, FrameHead, FrameKind, FrameReader, FrameWriter,
+    LEARNER,
+};
+use super::key::{RunKey, KEY_FILE};
+use super::link::{declare_error, open_session, RemoteOpenError, RunKeys, Side, ZenohLink, JOIN};
+use crate::ipc::codec::{
+    decode_report, encode_control, encode_policy, row_layout_hash, BatchCheck, ReportKind,
+};
+use crate::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
+
+/// Batches (and reports) the learner's uplink buffer holds before zenoh stops reading the
+/// actors' links, which makes them wait: lossless, like the iceoryx2 transport's buffer.
+const UPLINK_BUFFER: usize = 1024;
+
+/// The longest a waiting learner goes without looking at joins and departures.
+const WAIT_SLICE: Duration = Duration::from_millis(20);
+
+/// The sqt version a joining actor must run (the wire formats are the build's).
+pub(crate) const SQT_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// What the learner needs to serve remote actors.
+#[derive(Clone, Debug)]
+pub struct ZenohLearnerEndpoint {
+    /// Where to listen.
+    pub link: ZenohLink,
+    /// The run key.
+    pub key: RunKey,
+    /// Actors the run is configured for.
+    pub num_actors: usize,
+    /// The learner's rows: batches of another layout are refused on arrival.
+    pub rows: RowLayout,
+    /// The run's config (`config.toml`'s text): an admitted actor gets it with its welcome.
+    pub config_text: String,
+}
+
+/// The remote actors of a run so far.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct RemoteCensus {
+    /// Ids that joined through zenoh at least once.
+    pub joined: BTreeSet<u32>,
+    /// Joins refused (wrong key, another sqt version, an id out of range or taken).
+    pub refused_joins: u64,
+    /// Messages dropped unread: their code did not check, or their sender had not joined.
+    pub refused_messages: u64,
+}
+
+/// A remote actor admitted to the run.
+#[derive(Clone, Copy, Debug)]
+struct Member {
+    incarnation: u64,
+    /// Counter of the last frame taken from it (a replayed or reordered frame is dropped).
+    last_counter: Option<u64>,
+}
+
+/// The learner's end of the zenoh transport.
+pub struct ZenohLearner {
+    /// Keeps the declarations below alive.
+    _session: Session,
+    key: RunKey,
+    keys: RunKeys,
+    config_text: String,
+    rows: RowLayout,
+    check: BatchCheck,
+    joins: Queryable<FifoChannelHandler<Query>>,
+    uplink: Subscriber<FifoChannelHandler<Sample>>,
+    departures: Subscriber<FifoChannelHandler<Sample>>,
+    _alive: LivelinessToken,
+    policy: Publisher<'static>,
+    down: Vec<Publisher<'static>>,
+    members: Vec<Option<Member>>,
+    /// Ids a local actor holds: a remote join for one is refused.
+    held_locally: BTreeSet<u32>,
+    probe_rows: BTreeMap<(u32, u64), Vec<u8>>,
+    ready: VecDeque<Incoming>,
+    /// Actors whose departure was seen, reported once their last messages are taken.
+    leaving: Vec<u32>,
+    /// The rows lent last.
+    rows_buf: Vec<f32>,
+    latest: Option<PolicyMessage>,
+    /// This learner process's number: frames of an earlier learner are told apart.
+    session_id: u64,
+    /// Frames sent, for the actors' replay check.
+    counter: u64,
+    census: RemoteCensus,
+}
+
+/// What one uplink sample turned out to be.
+enum Taken {
+    /// Rows now in `rows_buf`.
+    Batch(BatchHeader),
+    /// A message to hand over.
+    Message(Incoming),
+    /// Nothing to hand over (probe rows kept for their evaluation, a stale frame).
+    Nothing,
+}
+
+impl ZenohLearner {
+    /// Listens for the run's remote actors.
+    ///
+    /// # Errors
+    /// [`RemoteOpenError`] if zenoh refuses the settings, the port is taken or a declaration
+    /// fails.
+    pub fn open(endpoint: ZenohLearnerEndpoint) -> Result<Self, RemoteOpenError> {
+        let session = open_session(&endpoint.link, Side::Learner)?;
+        let keys = RunKeys::new(&endpoint.key);
+        let joins = session
+            .declare_queryable(JOIN)
+            .with(FifoChannel::new(64))
+            .wait()
+            .map_err(|e| declare_error("join queryable", e))?;
+        let uplink = session
+            .declare_subscriber(keys.every_up())
+            .with(FifoChannel::new(UPLINK_BUFFER))
+            .wait()
+            .map_err(|e| declare_error("uplink subscriber", e))?;
+        let departures = session
+            .liveliness()
+            .declare_subscriber(keys.every_actor_alive())
+            .with(FifoChannel::new(256))
+            .wait()
+            .map_err(|e| declare_error("actor liveliness subscriber", e))?;
+        let alive = session
+            .liveliness()
+            .declare_token(keys.learner_alive())
+            .wait()
+            .map_err(|e| declare_error("learner liveliness token", e))?;
+        // Block, not drop: a policy an actor waits for must not vanish on a busy link (zenoh
+        // closes a link that stays blocked, which makes its actor rejoin).
+        let policy = session
+            .declare_publisher(keys.policy())
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| declare_error("policy publisher", e))?;
+        let down = (0..endpoint.num_actors as u32)
+            .map(|id| {
+                session
+                    .declare_publisher(keys.down(id))
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| declare_error(format!("command publisher of actor {id}"), e))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(ZenohLearner {
+            check: BatchCheck {
+                num_actors: endpoint.num_actors,
+                own: endpoint.rows,
+                own_hash: row_layout_hash(endpoint.rows),
+            },
+            _session: session,
+            key: endpoint.key,
+            keys,
+            config_text: endpoint.config_text,
+            rows: endpoint.rows,
+            joins,
+            uplink,
+            departures,
+            _alive: alive,
+            policy,
+            down,
+            members: vec![None; endpoint.num_actors],
+            held_locally: BTreeSet::new(),
+            probe_rows: BTreeMap::new(),
+            ready: VecDeque::new(),
+            leaving: Vec::new(),
+            rows_buf: Vec::new(),
+            latest: None,
+            session_id: rand::rng().next_u64(),
+            counter: 0,
+            census: RemoteCensus::default(),
+        })
+    }
+
+    /// The remote actors so far.
+    pub fn census(&self) -> &RemoteCensus {
+        &self.census
+    }
+
+    /// Whether actor `id` is in the run through zenoh now.
+    pub fn has(&self, id: u32) -> bool {
+        self.members.get(id as usize).is_some_and(Option::is_some)
+    }
+
+    /// Says whether a local actor holds `id` (a remote join for it is refused meanwhile).
+    pub fn set_held_locally(&mut self, id: u32, held: bool) {
+        if held {
+            self.held_locally.insert(id);
+        } else {
+            self.held_locally.remove(&id);
+        }
+    }
+
+    /// The head of the learner's next frame.
+    fn head(&mut self, kind: FrameKind) -> FrameHead {
+        self.counter += 1;
+        FrameHead {
+            kind,
+            sender: LEARNER,
+            incarnation: self.session_id,
+            counter: self.counter,
+        }
+    }
+
+    fn refuse(&mut self, actor_id: u32, reason: String) {
+        self.census.refused_messages += 1;
+        self.ready.push_back(Incoming::Refused { actor_id, reason });
+    }
+
+    /// Answers a join: a welcome with the run's config, or the reason it is refused.
+    fn answer(&mut self, query: &Query) {
+        let payload = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        match self.admit(&payload) {
+            Ok((actor_id, welcome)) => {
+                if query.reply(JOIN, welcome).wait().is_ok() {
+                    self.census.joined.insert(actor_id);
+                    self.ready.push_back(Incoming::Joined { actor_id });
+                    self.send_latest_policy();
+                } else {
+                    self.members[actor_id as usize] = None;
+                }
+            }
+            Err((actor_id, reason)) => {
+                self.census.refused_joins += 1;
+                let _ = query.reply_err(reason.clone()).wait();
+                self.ready.push_back(Incoming::Refused {
+                    actor_id,
+                    reason: format!("join refused: {reason}"),
+                });
+            }
+        }
+    }
+
+    /// The admitted actor and its welcome, or the claimed id and why it is refused.
+    fn admit(&mut self, payload: &[u8]) -> Result<(u32, Vec<u8>), (u32, String)> {
+        let claimed = payload.get(8..12).map_or(u32::MAX, |b| {
+            u32::from_le_bytes(b.try_into().expect("4 bytes"))
+        });
+        let (head, mut body) = FrameReader::open(&self.key, payload).map_err(|e| {
+            (
+                claimed,
+                format!("{e}: its --key-file is not the key of this learner's run (`{KEY_FILE}` in the learner's run directory)"),
+            )
+        })?;
+        let id = head.sender;
+        if head.kind != FrameKind::Join {
+            return Err((
+                id,
+                format!("a {:?} message where a join was expected", head.kind),
+            ));
+        }
+        let nonce: [u8; 16] = body.array().map_err(|e| (id, e.to_string()))?;
+        let version = String::from_utf8_lossy(body.rest()).into_owned();
+        if version != SQT_VERSION {
+            return Err((
+                id,
+                format!("it runs sqt {version} and the learner sqt {SQT_VERSION}: run the same sqt build on every machine"),
+            ));
+        }
+        if id as usize >= self.members.len() {
+            return Err((
+                id,
+                format!(
+                    "actor id {id} is outside this run's 0..{}",
+                    self.members.len()
+                ),
+            ));
+        }
+        if self.held_locally.contains(&id) {
+            return Err((id, format!("actor id {id} is taken by a local actor of the run: give the remote actor another --id")));
+        }
+        if let Some(m) = self.members[id as usize] {
+            if m.incarnation >= head.incarnation {
+                return Err((id, format!("actor {id} is in the run already (restart {}): give the new one another --id, or a --restart above {}", m.incarnation, m.incarnation)));
+            }
+        }
+        self.members[id as usize] = Some(Member {
+            incarnation: head.incarnation,
+            last_counter: Some(head.counter),
+        });
+        let head = self.head(FrameKind::Welcome);
+        let mut w = FrameWriter::new(head, 16 + 4 + self.config_text.len());
+        w.bytes(&nonce)
+            .u32(self.members.len() as u32)
+            .bytes(self.config_text.as_bytes());
+        Ok((id, w.seal(&self.key)))
+    }
+
+    /// Sends the latest policy again (a newly joined actor has none: zenoh keeps no history).
+    fn send_latest_policy(&mut self) {
+        if let Some(policy) = self.latest.take() {
+            self.put_policy(&policy);
+            self.latest = Some(policy);
+        }
+    }
+
+    fn put_policy(&mut self, policy: &PolicyMessage) {
+        let eval = policy
+            .eval_weights
+            .as_deref()
+            .map_or(&[][..], Vec::as_slice);
+        let head = self.head(FrameKind::Policy);
+        let mut w = FrameWriter::new(head, 32 + 4 * (policy.weights.len() + eval.len()));
+        put_policy(&mut w, &encode_policy(policy));
+        w.f32s(&policy.weights).f32s(eval);
+        let _ = self.policy.put(w.seal(&self.key)).wait();
+    }
+
+    /// Takes one uplink sample: checks its code, its sender and its order, then decodes it.
+    fn take(&mut self, sample: &Sample) -> Taken {
+        let from = self.keys.parse_up(sample.key_expr().as_str());
+        let bytes = sample.payload().to_bytes();
+        let (head, mut body) = match FrameReader::open(&self.key, &bytes) {
+            Ok(opened) => opened,
+            Err(e) => {
+                let reason = format!("message dropped: {e}");
+                self.refuse(from.unwrap_or(u32::MAX), reason);
+                return Taken::Nothing;
+            }
+        };
+        let id = head.sender;
+        let member = (Some(id) == from)
+            .then(|| self.members.get_mut(id as usize).and_then(Option::as_mut))
+            .flatten();
+        let Some(member) = member.filter(|m| m.incarnation == head.incarnation) else {
+            // A message of an incarnation that left, or of one that never joined.
+            self.census.refused_messages += 1;
+            return Taken::Nothing;
+        };
+        if member.last_counter.is_some_and(|last| head.counter <= last) {
+            self.refuse(
+                id,
+                format!("message {} of actor {id} replayed", head.counter),
+            );
+            return Taken::Nothing;
+        }
+        member.last_counter = Some(head.counter);
+        let malformed = |reason: String| {
+            Taken::Message(Incoming::Malformed {
+                actor_id: id,
+                rows: 0,
+                reason,
+            })
+        };
+        match head.kind {
+            FrameKind::Batch => {
+                let h = match get_batch(&mut body) {
+                    Ok(h) if h.actor_id == id => h,
+                    Ok(h) => {
+                        return malformed(format!(
+                            "a batch of actor {} on actor {id}'s link",
+                            h.actor_id
+                        ))
+                    }
+                    Err(e) => return malformed(e.to_string()),
+                };
+                if let Err(e) = body.f32s_into(&mut self.rows_buf) {
+                    return malformed(e.to_string());
+                }
+                match self.check.decode_batch(h, self.rows_buf.len()) {
+                    Ok(header) => Taken::Batch(header),
+                    Err(m) => Taken::Message(*m),
+                }
+            }
+            FrameKind::Report => {
+                let h = match get_report(&mut body) {
+                    Ok(h) if h.actor_id == id => h,
+                    Ok(h) => {
+                        return malformed(format!(
+                            "a report of actor {} on actor {id}'s link",
+                            h.actor_id
+                        ))
+                    }
+                    Err(e) => return malformed(e.to_string()),
+                };
+                let bytes = body.rest();
+                let at = (id, h.incarnation);
+                if h.kind == ReportKind::ProbeRows as u32 {
+                    self.probe_rows
+                        .entry(at)
+                        .or_default()
+                        .extend_from_slice(bytes);
+                    return Taken::Nothing;
+                }
+                let probe_rows = self.probe_rows.remove(&at);
+                Taken::Message(decode_report(h, bytes, probe_rows.as_deref(), self.rows))
+            }
+            other => malformed(format!("a {other:?} message on an actor's link")),
+        }
+    }
+
+    /// Answers waiting joins and notes departures. A departure becomes `Left` only once no
+    /// message is waiting, so it never overtakes the last batches its actor sent.
+    fn look_around(&mut self) {
+        while let Ok(Some(query)) = self.joins.try_recv() {
+            self.answer(&query);
+        }
+        self.note_departures();
+    }
+
+    /// Notes the actors whose liveliness token was withdrawn.
+    fn note_departures(&mut self) {
+        while let Ok(Some(sample)) = self.departures.try_recv() {
+            if sample.kind() != SampleKind::Delete {
+                continue;
+            }
+            let Some((id, incarnation)) = self.keys.parse_actor_alive(sample.key_expr().as_str())
+            else {
+                continue;
+            };
+            let current = self.members.get(id as usize).copied().flatten();
+            if current.is_some_and(|m| m.incarnation == incarnation) {
+                self.leaving.push(id);
+            }
+        }
+    }
+
+    /// Waits up to `timeout` until every remote actor has left, joins unanswered: a learner
+    /// that has told its actors to stop keeps its session that long, so that its last commands
+    /// are not lost with it.
+    pub fn wait_departures(&mut self, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.note_departures();
+            for id in std::mem::take(&mut self.leaving) {
+                self.members[id as usize] = None;
+            }
+            if self.members.iter().all(Option::is_none) || Instant::now() >= deadline {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// The next message without waiting; rows are lent from `rows_buf`.
+    fn next(&mut self, mut sample: Option<Sample>) -> Option<Lent<'_>> {
+        let mut looked = false;
+        loop {
+            if let Some(m) = self.ready.pop_front() {
+                return Some(Lent::Message(m));
+            }
+            let next = match sample.take() {
+                Some(s) => Some(s),
+                None => self.uplink.try_recv().ok().flatten(),
+            };
+            if let Some(s) = next {
+                match self.take(&s) {
+                    Taken::Batch(header) => {
+                        return Some(Lent::Transitions(LentBatch {
+                            header,
+                            rows: &self.rows_buf,
+                        }))
+                    }
+                    Taken::Message(m) => return Some(Lent::Message(m)),
+                    Taken::Nothing => continue,
+                }
+            }
+            // Nothing is waiting from the actors: departures seen before now are final.
+            for id in std::mem::take(&mut self.leaving) {
+                if self.members[id as usize].take().is_some() {
+                    self.ready.push_back(Incoming::Left { actor_id: id });
+                }
+            }
+            if looked && self.ready.is_empty() {
+                return None;
+            }
+            self.look_around();
+            looked = true;
+        }
+    }
+}
+
+impl LearnerTransport for ZenohLearner {
+    fn num_actors(&self) -> usize {
+        self.members.len()
+    }
+
+    fn actors_restart(&self) -> bool {
+        true
+    }
+
+    fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        let mut sample = None;
+        loop {
+            if sample.is_some() || self.ready_now() {
+                return Ok(self.next(sample));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            sample = self
+                .uplink
+                .recv_timeout((deadline - now).min(WAIT_SLICE))
+                .ok()
+                .flatten();
+        }
+    }
+
+    fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError> {
+        Ok(self.next(None))
+    }
+
+    fn publish_policy(&mut self, policy: PolicyMessage) {
+        // Sealing a large policy costs the learner's thread; with no remote actor there is
+        // nobody to send it to (a joining actor gets the latest at its welcome).
+        if self.members.iter().any(Option::is_some) {
+            self.put_policy(&policy);
+        }
+        self.latest = Some(policy);
+    }
+
+    fn send_control(&mut self, actor_id: u32, control: Control) -> Result<(), TransportError> {
+        if actor_id as usize >= self.members.len() {
+            return Err(TransportError::PeerGone {
+                peer: format!("actor {actor_id}"),
+            });
+        }
+        // An actor that is not in the run misses the command and gets fresh credits when it
+        // joins, as with the iceoryx2 transport.
+        if self.has(actor_id) {
+            let head = self.head(FrameKind::Control);
+            let mut w = FrameWriter::new(head, 32);
+            put_control(&mut w, &encode_control(control));
+            let _ = self.down[actor_id as usize].put(w.seal(&self.key)).wait();
+        }
+        Ok(())
+    }
+}
+
+impl ZenohLearner {
+    /// Whether a message can be taken now (answering joins and noting departures on the way).
+    pub(crate) fn ready_now(&mut self) -> bool {
+        if !self.ready.is_empty() || !self.uplink.is_empty() {
+            return true;
+        }
+        self.look_around();
+        if !self.leaving.is_empty() {
+            return true;
+        }
+        !self.ready.is_empty() || !self.uplink.is_empty()
+    }
+}

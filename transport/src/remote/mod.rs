@@ -1,0 +1,36 @@
+//! The zenoh implementation of the transport traits, for actors on other machines
+//! (`sqt-learner --listen`, `sqt-actor --connect`). Local actors keep iceoryx2's shared memory;
+//! [`crate::LocalAndRemote`] serves both kinds to one learner.
+//!
+//! Key expressions, all under `sqt/<tag>` (the tag follows from the run key, so runs on one
+//! zenoh network never meet), but the join:
+//! - `sqt/join`: a queryable of the learner. An actor asks it with a join frame (its id,
+//!   incarnation, a nonce and its sqt version); the learner answers with a welcome holding the
+//!   run's config, or with the reason it refuses (a code that does not check under its key, an
+//!   id out of range or taken, another sqt version).
+//! - `up/K`: actor K's batches and reports, one stream so that a report never overtakes a
+//!   batch sent before it. Congestion control `Block`: a learner whose buffer is full makes
+//!   its actors wait, nothing is dropped.
+//! - `down/K` and `policy`: the learner's commands to actor K and its policy broadcasts.
+//! - `alive/learner` and `alive/actor/K/INCARNATION`: liveliness tokens. zenoh withdraws a
+//!   token when its session's link closes (at once) or goes silent (after the lease), which is
+//!   how each side notices the other has gone.
+//!
+//! Every message is a frame ([`frame`]) sealed with the run key's code ([`key`]): a peer
+//! without the key can neither join nor get a batch, report, command or policy accepted, and a
+//! frame replayed or of an older incarnation is dropped. The key authenticates; zenoh's TLS
+//! (`tls/` endpoints and certificates in a zenoh configuration file) also hides the traffic.
+
+mod actor;
+mod frame;
+mod key;
+mod learner;
+mod link;
+
+pub use actor::{Admission, ZenohActor, ZenohActorEndpoint};
+pub use key::{KeyFileError, RunKey, KEY_FILE};
+pub use learner::{RemoteCensus, ZenohLearner, ZenohLearnerEndpoint};
+pub use link::{RemoteOpenError, ZenohLink};
+
+#[cfg(test)]
+mod tests;
