@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 use sqt_common::{Control, PolicyMessage};
 
 use crate::ipc::IpcLearner;
+use crate::remote::learner::Taken;
 use crate::remote::{RemoteCensus, ZenohLearner};
 use crate::{Incoming, LearnerTransport, Lent, TransportError};
 
@@ -25,6 +26,12 @@ pub struct LocalAndRemote {
 enum Side {
     Local,
     Remote,
+}
+
+/// What a side has: the local one a message to take, the remote one what it took.
+enum Got {
+    Local,
+    Remote(Taken),
 }
 
 impl LocalAndRemote {
@@ -48,26 +55,34 @@ impl LocalAndRemote {
         self.remote.wait_departures(timeout);
     }
 
-    /// The side with a message waiting, if any.
-    fn ready_side(&mut self) -> Option<Side> {
+    /// The next message of whichever side has one, without waiting. The local side's
+    /// readiness means a message (iceoryx2 hands over everything it takes); the remote side's
+    /// may turn out to be nothing to hand over (probe rows kept, a refused frame).
+    fn next(&mut self) -> Option<Got> {
         self.remote_first = !self.remote_first;
         let order = if self.remote_first {
             [Side::Remote, Side::Local]
         } else {
             [Side::Local, Side::Remote]
         };
-        order.into_iter().find(|side| match side {
-            Side::Local => self.local.ready_now(),
-            Side::Remote => self.remote.ready_now(),
+        order.into_iter().find_map(|side| match side {
+            Side::Local => self.local.ready_now().then_some(Got::Local),
+            Side::Remote => {
+                if self.remote.ready_now() {
+                    self.remote.next(None).map(Got::Remote)
+                } else {
+                    None
+                }
+            }
         })
     }
 
-    /// The next message of `side`; a local join or departure tells the remote side which ids
-    /// a local actor holds.
-    fn take(&mut self, side: Side) -> Result<Option<Lent<'_>>, TransportError> {
-        match side {
-            Side::Remote => self.remote.try_recv_lent(),
-            Side::Local => {
+    /// Hands over what [`LocalAndRemote::next`] found; a local join or departure tells the
+    /// remote side which ids a local actor holds.
+    fn take(&mut self, got: Got) -> Result<Option<Lent<'_>>, TransportError> {
+        match got {
+            Got::Remote(taken) => Ok(self.remote.lend(taken)),
+            Got::Local => {
                 let lent = self.local.try_recv_lent()?;
                 match &lent {
                     Some(Lent::Message(Incoming::Joined { actor_id })) => {
@@ -95,25 +110,22 @@ impl LearnerTransport for LocalAndRemote {
 
     fn recv_lent(&mut self, timeout: Duration) -> Result<Option<Lent<'_>>, TransportError> {
         let deadline = Instant::now() + timeout;
-        let side = loop {
-            if let Some(side) = self.ready_side() {
-                break Some(side);
+        let got = loop {
+            if let Some(got) = self.next() {
+                break got;
             }
             let now = Instant::now();
             if now >= deadline {
-                break None;
+                return Ok(None);
             }
             self.local.nap((deadline - now).min(REMOTE_LOOK));
         };
-        match side {
-            Some(side) => self.take(side),
-            None => Ok(None),
-        }
+        self.take(got)
     }
 
     fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError> {
-        match self.ready_side() {
-            Some(side) => self.take(side),
+        match self.next() {
+            Some(got) => self.take(got),
             None => Ok(None),
         }
     }

@@ -113,9 +113,12 @@ impl FrameWriter {
     }
 
     pub fn f32s(&mut self, v: &[f32]) -> &mut Self {
-        self.0.reserve(4 * v.len());
-        for x in v {
-            self.0.extend_from_slice(&x.to_le_bytes());
+        // Sized once, then filled four bytes at a time: one pass the compiler vectorises (a
+        // policy is a few hundred thousand floats, sealed at every broadcast).
+        let start = self.0.len();
+        self.0.resize(start + 4 * v.len(), 0);
+        for (to, x) in self.0[start..].chunks_exact_mut(4).zip(v) {
+            to.copy_from_slice(&x.to_le_bytes());
         }
         self
     }

@@ -103,7 +103,7 @@ pub struct ZenohLearner {
 }
 
 /// What one uplink sample turned out to be.
-enum Taken {
+pub(crate) enum Taken {
     /// Rows now in `rows_buf`.
     Batch(BatchHeader),
     /// A message to hand over.
@@ -451,12 +451,14 @@ impl ZenohLearner {
         }
     }
 
-    /// The next message without waiting; rows are lent from `rows_buf`.
-    fn next(&mut self, mut sample: Option<Sample>) -> Option<Lent<'_>> {
+    /// The next message without waiting (a batch's rows left in `rows_buf`): what is ready,
+    /// else the next uplink sample that is one (`sample` first, if given), else a departure or a
+    /// join.
+    pub(crate) fn next(&mut self, mut sample: Option<Sample>) -> Option<Taken> {
         let mut looked = false;
         loop {
             if let Some(m) = self.ready.pop_front() {
-                return Some(Lent::Message(m));
+                return Some(Taken::Message(m));
             }
             let next = match sample.take() {
                 Some(s) => Some(s),
@@ -464,14 +466,8 @@ impl ZenohLearner {
             };
             if let Some(s) = next {
                 match self.take(&s) {
-                    Taken::Batch(header) => {
-                        return Some(Lent::Transitions(LentBatch {
-                            header,
-                            rows: &self.rows_buf,
-                        }))
-                    }
-                    Taken::Message(m) => return Some(Lent::Message(m)),
                     Taken::Nothing => continue,
+                    taken => return Some(taken),
                 }
             }
             // Nothing is waiting from the actors: departures seen before now are final.
@@ -485,6 +481,18 @@ impl ZenohLearner {
             }
             self.look_around();
             looked = true;
+        }
+    }
+
+    /// What [`ZenohLearner::next`] took, as the transport hands it over.
+    pub(crate) fn lend(&self, taken: Taken) -> Option<Lent<'_>> {
+        match taken {
+            Taken::Batch(header) => Some(Lent::Transitions(LentBatch {
+                header,
+                rows: &self.rows_buf,
+            })),
+            Taken::Message(m) => Some(Lent::Message(m)),
+            Taken::Nothing => None,
         }
     }
 }
@@ -502,8 +510,12 @@ impl LearnerTransport for ZenohLearner {
         let deadline = Instant::now() + timeout;
         let mut sample = None;
         loop {
+            // A sample may turn out to be nothing to hand over (probe rows kept for their
+            // evaluation, a refused frame): wait on until the deadline then.
             if sample.is_some() || self.ready_now() {
-                return Ok(self.next(sample));
+                if let Some(taken) = self.next(sample.take()) {
+                    return Ok(self.lend(taken));
+                }
             }
             let now = Instant::now();
             if now >= deadline {
@@ -518,7 +530,7 @@ impl LearnerTransport for ZenohLearner {
     }
 
     fn try_recv_lent(&mut self) -> Result<Option<Lent<'_>>, TransportError> {
-        Ok(self.next(None))
+        Ok(self.next(None).and_then(|taken| self.lend(taken)))
     }
 
     fn publish_policy(&mut self, policy: PolicyMessage) {

@@ -24,7 +24,7 @@
 mod actor;
 mod frame;
 mod key;
-mod learner;
+pub(crate) mod learner;
 mod link;
 
 pub use actor::{Admission, ZenohActor, ZenohActorEndpoint};
