@@ -15,15 +15,13 @@ use zenoh::query::{Query, Queryable};
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
 
+use super::broadcast::PolicyBroadcaster;
 use super::frame::{
-    get_batch, get_report, put_control, put_policy, FrameHead, FrameKind, FrameReader, FrameWriter,
-    LEARNER,
+    get_batch, get_report, put_control, FrameHead, FrameKind, FrameReader, FrameWriter, LEARNER,
 };
 use super::key::{RunKey, KEY_FILE};
 use super::link::{declare_error, open_session, RemoteOpenError, RunKeys, Side, ZenohLink, JOIN};
-use crate::ipc::codec::{
-    decode_report, encode_control, encode_policy, row_layout_hash, BatchCheck, ReportKind,
-};
+use crate::ipc::codec::{decode_report, encode_control, row_layout_hash, BatchCheck, ReportKind};
 use crate::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
 
 /// Batches (and reports) the learner's uplink buffer holds before zenoh stops reading the
@@ -72,8 +70,6 @@ struct Member {
 
 /// The learner's end of the zenoh transport.
 pub struct ZenohLearner {
-    /// Keeps the declarations below alive.
-    _session: Session,
     key: RunKey,
     keys: RunKeys,
     config_text: String,
@@ -83,7 +79,7 @@ pub struct ZenohLearner {
     uplink: Subscriber<FifoChannelHandler<Sample>>,
     departures: Subscriber<FifoChannelHandler<Sample>>,
     _alive: LivelinessToken,
-    policy: Publisher<'static>,
+    policy: PolicyBroadcaster,
     down: Vec<Publisher<'static>>,
     members: Vec<Option<Member>>,
     /// Ids a local actor holds: a remote join for one is refused.
@@ -100,6 +96,8 @@ pub struct ZenohLearner {
     /// Frames sent, for the actors' replay check.
     counter: u64,
     census: RemoteCensus,
+    /// Keeps the declarations above alive; dropped last, after the broadcast thread ended.
+    _session: Session,
 }
 
 /// What one uplink sample turned out to be.
@@ -158,6 +156,7 @@ impl ZenohLearner {
                     .map_err(|e| declare_error(format!("command publisher of actor {id}"), e))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let policy = PolicyBroadcaster::start(policy, endpoint.key.clone());
         Ok(ZenohLearner {
             check: BatchCheck {
                 num_actors: endpoint.num_actors,
@@ -314,15 +313,8 @@ impl ZenohLearner {
     }
 
     fn put_policy(&mut self, policy: &PolicyMessage) {
-        let eval = policy
-            .eval_weights
-            .as_deref()
-            .map_or(&[][..], Vec::as_slice);
         let head = self.head(FrameKind::Policy);
-        let mut w = FrameWriter::new(head, 32 + 4 * (policy.weights.len() + eval.len()));
-        put_policy(&mut w, &encode_policy(policy));
-        w.f32s(&policy.weights).f32s(eval);
-        let _ = self.policy.put(w.seal(&self.key)).wait();
+        self.policy.send(head, policy.clone());
     }
 
     /// Takes one uplink sample: checks its code, its sender and its order, then decodes it.
@@ -534,8 +526,8 @@ impl LearnerTransport for ZenohLearner {
     }
 
     fn publish_policy(&mut self, policy: PolicyMessage) {
-        // Sealing a large policy costs the learner's thread; with no remote actor there is
-        // nobody to send it to (a joining actor gets the latest at its welcome).
+        // With no remote actor there is nobody to send it to (a joining actor gets the
+        // latest at its welcome).
         if self.members.iter().any(Option::is_some) {
             self.put_policy(&policy);
         }

@@ -22,6 +22,7 @@
 //! (`tls/` endpoints and certificates in a zenoh configuration file) also hides the traffic.
 
 mod actor;
+mod broadcast;
 mod frame;
 mod key;
 pub(crate) mod learner;
