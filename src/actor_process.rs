@@ -79,9 +79,10 @@ fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
 }
 
 /// A remote actor: admitted by the learner at `endpoint` under the run key, which sends it
-/// the run's config. When the link breaks (or the learner restarts), it joins again as its
-/// next incarnation, with fresh seeds, for up to the run's `peer_timeout_s`; a learner that
-/// stays away ends it with the same message as a local actor's.
+/// the run's config and its restart count (above any its id had in the run, so a restarted
+/// process gets seeds of its own). When the link breaks (or the learner restarts), it joins
+/// again as its next restart for up to the run's `peer_timeout_s`; a learner that stays away
+/// ends it with the same message as a local actor's.
 fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
     let key_file = args
         .key_file
@@ -113,6 +114,8 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
             }
             e => e.into(),
         })?;
+        // The learner may give a higher restart count than asked (this id ran before).
+        incarnation = admission.incarnation;
         let mut config = RunConfig::from_toml_str(&admission.config_text).map_err(|e| {
             anyhow!("the learner at {endpoint} sent a config this sqt cannot read: {e}")
         })?;

@@ -35,7 +35,8 @@ pub struct ZenohActorEndpoint {
     pub key: RunKey,
     /// This actor.
     pub actor_id: u32,
-    /// Its restart count: a rejoin after a lost link is a new incarnation.
+    /// The restart count it asks for: a rejoin after a lost link asks for the next one. The
+    /// learner may give a higher one ([`Admission::incarnation`]).
     pub incarnation: u64,
     /// Longest wait for the learner: to connect and be admitted, and for a full link.
     pub peer_timeout: Duration,
@@ -49,6 +50,9 @@ pub struct Admission {
     pub config_text: String,
     /// Actors the run is configured for.
     pub num_actors: usize,
+    /// The restart count the learner gave it (above any this id had in the run, so its seeds
+    /// are new): what its seeds derive from.
+    pub incarnation: u64,
 }
 
 impl Admission {
@@ -117,13 +121,13 @@ impl ZenohActor {
             .with(FifoChannel::new(64))
             .wait()
             .map_err(|e| declare_error("learner liveliness subscriber", e))?;
-        let alive = session
-            .liveliness()
-            .declare_token(keys.actor_alive(id, endpoint.incarnation))
-            .wait()
-            .map_err(|e| declare_error("actor liveliness token", e))?;
         let mut nonce = [0u8; 16];
         rand::rng().fill_bytes(&mut nonce);
+        let alive = session
+            .liveliness()
+            .declare_token(keys.actor_alive(id, &nonce))
+            .wait()
+            .map_err(|e| declare_error("actor liveliness token", e))?;
         let join = {
             let head = FrameHead {
                 kind: FrameKind::Join,
@@ -157,8 +161,13 @@ impl ZenohActor {
         if head.kind != FrameKind::Welcome || head.sender != LEARNER || echoed != nonce {
             return Err(refused("its welcome answers another join".into()));
         }
+        let incarnation = body.u64().map_err(|e| refused(e.to_string()))?;
         let num_actors = body.u32().map_err(|e| refused(e.to_string()))? as usize;
         let config_text = String::from_utf8_lossy(body.rest()).into_owned();
+        let endpoint = ZenohActorEndpoint {
+            incarnation,
+            ..endpoint
+        };
         Ok(Admission {
             actor: ZenohActor {
                 _session: session,
@@ -184,6 +193,7 @@ impl ZenohActor {
             },
             config_text,
             num_actors,
+            incarnation,
         })
     }
 

@@ -66,7 +66,7 @@ impl RunKey {
     fn from_secret(secret: &[u8; 32]) -> Self {
         let mac_key = blake3::derive_key("sqt-transport zenoh v1 message authentication", secret);
         let tag_key = blake3::derive_key("sqt-transport zenoh v1 run tag", secret);
-        let tag = tag_key[..8].iter().map(|b| format!("{b:02x}")).collect();
+        let tag = hex(&tag_key[..8]);
         RunKey { mac_key, tag }
     }
 
@@ -75,11 +75,7 @@ impl RunKey {
     pub fn generate() -> (Self, String) {
         let mut secret = [0u8; 32];
         rand::rng().fill_bytes(&mut secret);
-        let text = secret
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect::<String>();
-        (Self::from_secret(&secret), text)
+        (Self::from_secret(&secret), hex(&secret))
     }
 
     /// The key of `path`, or a new one written there (mode 0600) if there is none.
@@ -122,14 +118,13 @@ impl RunKey {
 
     /// The key written as `text` (64 hexadecimal digits).
     fn parse(text: &str) -> Result<Self, String> {
-        if text.len() != 64 {
-            return Err(format!("{} characters where a key has 64", text.len()));
+        if text.chars().count() != 64 {
+            return Err(format!(
+                "{} characters where a key has 64",
+                text.chars().count()
+            ));
         }
-        let mut secret = [0u8; 32];
-        for (i, byte) in secret.iter_mut().enumerate() {
-            *byte = u8::from_str_radix(&text[2 * i..2 * i + 2], 16)
-                .map_err(|_| format!("{:?} is not hexadecimal", &text[2 * i..2 * i + 2]))?;
-        }
+        let secret = unhex::<32>(text).ok_or("it holds characters that are not hexadecimal")?;
         Ok(Self::from_secret(&secret))
     }
 
@@ -150,6 +145,25 @@ impl RunKey {
         };
         blake3::keyed_hash(&self.mac_key, bytes) == blake3::Hash::from_bytes(mac)
     }
+}
+
+/// `bytes` in lowercase hexadecimal.
+pub(crate) fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The `N` bytes that `text` spells in hexadecimal (exactly `2 N` digits), if it does.
+pub(crate) fn unhex<const N: usize>(text: &str) -> Option<[u8; N]> {
+    let digits = text.as_bytes();
+    if digits.len() != 2 * N || !digits.iter().all(u8::is_ascii_hexdigit) {
+        return None;
+    }
+    let mut bytes = [0u8; N];
+    for (byte, pair) in bytes.iter_mut().zip(digits.chunks_exact(2)) {
+        let pair = std::str::from_utf8(pair).expect("ASCII digits");
+        *byte = u8::from_str_radix(pair, 16).expect("two hexadecimal digits");
+    }
+    Some(bytes)
 }
 
 #[cfg(unix)]
@@ -235,6 +249,14 @@ mod tests {
         create_private(&path).unwrap().write_all(b"abc\n").unwrap();
         let e = RunKey::read(&path).unwrap_err().to_string();
         assert!(e.contains("3 characters where a key has 64"), "{e}");
+        // 64 characters, some of them not ASCII: refused, not a panic.
+        let odd = dir.join("odd.key");
+        create_private(&odd)
+            .unwrap()
+            .write_all(format!("{}é\n", "a".repeat(63)).as_bytes())
+            .unwrap();
+        let e = RunKey::read(&odd).unwrap_err().to_string();
+        assert!(e.contains("not hexadecimal"), "{e}");
         let missing = RunKey::read(&dir.join("none.key")).unwrap_err().to_string();
         assert!(missing.contains("--key-file"), "{missing}");
         #[cfg(unix)]

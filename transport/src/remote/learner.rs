@@ -63,7 +63,10 @@ pub struct RemoteCensus {
 /// A remote actor admitted to the run.
 #[derive(Clone, Copy, Debug)]
 struct Member {
+    /// The incarnation the learner gave it (its frames carry it).
     incarnation: u64,
+    /// Its join's nonce, which names its liveliness token.
+    nonce: [u8; 16],
     /// Counter of the last frame taken from it (a replayed or reordered frame is dropped).
     last_counter: Option<u64>,
 }
@@ -82,6 +85,11 @@ pub struct ZenohLearner {
     policy: PolicyBroadcaster,
     down: Vec<Publisher<'static>>,
     members: Vec<Option<Member>>,
+    /// Per actor id, the highest incarnation admitted so far: the next process of that id
+    /// gets a higher one, hence seeds of its own.
+    admitted: Vec<Option<u64>>,
+    /// Nonces of the joins admitted: a join replayed by someone who saw it is refused.
+    used_nonces: std::collections::HashSet<[u8; 16]>,
     /// Ids a local actor holds: a remote join for one is refused.
     held_locally: BTreeSet<u32>,
     probe_rows: BTreeMap<(u32, u64), Vec<u8>>,
@@ -175,6 +183,8 @@ impl ZenohLearner {
             policy,
             down,
             members: vec![None; endpoint.num_actors],
+            admitted: vec![None; endpoint.num_actors],
+            used_nonces: std::collections::HashSet::new(),
             held_locally: BTreeSet::new(),
             probe_rows: BTreeMap::new(),
             ready: VecDeque::new(),
@@ -289,16 +299,29 @@ impl ZenohLearner {
         }
         if let Some(m) = self.members[id as usize] {
             if m.incarnation >= head.incarnation {
-                return Err((id, format!("actor {id} is in the run already (restart {}): give the new one another --id, or a --restart above {}", m.incarnation, m.incarnation)));
+                return Err((
+                    id,
+                    format!("actor {id} is in the run already: give the new one another --id"),
+                ));
             }
         }
+        if !self.used_nonces.insert(nonce) {
+            return Err((id, "its join was replayed".to_owned()));
+        }
+        // A process that asks for an incarnation of this id seen before (a restarted
+        // `sqt-actor --id K`) gets the next one, so its seeds are new.
+        let incarnation = self.admitted[id as usize]
+            .map_or(head.incarnation, |seen| head.incarnation.max(seen + 1));
+        self.admitted[id as usize] = Some(incarnation);
         self.members[id as usize] = Some(Member {
-            incarnation: head.incarnation,
-            last_counter: Some(head.counter),
+            incarnation,
+            nonce,
+            last_counter: None,
         });
         let head = self.head(FrameKind::Welcome);
-        let mut w = FrameWriter::new(head, 16 + 4 + self.config_text.len());
+        let mut w = FrameWriter::new(head, 16 + 8 + 4 + self.config_text.len());
         w.bytes(&nonce)
+            .u64(incarnation)
             .u32(self.members.len() as u32)
             .bytes(self.config_text.as_bytes());
         Ok((id, w.seal(&self.key)))
@@ -415,12 +438,11 @@ impl ZenohLearner {
             if sample.kind() != SampleKind::Delete {
                 continue;
             }
-            let Some((id, incarnation)) = self.keys.parse_actor_alive(sample.key_expr().as_str())
-            else {
+            let Some((id, nonce)) = self.keys.parse_actor_alive(sample.key_expr().as_str()) else {
                 continue;
             };
             let current = self.members.get(id as usize).copied().flatten();
-            if current.is_some_and(|m| m.incarnation == incarnation) {
+            if current.is_some_and(|m| m.nonce == nonce) {
                 self.leaving.push(id);
             }
         }

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use zenoh::Config;
 
-use super::key::RunKey;
+use super::key::{hex, unhex, RunKey};
 use crate::seconds;
 
 /// The one key expression outside a run's tag: actors ask it to join, and the learner whose
@@ -44,21 +44,22 @@ impl RunKeys {
     pub fn learner_alive(&self) -> String {
         format!("{}/alive/learner", self.root)
     }
-    /// Actor `id`'s liveliness token in incarnation `incarnation`.
-    pub fn actor_alive(&self, id: u32, incarnation: u64) -> String {
-        format!("{}/alive/actor/{id}/{incarnation}", self.root)
+    /// The liveliness token of actor `id`'s process that joined with `nonce` (the join's, so
+    /// the learner knows whose token it is before it has admitted anyone).
+    pub fn actor_alive(&self, id: u32, nonce: &[u8; 16]) -> String {
+        format!("{}/alive/actor/{id}/{}", self.root, hex(nonce))
     }
     /// Every actor's liveliness tokens.
     pub fn every_actor_alive(&self) -> String {
         format!("{}/alive/actor/*/*", self.root)
     }
-    /// The actor id and incarnation of a key from [`RunKeys::actor_alive`].
-    pub fn parse_actor_alive(&self, key: &str) -> Option<(u32, u64)> {
+    /// The actor id and nonce of a key from [`RunKeys::actor_alive`].
+    pub fn parse_actor_alive(&self, key: &str) -> Option<(u32, [u8; 16])> {
         let rest = key
             .strip_prefix(&self.root)?
             .strip_prefix("/alive/actor/")?;
-        let (id, incarnation) = rest.split_once('/')?;
-        Some((id.parse().ok()?, incarnation.parse().ok()?))
+        let (id, nonce) = rest.split_once('/')?;
+        Some((id.parse().ok()?, unhex(nonce)?))
     }
     /// The actor id of a key from [`RunKeys::up`].
     pub fn parse_up(&self, key: &str) -> Option<u32> {
@@ -210,9 +211,10 @@ mod tests {
         let (key, _) = RunKey::generate();
         let keys = RunKeys::new(&key);
         assert_eq!(keys.parse_up(&keys.up(7)), Some(7));
+        let nonce = [7u8; 16];
         assert_eq!(
-            keys.parse_actor_alive(&keys.actor_alive(2, 5)),
-            Some((2, 5))
+            keys.parse_actor_alive(&keys.actor_alive(2, &nonce)),
+            Some((2, nonce))
         );
         assert_eq!(keys.parse_up(&keys.down(7)), None);
         let (other, _) = RunKey::generate();

@@ -12,9 +12,12 @@
 //!   batch sent before it. Congestion control `Block`: a learner whose buffer is full makes
 //!   its actors wait, nothing is dropped.
 //! - `down/K` and `policy`: the learner's commands to actor K and its policy broadcasts.
-//! - `alive/learner` and `alive/actor/K/INCARNATION`: liveliness tokens. zenoh withdraws a
-//!   token when its session's link closes (at once) or goes silent (after the lease), which is
-//!   how each side notices the other has gone.
+//! - `alive/learner` and `alive/actor/K/NONCE` (the nonce of the process's join): liveliness
+//!   tokens. zenoh withdraws a token when its session's link closes (at once) or goes silent
+//!   (after the lease), which is how each side notices the other has gone.
+//!
+//! The learner gives each admitted process its restart count: the one asked for, or one above
+//! any its id had in the run, so a remote actor started again by hand draws new seeds.
 //!
 //! Every message is a frame ([`frame`]) sealed with the run key's code ([`key`]): a peer
 //! without the key can neither join nor get a batch, report, command or policy accepted, and a

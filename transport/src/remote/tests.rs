@@ -218,9 +218,12 @@ fn a_departed_actor_leaves_and_its_next_incarnation_rejoins() {
     drop(actor);
     assert_eq!(recv(&mut learner), Incoming::Left { actor_id: 1 });
     assert!(!learner.has(1));
-    let (again, first) = run.join(&mut learner, &run.key, 1, 1);
+    // A new process of the same id asking for restart 0 again gets restart 1: seeds of its own.
+    let (again, first) = run.join(&mut learner, &run.key, 1, 0);
     assert_eq!(first, Incoming::Joined { actor_id: 1 });
-    let mut actor = again.unwrap().into_actor(ROWS);
+    let again = again.unwrap();
+    assert_eq!(again.incarnation, 1);
+    let mut actor = again.into_actor(ROWS);
     // It gets the latest policy at its welcome, and commands again.
     assert_eq!(actor.wait_policy(0, TIMEOUT).unwrap(), policy(0, false));
     learner
