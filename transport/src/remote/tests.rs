@@ -334,3 +334,95 @@ fn one_learner_serves_a_local_and_a_remote_actor() {
     domain.remove_all();
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A certificate authority and a certificate for `localhost` it signed, as PEM files in `dir`:
+/// `ca.pem`, `cert.pem`, `key.pem`.
+fn certificates(dir: &std::path::Path) {
+    let mut params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca =
+        rcgen::CertifiedIssuer::self_signed(params, rcgen::KeyPair::generate().unwrap()).unwrap();
+    let key = rcgen::KeyPair::generate().unwrap();
+    let cert = rcgen::CertificateParams::new(vec!["localhost".to_owned()])
+        .unwrap()
+        .signed_by(&key, &ca)
+        .unwrap();
+    std::fs::write(dir.join("ca.pem"), ca.pem()).unwrap();
+    std::fs::write(dir.join("cert.pem"), cert.pem()).unwrap();
+    std::fs::write(dir.join("key.pem"), key.serialize_pem()).unwrap();
+}
+
+#[test]
+fn over_tls_an_actor_that_trusts_the_learners_authority_joins_and_another_cannot() {
+    let dir = std::env::temp_dir().join(format!("sqt-tls-{}", std::process::id()));
+    let (ours, theirs) = (dir.join("ours"), dir.join("theirs"));
+    for d in [&ours, &theirs] {
+        std::fs::create_dir_all(d).unwrap();
+        certificates(d);
+    }
+    let settings = |name: &str, tls: String| {
+        let path = dir.join(name);
+        std::fs::write(
+            &path,
+            format!("{{ transport: {{ link: {{ tls: {{ {tls} }} }} }} }}"),
+        )
+        .unwrap();
+        Some(path)
+    };
+    let pem = |d: &std::path::Path, f: &str| d.join(f).display().to_string();
+    let port = endpoint().rsplit(':').next().unwrap().to_owned();
+    let tls = format!("tls/localhost:{port}");
+    let key = RunKey::generate().0;
+    let mut learner = ZenohLearner::open(ZenohLearnerEndpoint {
+        link: ZenohLink {
+            endpoints: vec![tls.clone()],
+            config_file: settings(
+                "learner.json5",
+                format!(
+                    "listen_certificate: {:?}, listen_private_key: {:?}",
+                    pem(&ours, "cert.pem"),
+                    pem(&ours, "key.pem")
+                ),
+            ),
+        },
+        key: key.clone(),
+        num_actors: ACTORS,
+        rows: ROWS,
+        config_text: String::new(),
+    })
+    .unwrap();
+    learner.publish_policy(policy(0, false));
+    let actor = |trusts: &std::path::Path, name: &str, wait: Duration| ZenohActorEndpoint {
+        link: ZenohLink {
+            endpoints: vec![tls.clone()],
+            config_file: settings(
+                name,
+                format!("root_ca_certificate: {:?}", pem(trusts, "ca.pem")),
+            ),
+        },
+        key: key.clone(),
+        actor_id: 0,
+        incarnation: 0,
+        peer_timeout: wait,
+    };
+    let trusting = actor(&ours, "actor.json5", TIMEOUT);
+    let joining = thread::spawn(move || ZenohActor::join(trusting));
+    assert_eq!(recv(&mut learner), Incoming::Joined { actor_id: 0 });
+    let mut joined = joining.join().unwrap().unwrap().into_actor(ROWS);
+    assert_eq!(joined.wait_policy(0, TIMEOUT).unwrap(), policy(0, false));
+    joined
+        .send_transitions(LentBatch::from(&batch(0, vec![0.5; 8])))
+        .unwrap();
+    assert!(matches!(recv(&mut learner), Incoming::Transitions(_)));
+
+    // The right key but another authority: the TLS handshake fails, nothing is admitted.
+    let stranger = actor(&theirs, "stranger.json5", Duration::from_secs(2));
+    let e = ZenohActor::join(stranger)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("cannot open a zenoh session"), "{e}");
+    assert_eq!(learner.try_recv().unwrap(), None);
+    assert_eq!(learner.census().joined.len(), 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}
