@@ -300,62 +300,47 @@ fn transitions(c: &mut Criterion) {
     }
 }
 
-/// The three transports' benches of `batch_rows`-row batches, each taking them into `sink`.
+/// The transports' benches of `batch_rows`-row batches, each taking them into `sink`.
 fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_rows: usize) {
     let id = |transport: &str| BenchmarkId::new(transport, batch_rows);
+    let mut stored = sink.replay();
+    let check = RowCheck::new(ROWS);
     // iceoryx2: 2 actor processes -> this process.
     let dir = domain_dir(&format!("ipc-{sink:?}-{batch_rows}"));
     let domain = IpcDomain::for_run_dir(&dir).unwrap();
-    let mut learner = IpcLearner::open(LearnerEndpoint {
+    let learner = IpcLearner::open(LearnerEndpoint {
         domain: domain.clone(),
         num_actors: 2,
         rows: ROWS,
         policy_params: 16,
     })
     .unwrap();
-    let mut children: Vec<Child> = (0..2)
-        .map(|actor| spawn_child(&format!("ipc:{actor}:{batch_rows}:{}", dir.display())))
-        .collect();
-    let mut stored = sink.replay();
-    let check = RowCheck::new(ROWS);
-    group.bench_function(id("iceoryx2_2_processes"), |b| {
-        b.iter(|| loop {
-            match learner.recv_lent(Duration::from_secs(10)).unwrap() {
-                Some(Lent::Transitions(t)) => break Sink::take(&check, &mut stored, t.rows),
-                Some(_) => {}
-                None => panic!("no batch from the actor processes"),
-            }
-        })
-    });
-    for mut c in children.drain(..) {
-        let _ = c.kill();
-        let _ = c.wait();
-    }
-    drop(learner);
+    let mut take = |rows: &[f32]| Sink::take(&check, &mut stored, rows);
+    from_processes(
+        group,
+        id("iceoryx2_2_processes"),
+        learner,
+        "ipc",
+        batch_rows,
+        &dir,
+        &mut take,
+    );
     domain.remove_all();
     let _ = std::fs::remove_dir_all(&dir);
 
     // zenoh: 2 remote actor processes -> this process over loopback TCP. Their joins are
     // answered inside `recv_lent`, during criterion's warm-up.
     let dir = domain_dir(&format!("zenoh-{sink:?}-{batch_rows}"));
-    let mut learner = zenoh_learner(&dir, 2, ROWS);
-    let mut children: Vec<Child> = (0..2)
-        .map(|actor| spawn_child(&format!("zenoh:{actor}:{batch_rows}:{}", dir.display())))
-        .collect();
-    group.bench_function(id("zenoh_tcp_2_processes"), |b| {
-        b.iter(|| loop {
-            match learner.recv_lent(Duration::from_secs(30)).unwrap() {
-                Some(Lent::Transitions(t)) => break Sink::take(&check, &mut stored, t.rows),
-                Some(_) => {}
-                None => panic!("no batch from the remote actor processes"),
-            }
-        })
-    });
-    for mut c in children.drain(..) {
-        let _ = c.kill();
-        let _ = c.wait();
-    }
-    drop(learner);
+    let learner = zenoh_learner(&dir, 2, ROWS);
+    from_processes(
+        group,
+        id("zenoh_tcp_2_processes"),
+        learner,
+        "zenoh",
+        batch_rows,
+        &dir,
+        &mut take,
+    );
     let _ = std::fs::remove_dir_all(&dir);
 
     // crossbeam: 2 actor threads -> this thread, each iteration batch sent then taken.
@@ -421,6 +406,35 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
         let _ = c.wait();
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Benches `learner` taking the batches of 2 child processes of `role` (run in `dir`), each
+/// batch handed to `take`; the children are killed afterwards, the learner dropped.
+fn from_processes(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    id: BenchmarkId,
+    mut learner: impl LearnerTransport,
+    role: &str,
+    batch_rows: usize,
+    dir: &Path,
+    take: &mut impl FnMut(&[f32]),
+) {
+    let mut children: Vec<Child> = (0..2)
+        .map(|actor| spawn_child(&format!("{role}:{actor}:{batch_rows}:{}", dir.display())))
+        .collect();
+    group.bench_function(id, |b| {
+        b.iter(|| loop {
+            match learner.recv_lent(Duration::from_secs(30)).unwrap() {
+                Some(Lent::Transitions(t)) => break take(t.rows),
+                Some(_) => {}
+                None => panic!("no batch from the {role} actor processes"),
+            }
+        })
+    });
+    for mut c in children.drain(..) {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
 }
 
 /// Slots of the bare ring: as many batches as the learner's iceoryx2 buffer holds per actor.

@@ -23,8 +23,14 @@ use super::link::{declare_error, open_session, RemoteOpenError, RunKeys, Side, Z
 use crate::ipc::codec::{
     decode_control, decode_policy, encode_batch, encode_report, row_layout_hash, WireReportHeader,
 };
-use crate::ipc::LIVENESS_PERIOD;
 use crate::{ActorTransport, LentBatch, TransportError};
+
+/// How long a waiting actor naps between looks at the newest policy (the ring channel that
+/// holds it has no wait of its own that also watches the learner).
+const POLICY_NAP: Duration = Duration::from_millis(5);
+
+/// The longest a waiting actor goes without looking whether the learner is still there.
+const LEARNER_LOOK: Duration = Duration::from_millis(100);
 
 /// What an actor needs to join a run on another machine.
 #[derive(Clone, Debug)]
@@ -395,9 +401,7 @@ impl ActorTransport for ZenohActor {
                     timeout,
                 ));
             }
-            // The ring channel has no wait of its own that also watches the learner: short
-            // naps, like the iceoryx2 actor's liveness period but finer.
-            std::thread::sleep((deadline - now).min(LIVENESS_PERIOD / 100));
+            std::thread::sleep((deadline - now).min(POLICY_NAP));
         }
     }
 
@@ -415,10 +419,7 @@ impl ActorTransport for ZenohActor {
                     waited: timeout,
                 });
             }
-            if let Ok(Some(sample)) = self
-                .down
-                .recv_timeout((deadline - now).min(LIVENESS_PERIOD / 5))
-            {
+            if let Ok(Some(sample)) = self.down.recv_timeout((deadline - now).min(LEARNER_LOOK)) {
                 if let Some(c) = self.take_control(&sample)? {
                     return Ok(c);
                 }

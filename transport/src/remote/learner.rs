@@ -67,8 +67,9 @@ struct Member {
     incarnation: u64,
     /// Its join's nonce, which names its liveliness token.
     nonce: [u8; 16],
-    /// Counter of the last frame taken from it (a replayed or reordered frame is dropped).
-    last_counter: Option<u64>,
+    /// Counter of the last frame taken from it, its join's at first (a replayed or
+    /// reordered frame is dropped).
+    last_counter: u64,
 }
 
 /// The learner's end of the zenoh transport.
@@ -316,7 +317,7 @@ impl ZenohLearner {
         self.members[id as usize] = Some(Member {
             incarnation,
             nonce,
-            last_counter: None,
+            last_counter: head.counter,
         });
         let head = self.head(FrameKind::Welcome);
         let mut w = FrameWriter::new(head, 16 + 8 + 4 + self.config_text.len());
@@ -329,15 +330,15 @@ impl ZenohLearner {
 
     /// Sends the latest policy again (a newly joined actor has none: zenoh keeps no history).
     fn send_latest_policy(&mut self) {
-        if let Some(policy) = self.latest.take() {
-            self.put_policy(&policy);
-            self.latest = Some(policy);
+        if let Some(policy) = self.latest.clone() {
+            self.put_policy(policy);
         }
     }
 
-    fn put_policy(&mut self, policy: &PolicyMessage) {
+    /// Hands `policy` to the broadcast thread under the learner's next frame head.
+    fn put_policy(&mut self, policy: PolicyMessage) {
         let head = self.head(FrameKind::Policy);
-        self.policy.send(head, policy.clone());
+        self.policy.send(head, policy);
     }
 
     /// Takes one uplink sample: checks its code, its sender and its order, then decodes it.
@@ -361,14 +362,14 @@ impl ZenohLearner {
             self.census.refused_messages += 1;
             return Taken::Nothing;
         };
-        if member.last_counter.is_some_and(|last| head.counter <= last) {
+        if head.counter <= member.last_counter {
             self.refuse(
                 id,
                 format!("message {} of actor {id} replayed", head.counter),
             );
             return Taken::Nothing;
         }
-        member.last_counter = Some(head.counter);
+        member.last_counter = head.counter;
         let malformed = |reason: String| {
             Taken::Message(Incoming::Malformed {
                 actor_id: id,
@@ -551,7 +552,7 @@ impl LearnerTransport for ZenohLearner {
         // With no remote actor there is nobody to send it to (a joining actor gets the
         // latest at its welcome).
         if self.members.iter().any(Option::is_some) {
-            self.put_policy(&policy);
+            self.put_policy(policy.clone());
         }
         self.latest = Some(policy);
     }
