@@ -1,12 +1,17 @@
 <!-- sqt's one-legged hopper: the Gymnasium Hopper-v5 robot, written for sqt from the
      numbers in reference/environments.md §2.2 (a capsule chain of density 1000, planar root,
-     three hinges about -y with damping 1 and armature 1, motors of gear 200). -->
+     three hinges about -y with damping 1 and armature 1, motors of gear 200), and Hopper-v5's
+     contact margin of 1 mm on every geom, the floor's included. MuJoCo adds the two geoms'
+     margins of a contact, so a robot-floor contact starts 2 mm out, as in Gymnasium's file;
+     without them one step from the same state differed from Gymnasium's by about 0.01 in the
+     observation (docs/parity.md#the-whole-loop). rapier drops margins this small on the
+     robot's geoms and takes the floor's as its contact skin. -->
 <mujoco model="sqt-hopper">
   <compiler angle="degree" inertiafromgeom="true"/>
   <option integrator="RK4" timestep="0.002"/>
   <default>
     <joint limited="true" damping="1" armature="1"/>
-    <geom type="capsule" contype="1" conaffinity="1" condim="1" density="1000" friction="0.9" solimp=".8 .8 .01" solref=".02 1"/>
+    <geom type="capsule" contype="1" conaffinity="1" condim="1" density="1000" friction="0.9" margin="0.001" solimp=".8 .8 .01" solref=".02 1"/>
   </default>
   <worldbody>
     <!-- MuJoCo's floor (rapier adds its own from the task file's [physics]; its loader makes no

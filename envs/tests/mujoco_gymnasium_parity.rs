@@ -79,16 +79,42 @@ fn assert_obs(task: &str, at: &str, ours: &[f32], theirs: &serde_json::Value) {
 
 #[test]
 fn mujoco_tasks_match_gymnasium_step_for_step() {
+    compare_with_gymnasium(EPISODES, |name, model| {
+        let task = TaskFile::read(&root().join(format!("envs/models/{name}.toml"))).unwrap();
+        let xml = std::fs::read_to_string(asset(model)).unwrap();
+        MujocoLocomotion::from_mjcf_str(task, &xml).unwrap()
+    });
+}
+
+/// The envs `--physics mujoco` runs: sqt's own model files (`envs/models/*.xml`, embedded)
+/// against Gymnasium's, the same way. The test above pins the task files; this one pins
+/// the models, every number MuJoCo reads. Hopper's file once lacked Gymnasium's contact
+/// margin of 0.001: its random-policy statistics stayed inside their spread, while one step
+/// from the same state differed by 0.01 ([docs/parity.md](../../docs/parity.md#the-whole-loop)).
+#[test]
+fn builtin_mujoco_models_match_gymnasium_step_for_step() {
+    compare_with_gymnasium(BUILTIN_EPISODES, |name, _| {
+        // The registry's names use a hyphen where the files have an underscore.
+        let env_name = name.replace('_', "-");
+        MujocoLocomotion::builtin(&env_name).unwrap_or_else(|| panic!("no built-in {env_name}"))
+    });
+}
+
+/// Episodes per task for the built-in models: enough random-policy falls that contacts of
+/// every kind occur (a hopper's first steps are in the air).
+const BUILTIN_EPISODES: u64 = 6;
+
+/// Runs `episodes` random-action episodes per task through sqt's env (`make(task, model)`)
+/// and through Gymnasium's (with its own model file) from the same start states.
+fn compare_with_gymnasium(episodes_per_task: u64, make: impl Fn(&str, &str) -> MujocoLocomotion) {
     let mut cases = Vec::new();
     let mut episodes = Vec::new();
     for (name, gym_id, model) in TASKS {
-        let task = TaskFile::read(&root().join(format!("envs/models/{name}.toml"))).unwrap();
         let xml_file = asset(model);
-        let xml = std::fs::read_to_string(&xml_file).unwrap();
-        let mut env = MujocoLocomotion::from_mjcf_str(task, &xml).unwrap();
+        let mut env = make(name, model);
         let spec = env.spec().clone();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for seed in 0..EPISODES {
+        for seed in 0..episodes_per_task {
             let obs0 = env.reset(seed);
             let (qpos, qvel) = (env.qpos().to_vec(), env.qvel().to_vec());
             let (mut actions, mut steps) = (Vec::new(), Vec::new());
