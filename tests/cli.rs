@@ -36,8 +36,10 @@ fn tiny_sync_run_writes_a_consistent_summary() {
     assert_eq!(s["env"], "pendulum");
     assert_eq!(s["algo"], "td3");
     assert_eq!(s["env_steps"], 300);
-    // One update per env step from the 200th on (step-locked).
-    assert_eq!(s["updates"], 101);
+    // One update after each env step from the 201st on, the first policy step (step-locked,
+    // as TD3's main.py: `if t >= start_timesteps: train` after storing step t).
+    assert_eq!(s["updates"], 100);
+    assert_eq!(s["training_from_step"], 201);
     // Pendulum episodes are 200 steps: one finished by step 300.
     assert_eq!(s["episodes"], 1);
     assert_eq!(s["stopped_early"], false);

@@ -16,9 +16,9 @@ use super::{Learner, LearnerError};
 /// target whichever side is faster, instead of settling at the slow side's edge of a ±band.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct RateLimiter {
-    /// The insert count at which updates begin: `start_steps`, or for the TD7 algorithms one
-    /// past the first episode end beyond `start_steps` (TD7.py's `allow_train`). `None` while
-    /// that episode end is awaited.
+    /// The insert count at which updates begin: one past `start_steps` (the first policy
+    /// step's, TD3's main.py), or for the TD7 algorithms one past the first episode end beyond
+    /// `start_steps` (TD7.py's `allow_train`). `None` while that episode end is awaited.
     pub(super) train_from: Option<u64>,
     /// Inserts allowed while `train_from` is unknown: the random steps and one episode per
     /// actor, so that whichever way the credits are shared one actor can end its episode

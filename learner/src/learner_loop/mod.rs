@@ -131,7 +131,10 @@ pub fn run_learner_from<T: LearnerTransport>(
         row_check: RowCheck::new(rows),
         limiter: RateLimiter::new(
             config,
-            (train_start == TrainStart::AtStartSteps).then_some(start_steps),
+            // The first update follows the first policy step, as in TD3's main.py (`if t >=
+            // start_timesteps: train` after storing step t): start_steps random rows and one
+            // of the policy's are in the buffer.
+            (train_start == TrainStart::AtStartSteps).then_some(start_steps + 1),
             start_steps + transport.num_actors() as u64 * episode_limit,
         ),
         start_steps,
