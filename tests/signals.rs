@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use sqt_learner::{latest_checkpoint, ResumePoint};
 use sqt_transport::ipc::IpcDomain;
-use util::{fresh_dir, sqt_ok, summary, wait_exit, with_small_nets};
+use util::{fresh_dir, processes_naming, sqt_ok, summary, wait_exit, with_small_nets};
 
 /// Small free-running runs that would take minutes to finish: the signal ends them.
 fn long_run_args(run: &str) -> Vec<&str> {
@@ -125,43 +125,19 @@ fn send(child: &Child, signal: libc::c_int) {
 
 /// Live processes whose command line names `run` (the learner and actors of that run).
 fn processes_of_run(run: &Path) -> Vec<String> {
-    let needle = run.to_str().unwrap();
-    let mut found = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        if entry.file_name().to_string_lossy().parse::<u32>().is_err() {
-            continue;
-        }
-        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
-        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
-        let state = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
-        let zombie = state
-            .rsplit_once(')')
-            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'));
-        if cmdline.contains(needle) && !zombie {
-            found.push(cmdline);
-        }
-    }
-    found
+    processes_naming(run.to_str().unwrap())
+        .into_iter()
+        .filter(|p| p.state != 'Z')
+        .map(|p| p.cmdline)
+        .collect()
 }
 
-/// The scheduler states (`R`, `S`, `T`, ...) of the live processes whose command line names `run`.
+/// The scheduler states (`R`, `S`, `T`, ...) of the processes whose command line names `run`.
 fn states_of_run(run: &Path) -> Vec<char> {
-    let needle = run.to_str().unwrap();
-    let mut states = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
-        if !String::from_utf8_lossy(&cmdline).contains(needle) {
-            continue;
-        }
-        let stat = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
-        if let Some(state) = stat
-            .rsplit_once(')')
-            .and_then(|(_, rest)| rest.trim_start().chars().next())
-        {
-            states.push(state);
-        }
-    }
-    states
+    processes_naming(run.to_str().unwrap())
+        .into_iter()
+        .map(|p| p.state)
+        .collect()
 }
 
 /// The checkpoint is the one taken at the stop: the summary's counters are its resume point.

@@ -184,3 +184,39 @@ pub fn env_steps_seen(lines: &[String]) -> Vec<u64> {
         })
         .collect()
 }
+
+/// A process as `/proc` shows it.
+pub struct Process {
+    pub pid: u32,
+    /// Its scheduler state: `R`, `S`, `T` (stopped), `Z` (a zombie), ...
+    pub state: char,
+    /// Its arguments, joined by spaces.
+    pub cmdline: String,
+}
+
+/// The processes whose command line contains `needle` (a run directory names its processes).
+pub fn processes_naming(needle: &str) -> Vec<Process> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        if !cmdline.contains(needle) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+        if let Some(state) = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.trim_start().chars().next())
+        {
+            found.push(Process {
+                pid,
+                state,
+                cmdline,
+            });
+        }
+    }
+    found
+}
