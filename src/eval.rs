@@ -11,13 +11,15 @@ use sqt_learner::{build_agent, latest_checkpoint, ResumePoint};
 
 use crate::cli::EvalArgs;
 use crate::record::{record_rollouts, Recorder};
-use crate::run_dir::CONFIG_FILE;
+use crate::run_dir::{self, CONFIG_FILE};
 
 /// Runs `sqt eval` and prints one JSON line: `env_steps` of the checkpoint, `episodes`,
 /// `mean`, `min`, `max`, `returns`.
 pub fn eval(args: &EvalArgs) -> Result<()> {
     let config = RunConfig::from_toml_file(&args.run.join(CONFIG_FILE))
         .with_context(|| format!("{} is not an sqt run directory", args.run.display()))?;
+    // A recording writes into the run directory: only while no other process does.
+    let _lock = args.record.then(|| run_dir::lock(&args.run)).transpose()?;
     let (path, checkpoint, passed_over) = latest_checkpoint(&args.run)?;
     if let Some(e) = passed_over {
         eprintln!("warning: {e}; evaluating {}", path.display());

@@ -15,7 +15,7 @@ use sqt_transport::LocalAndRemote;
 
 use crate::cli::LearnerArgs;
 use crate::learner_session::LearnerSession;
-use crate::run_dir::RunDir;
+use crate::run_dir::{self, RunDir};
 use crate::summary::{RemoteSummary, RunSummary};
 use crate::train::{build_learner_agent, resolve, stopped_by_signal_error};
 
@@ -27,7 +27,14 @@ const REMOTE_DEPARTURES: std::time::Duration = std::time::Duration::from_secs(3)
 /// # Errors
 /// A bad config, a transport that cannot be set up, or a learner that stopped early.
 pub fn run(args: &LearnerArgs) -> Result<()> {
-    let config_path = args.run.join(crate::run_dir::CONFIG_FILE);
+    // Locked before it is read and held to the end (a new directory: once it is created); a
+    // learner that `sqt train` started adopts the lock it inherited.
+    let existing_lock = if args.run.exists() {
+        Some(run_dir::lock(&args.run)?)
+    } else {
+        None
+    };
+    let config_path = args.run.join(run_dir::CONFIG_FILE);
     let mut config = if config_path.exists() {
         let written = RunConfig::from_toml_file(&config_path)?;
         let mut config = match &args.config {
@@ -52,9 +59,22 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     };
     config.single_process = false;
     let spec = resolve(&mut config)?;
+    let lock = match existing_lock {
+        Some(lock) => lock,
+        None => {
+            fs::create_dir_all(&args.run)
+                .with_context(|| format!("creating run directory {}", args.run.display()))?;
+            let lock = run_dir::lock(&args.run)?;
+            if config_path.exists() {
+                bail!(
+                    "another process set up a run in {} meanwhile; run this again to check its config",
+                    args.run.display()
+                );
+            }
+            lock
+        }
+    };
     if !config_path.exists() {
-        fs::create_dir_all(&args.run)
-            .with_context(|| format!("creating run directory {}", args.run.display()))?;
         fs::write(&config_path, config.to_toml()).context("writing config.toml")?;
     }
     let agent = build_learner_agent(&config, &spec)?;
@@ -123,6 +143,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     let run = RunDir {
         path: args.run.clone(),
         resume,
+        lock,
     };
     let first_env_steps = match &run.resume {
         Some(checkpoint) => ResumePoint::of(checkpoint)?.env_steps,

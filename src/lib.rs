@@ -6,6 +6,7 @@
 pub mod actor_process;
 pub mod bench;
 pub mod cli;
+pub mod dir_lock;
 pub mod env_check;
 pub mod eval;
 pub mod export;

@@ -19,7 +19,7 @@ use sqt_common::RunConfig;
 use sqt_learner::ResumePoint;
 use sqt_transport::ipc::IpcDomain;
 
-use crate::run_dir::SUMMARY_FILE;
+use crate::run_dir::{RunDir, SUMMARY_FILE};
 use crate::stop_signal::{self, SecondSignal};
 use crate::summary::RunSummary;
 
@@ -93,17 +93,20 @@ impl Children {
     }
 }
 
-/// Runs a multi-process training run on `run_dir` (its `config.toml` already written), from
+/// Runs a multi-process training run on `run` (its `config.toml` already written), from
 /// `resume_point` (the default for a fresh run; the learner loads the matching checkpoint).
+/// The learner shares the directory's lock, so it stays locked while the learner writes,
+/// even if this process is killed first.
 ///
 /// # Errors
 /// A child that cannot start, a learner that fails, every actor failing beyond its restart
 /// budget, or a stop signal.
-pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) -> Result<()> {
+pub fn supervise(run: &RunDir, config: &RunConfig, resume_point: ResumePoint) -> Result<()> {
+    let run_dir = run.path.as_path();
     stop_signal::install(SecondSignal::Flag);
     let domain = IpcDomain::for_run_dir(run_dir)?;
-    // No process of this run is running yet, so anything under its prefix is left over from a
-    // crash.
+    // No other process of this run is running (this one holds the run's lock), so anything
+    // under its prefix is left over from a crash.
     domain.remove_all();
     let exe_dir = std::env::current_exe()
         .context("locating the sqt binary")?
@@ -120,6 +123,7 @@ pub fn supervise(run_dir: &Path, config: &RunConfig, resume_point: ResumePoint) 
     }
     let mut learner_command = Command::new(exe_dir.join("sqt-learner"));
     learner_command.arg("--run").arg(run_dir);
+    run.lock.pass_to(&mut learner_command);
     std::os::unix::process::CommandExt::process_group(&mut learner_command, 0);
     let learner = learner_command.spawn().context("starting sqt-learner")?;
     stop_signal::forward_job_control(learner.id());

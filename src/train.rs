@@ -71,7 +71,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         train_in_process(&run, &config, &spec, resume_point)
     } else {
         // The learner process loads the same checkpoint from the run directory.
-        crate::supervise::supervise(&run.path, &config, resume_point)
+        crate::supervise::supervise(&run, &config, resume_point)
     }
 }
 

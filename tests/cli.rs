@@ -190,6 +190,7 @@ fn a_non_empty_run_directory_is_left_alone() {
         "keep me"
     );
     assert!(!dir.join("config.toml").exists());
+    assert!(!dir.join(".run.lock").exists(), "a lock file was put there");
 }
 
 #[test]

@@ -4,7 +4,8 @@
 //! A directory is new (or empty), or holds a run: its `config.toml`, its checkpoints, its
 //! results (`summary.json`, `final_policy.bin`) and its recordings (`run.mcap`, `run.N.mcap`).
 //! Everything is decided from what the directory holds before anything in it changes, so a
-//! refused resume leaves every file as it was, and it is refused before any process starts.
+//! refused resume leaves every file of the run as it was, and it is refused before any process
+//! starts.
 //!
 //! - A checkpoint reads: the run resumes from it. The config is the saved one with the command
 //!   line's flags on top, checked against the config the checkpoint was written with (the
@@ -20,6 +21,12 @@
 //! `--force` always starts the run over: the old run's config, results and recordings move to
 //! `DIR/discarded-<unix time>/` (a run folder of its own for `sqt export`, never mixed into
 //! the new run's) and its checkpoints are deleted.
+//!
+//! One process writes into a run directory at a time: it holds the directory's lock
+//! ([`RUN_LOCK_FILE`], [`lock`]) from before it reads what the directory holds until it ends,
+//! so a second `sqt train`, `sqt-learner` or `sqt eval --record` on it is refused before it
+//! changes a file. The lock file is no file of the run: it names the last process that took
+//! the lock (a resume refused for its config, too).
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -30,7 +37,10 @@ use sqt_learner::{write_checkpoint, StateReader};
 
 mod survey;
 
-use survey::{unix_time, Survey};
+pub(crate) use survey::unix_time;
+use survey::Survey;
+
+use crate::dir_lock::DirLock;
 
 /// The resolved config of a run.
 pub const CONFIG_FILE: &str = "config.toml";
@@ -45,6 +55,30 @@ const CHECKPOINT_TEMP_FILE: &str = "checkpoint.bin.tmp";
 const CHECKPOINT_CONFIG_ENTRY: &str = "learner.config";
 /// Folders `DIR/discarded-<unix time>/` hold the files of a run started over in `DIR`.
 pub const DISCARDED_PREFIX: &str = "discarded-";
+/// The run directory's lock file, held by the process writing into it (see [`lock`]).
+pub const RUN_LOCK_FILE: &str = ".run.lock";
+
+/// Takes the exclusive lock of the run directory `dir` (which must exist), or adopts the one
+/// this process inherited from the `sqt train` that started it; every process that writes into
+/// a run directory holds it for its whole life.
+///
+/// # Errors
+/// If another process holds it (naming that process), if `dir` holds files but no run's (a
+/// lock file is not put there either), or if the lock file cannot be written.
+pub fn lock(dir: &Path) -> Result<DirLock> {
+    if !dir.join(RUN_LOCK_FILE).exists() && survey::holds_other_files_only(dir)? {
+        bail!("{}", not_a_run(dir));
+    }
+    Ok(DirLock::take(dir, RUN_LOCK_FILE)?)
+}
+
+/// The refusal of a directory that holds files but no run.
+fn not_a_run(dir: &Path) -> String {
+    format!(
+        "run directory {} is not empty and holds no sqt run (no {CONFIG_FILE}); pass a new or empty --run directory",
+        dir.display()
+    )
+}
 
 /// A run directory opened for training.
 #[derive(Debug)]
@@ -53,6 +87,8 @@ pub struct RunDir {
     pub path: PathBuf,
     /// The checkpoint to resume from, if the run has one.
     pub resume: Option<StateReader>,
+    /// The directory's lock: while this lives, no other process writes into it.
+    pub lock: DirLock,
 }
 
 /// What `sqt train` was asked for.
@@ -69,6 +105,15 @@ pub struct TrainRequest<'a> {
 }
 
 impl RunDir {
+    /// A run that starts from the beginning in `path`, which `lock` holds.
+    fn from_start(path: PathBuf, lock: DirLock) -> RunDir {
+        RunDir {
+            path,
+            resume: None,
+            lock,
+        }
+    }
+
     /// Resolves the config and opens (or creates) the run directory: a fresh run writes its
     /// config there; an existing run is resumed from its checkpoint, started from the
     /// beginning if it never wrote one, or refused (see the module doc). `resolve` fills in
@@ -84,9 +129,11 @@ impl RunDir {
         resolve: impl Fn(&mut RunConfig) -> Result<()>,
     ) -> Result<(RunConfig, RunDir)> {
         let explicit = request.run.map(Path::to_path_buf);
-        let survey = match &explicit {
-            Some(dir) if dir.exists() => Some(Survey::of(dir)?),
-            _ => None,
+        // Locked before it is read: what the survey finds stays true while this process
+        // lives, and a refused second writer has changed nothing.
+        let (run_lock, survey) = match &explicit {
+            Some(dir) if dir.exists() => (Some(lock(dir)?), Some(Survey::of(dir)?)),
+            _ => (None, None),
         };
         let saved = match survey.as_ref().and_then(|s| s.config.as_ref()) {
             Some(Ok(config)) => Some(config.clone()),
@@ -110,31 +157,22 @@ impl RunDir {
         request.overrides.apply(&mut config);
         resolve(&mut config)?;
 
-        let mut survey = match survey {
-            None => {
-                let path = explicit.unwrap_or_else(|| fresh_run_path(&config));
-                create_empty(&path)?;
-                write_config(&path, &config)?;
-                return Ok((config, RunDir { path, resume: None }));
-            }
-            Some(s) if s.is_empty() => {
+        let (mut survey, lock) = match (survey, run_lock) {
+            (Some(s), Some(lock)) if s.is_empty() => {
                 write_config(&s.dir, &config)?;
-                return Ok((
-                    config,
-                    RunDir {
-                        path: s.dir,
-                        resume: None,
-                    },
-                ));
+                return Ok((config, RunDir::from_start(s.dir, lock)));
             }
-            Some(s) => s,
+            (Some(s), Some(lock)) => (s, lock),
+            _ => {
+                let path = explicit.unwrap_or_else(|| fresh_run_path(&config));
+                let lock = create_empty(&path)?;
+                write_config(&path, &config)?;
+                return Ok((config, RunDir::from_start(path, lock)));
+            }
         };
         let path = survey.dir.clone();
         if survey.config.is_none() && !survey.has_run_files() {
-            bail!(
-                "run directory {} is not empty and holds no sqt run (no {CONFIG_FILE}); pass a new or empty --run directory",
-                path.display()
-            );
+            bail!("{}", not_a_run(&path));
         }
         let changes = run_config
             .as_ref()
@@ -158,7 +196,7 @@ impl RunDir {
             );
             survey.discard(&path)?;
             write_config(&path, &config)?;
-            return Ok((config, RunDir { path, resume: None }));
+            return Ok((config, RunDir::from_start(path, lock)));
         }
 
         let checkpoint =
@@ -176,7 +214,7 @@ impl RunDir {
                 ))
             );
             write_config(&path, &config)?;
-            return Ok((config, RunDir { path, resume: None }));
+            return Ok((config, RunDir::from_start(path, lock)));
         };
         if saved.is_none() {
             println!(
@@ -197,6 +235,7 @@ impl RunDir {
             RunDir {
                 path,
                 resume: Some(checkpoint.reader),
+                lock,
             },
         ))
     }
@@ -292,20 +331,22 @@ fn fresh_run_path(config: &RunConfig) -> PathBuf {
     candidate
 }
 
-/// Creates `dir`, refusing one that holds anything (it is not a run: it has no config.toml).
-fn create_empty(dir: &Path) -> Result<()> {
-    if dir.exists()
-        && fs::read_dir(dir)
-            .with_context(|| format!("reading {}", dir.display()))?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "run directory {} is not empty and holds no sqt run (no {CONFIG_FILE}); pass a new or empty --run directory",
-            dir.display()
-        );
+/// Creates `dir` (which did not exist) and locks it, refusing it if another process has made
+/// something of it since.
+fn create_empty(dir: &Path) -> Result<DirLock> {
+    fs::create_dir_all(dir).with_context(|| format!("creating run directory {}", dir.display()))?;
+    let lock = lock(dir)?;
+    if holds_anything_but_its_lock(dir)? {
+        bail!("{}", not_a_run(dir));
     }
-    fs::create_dir_all(dir).with_context(|| format!("creating run directory {}", dir.display()))
+    Ok(lock)
+}
+
+/// Whether `dir` holds a file other than its lock file.
+fn holds_anything_but_its_lock(dir: &Path) -> Result<bool> {
+    Ok(survey::entry_names(dir)?
+        .iter()
+        .any(|name| name != RUN_LOCK_FILE))
 }
 
 #[cfg(test)]

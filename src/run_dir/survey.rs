@@ -25,7 +25,7 @@ pub(super) struct Survey {
     pub(super) final_policy: bool,
     /// `run.mcap`, `run.N.mcap` and `eval.mcap`, in name order.
     pub(super) recordings: Vec<PathBuf>,
-    /// Whether anything but the above (and discarded runs) is there.
+    /// Whether anything but the above (and discarded runs, and the lock file) is there.
     pub(super) other_files: bool,
 }
 
@@ -73,24 +73,10 @@ impl Survey {
             .then(|| RunSummary::read(&summary_path).ok());
         let mut recordings = vec![];
         let mut other_files = false;
-        for entry in fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-            let name = entry
-                .with_context(|| format!("reading {}", dir.display()))?
-                .file_name();
-            let name = name.to_string_lossy();
+        for name in entry_names(dir)? {
             if is_recording(&name) {
-                recordings.push(dir.join(&*name));
-            } else if ![
-                CONFIG_FILE,
-                SUMMARY_FILE,
-                FINAL_POLICY_FILE,
-                CHECKPOINT_FILE,
-                PREVIOUS_CHECKPOINT_FILE,
-                CHECKPOINT_TEMP_FILE,
-            ]
-            .contains(&&*name)
-                && !name.starts_with(DISCARDED_PREFIX)
-            {
+                recordings.push(dir.join(&name));
+            } else if !is_run_file(&name) && !is_leftover(&name) {
                 other_files = true;
             }
         }
@@ -261,6 +247,51 @@ pub(super) fn checkpoint_config(reader: &StateReader) -> Result<RunConfig, Check
     RunConfig::from_toml_str(&text).map_err(CheckpointLoadError::Malformed)
 }
 
+/// Whether `dir` holds files, but none a run writes (judged by their names alone, so before
+/// the directory is locked or read): a folder of something else, which is left as it is.
+pub(super) fn holds_other_files_only(dir: &Path) -> Result<bool> {
+    if !dir.exists() {
+        return Ok(false);
+    }
+    let mut other_files = false;
+    for name in entry_names(dir)? {
+        if is_run_file(&name) || is_recording(&name) {
+            return Ok(false);
+        }
+        other_files |= !is_leftover(&name);
+    }
+    Ok(other_files)
+}
+
+/// The names of what `dir` holds.
+pub(super) fn entry_names(dir: &Path) -> Result<Vec<String>> {
+    let reading = || format!("reading {}", dir.display());
+    let mut names = vec![];
+    for entry in fs::read_dir(dir).with_context(reading)? {
+        let name = entry.with_context(reading)?.file_name();
+        names.push(name.to_string_lossy().into_owned());
+    }
+    Ok(names)
+}
+
+/// The config, results and checkpoints of a run (its recordings: [`is_recording`]).
+fn is_run_file(name: &str) -> bool {
+    [
+        CONFIG_FILE,
+        SUMMARY_FILE,
+        FINAL_POLICY_FILE,
+        CHECKPOINT_FILE,
+        PREVIOUS_CHECKPOINT_FILE,
+    ]
+    .contains(&name)
+}
+
+/// What a run leaves that is no run: a half-written checkpoint, its lock file, the runs it
+/// started over from.
+fn is_leftover(name: &str) -> bool {
+    name == CHECKPOINT_TEMP_FILE || name == RUN_LOCK_FILE || name.starts_with(DISCARDED_PREFIX)
+}
+
 /// `run.mcap`, `run.N.mcap` (a resumed run's segments) and `eval.mcap`.
 pub(super) fn is_recording(name: &str) -> bool {
     name == "run.mcap"
@@ -317,7 +348,7 @@ pub(super) fn move_aside(dir: &Path, files: &[PathBuf]) -> Result<Option<PathBuf
     Ok(Some(to))
 }
 
-pub(super) fn unix_time() -> u64 {
+pub(crate) fn unix_time() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())

@@ -15,8 +15,12 @@ use anyhow::{bail, Context, Result};
 
 use super::study::{cell_state, Cell, CellState, StudyFile, STUDY_FILE};
 use crate::cli::SweepArgs;
+use crate::dir_lock::DirLock;
 use crate::progress::{parse_progress_line, ProgressLine};
 use crate::stop_signal::{self, SecondSignal, StoppedBySignal, STOP_REQUESTED};
+
+/// The study's lock file, held while a sweep works on the study ([`DirLock`]).
+const STUDY_LOCK_FILE: &str = ".sweep.lock";
 
 /// How often the sweep looks at its runs.
 const POLL: Duration = Duration::from_millis(500);
@@ -118,7 +122,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         return Ok(());
     }
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let _lock = StudyLock::take(&dir)?;
+    let _lock = DirLock::take(&dir, STUDY_LOCK_FILE)?;
     fs::write(
         &saved_path,
         toml::to_string(&study).expect("a study serialises"),
@@ -394,32 +398,4 @@ fn start(exe: &Path, dir: &Path, cell: &Cell) -> Result<Running> {
         latest: ProgressLine::default(),
         recent: VecDeque::new(),
     })
-}
-
-/// `<study>/.sweep.lock`, held (flock) while a sweep works on the study.
-struct StudyLock {
-    _file: fs::File,
-}
-
-impl StudyLock {
-    fn take(dir: &Path) -> Result<Self> {
-        let path = dir.join(".sweep.lock");
-        let file = fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
-        use std::os::fd::AsRawFd;
-        // SAFETY: flock(2) on a file descriptor we own.
-        let locked = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
-        if !locked {
-            bail!(
-                "another `sqt sweep` is working on {} (it holds {}); wait for it or stop it first",
-                dir.display(),
-                path.display()
-            );
-        }
-        Ok(StudyLock { _file: file })
-    }
 }
