@@ -1,5 +1,5 @@
 //! Issue 18: a run directory is never overwritten without `--force`, whatever files are
-//! missing; `--force` always starts it clean; a refused resume changes nothing on disk and
+//! missing; `--force` always starts it clean; a refused resume changes no file of the run and
 //! fails at once; every wait says its true length; an unusable task is refused before a run
 //! directory exists.
 //!
@@ -10,15 +10,25 @@
 //! compared with `config.toml`, which a hand edit changes, instead of the checkpoint's own
 //! config; `--force` kept the old recordings, so export and plot mixed two runs; `sqt-actor`
 //! waited a second `peer_timeout_s` to report a failure to a learner that was never there.
+//!
+//! Issue 30: one writer per run directory. Two `sqt train --run D` started seconds apart both
+//! ran to the end: the second moved the first's open `run.mcap` aside, both wrote their
+//! checkpoints and summaries, and the first reported a result the directory did not hold. Now
+//! every process that writes into a run directory holds its lock (`D/.run.lock`) while it
+//! lives, and a second writer is refused at once, naming the first, before it changes a file.
 
 mod util;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use util::{fresh_dir, sqt, sqt_err, sqt_ok, summary, with_small_nets};
+use util::{
+    drain, fresh_dir, kill9, lines, processes_naming, spawn, sqt, sqt_err, sqt_ok, summary,
+    wait_exit, with_small_nets,
+};
 
 /// A small run: 200-step pendulum episodes, training from step 200, an evaluation of one
 /// episode every 300 steps.
@@ -40,14 +50,18 @@ fn small_run<'a>(run: &'a str, steps: &'a str, extra: &[&'a str]) -> Vec<&'a str
     args
 }
 
-/// Every file under `dir` (recursively) with its bytes.
+/// The run's lock file: it names the last process that opened the run to write into it (a
+/// resume refused for its config, too), so it is not one of the run's files.
+const RUN_LOCK_FILE: &str = ".run.lock";
+
+/// Every file under `dir` (recursively) with its bytes, but the run's lock file.
 fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     fn walk(dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
         for entry in std::fs::read_dir(dir).unwrap() {
             let path = entry.unwrap().path();
             if path.is_dir() {
                 walk(&path, out);
-            } else {
+            } else if !path.ends_with(RUN_LOCK_FILE) {
                 out.insert(path.clone(), std::fs::read(&path).unwrap());
             }
         }
@@ -294,4 +308,176 @@ fn an_unusable_task_is_refused_by_env_check_and_before_a_run_directory_exists() 
     let err = sqt_err(&small_run(run.to_str().unwrap(), "400", &["--env", &env]));
     assert!(err.contains("no actuators"), "{err}");
     assert!(!run.exists(), "the run directory was created");
+}
+
+/// Waits until `run` holds a checkpoint of the running `child`; panics with its output if it
+/// exits first or takes over two minutes.
+fn wait_for_checkpoint(run: &Path, child: &mut Child, output: &mpsc::Receiver<String>) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !run.join("checkpoint.bin").exists() {
+        let mut seen = vec![];
+        if let Some(status) = child.try_wait().unwrap() {
+            drain(output, &mut seen);
+            panic!(
+                "sqt exited with {status} before a checkpoint:\n{}",
+                seen.join("\n")
+            );
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            drain(output, &mut seen);
+            panic!("no checkpoint within 120 s:\n{}", seen.join("\n"));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The scheduler state (`T`: stopped) of process `pid`, whose command line names `run`.
+fn state_of(pid: u32, run: &str) -> Option<char> {
+    processes_naming(run)
+        .into_iter()
+        .find(|p| p.pid == pid)
+        .map(|p| p.state)
+}
+
+/// Runs `exe` with `args` on the locked run and asserts that it is refused at once, with exit
+/// code 2, naming the holder's `pid`.
+fn assert_refused_at_once(exe: &str, args: &[&str], pid: u32) {
+    let started = Instant::now();
+    let out = Command::new(exe).args(args).output().unwrap();
+    let elapsed = started.elapsed();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+    assert!(
+        err.contains("is in use") && err.contains(&format!("pid {pid}")),
+        "{args:?}: {err}"
+    );
+    assert!(
+        elapsed < Duration::from_secs(2),
+        "{args:?}: refused after {elapsed:?}"
+    );
+}
+
+#[test]
+fn issue_30_a_second_writer_is_refused_at_once_and_changes_nothing() {
+    let dir = fresh_dir("second-writer");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let first_args = small_run(
+        run_s,
+        "1000000",
+        &["--single-process", "--checkpoint-every", "50"],
+    );
+    let mut first = spawn(env!("CARGO_BIN_EXE_sqt"), &first_args);
+    let output = lines(&mut first);
+    wait_for_checkpoint(&run, &mut first, &output);
+    // Stopped, so that its own writes leave the files as the snapshot has them; it still
+    // holds the lock, as a running one does.
+    let pid = first.id();
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) }, 0);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while state_of(pid, run_s) != Some('T') {
+        assert!(Instant::now() < deadline, "sqt did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = snapshot(&run);
+    assert!(
+        before.contains_key(&run.join("run.mcap")),
+        "{:?}",
+        before.keys()
+    );
+    let lock_file = run.join(RUN_LOCK_FILE);
+    let lock_before = std::fs::read(&lock_file).unwrap();
+    // A refused writer leaves every file as it was, the lock file included.
+    let assert_untouched = |what: &str| {
+        assert_unchanged(&run, &before, what);
+        let lock_now = std::fs::read(&lock_file).unwrap();
+        assert!(lock_now == lock_before, "{what}: the lock file changed");
+    };
+
+    let (sqt_exe, learner_exe) = (env!("CARGO_BIN_EXE_sqt"), env!("CARGO_BIN_EXE_sqt-learner"));
+    let mut again = small_run(run_s, "2000", &["--single-process"]);
+    assert_refused_at_once(sqt_exe, &again, pid);
+    assert_untouched("a second sqt train");
+    again.push("--force");
+    assert_refused_at_once(sqt_exe, &again, pid);
+    assert_untouched("a second sqt train --force");
+    assert_refused_at_once(learner_exe, &["--run", run_s], pid);
+    assert_untouched("an sqt-learner");
+    assert_refused_at_once(sqt_exe, &["eval", "--run", run_s, "--record"], pid);
+    assert_untouched("sqt eval --record");
+
+    // Reading the run works meanwhile.
+    let eval = sqt_ok(&["eval", "--run", run_s, "--episodes", "1"]);
+    let eval: serde_json::Value = serde_json::from_str(&eval).unwrap();
+    let checkpoint_steps = eval["env_steps"].as_u64().unwrap();
+    assert!(checkpoint_steps > 0, "{eval}");
+    sqt_ok(&["export", run_s, "--csv"]);
+    assert_untouched("sqt eval and sqt export");
+
+    // Killed, the first leaves its lock file but no lock: the run resumes.
+    kill9(pid);
+    wait_exit(&mut first, Duration::from_secs(10), "the killed sqt train");
+    let steps = (checkpoint_steps + 300).to_string();
+    let out = sqt_ok(&small_run(run_s, &steps, &["--single-process"]));
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {checkpoint_steps} env steps"
+        )),
+        "{out}"
+    );
+    assert_eq!(summary(&run)["env_steps"], checkpoint_steps + 300);
+}
+
+/// A multi-process run's learner shares the lock of the `sqt train` that started it: killed,
+/// the supervisor leaves the run locked while its learner still writes into it, and the lock
+/// goes with the learner.
+#[test]
+fn issue_30_a_learner_keeps_its_run_locked_after_its_supervisor_is_killed() {
+    let dir = fresh_dir("orphan-learner");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let mut train = spawn(
+        env!("CARGO_BIN_EXE_sqt"),
+        &small_run(run_s, "1000000", &["--checkpoint-every", "50"]),
+    );
+    let output = lines(&mut train);
+    wait_for_checkpoint(&run, &mut train, &output);
+    let supervisor = train.id();
+    kill9(supervisor);
+    wait_exit(&mut train, Duration::from_secs(10), "the killed sqt train");
+
+    let err = sqt_err(&small_run(run_s, "2000", &[]));
+    assert!(
+        err.contains(&format!("pid {supervisor}"))
+            && err.contains("has ended, but a process it started still holds the lock"),
+        "{err}"
+    );
+    let learner = processes_naming(run_s)
+        .into_iter()
+        .find(|p| p.cmdline.contains("sqt-learner") && p.state != 'Z')
+        .expect("the learner runs on");
+    // SAFETY: kill(2) on the learner of this test's run (a live process, not a zombie).
+    assert_eq!(
+        unsafe { libc::kill(learner.pid as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while processes_naming(run_s).iter().any(|p| p.state != 'Z') {
+        assert!(
+            Instant::now() < deadline,
+            "the learner and actors did not stop"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let stopped_at = summary(&run)["env_steps"].as_u64().unwrap();
+    let steps = (stopped_at + 300).to_string();
+    let out = sqt_ok(&small_run(run_s, &steps, &[]));
+    assert!(
+        out.contains(&format!(
+            "resuming from the checkpoint at {stopped_at} env steps"
+        )),
+        "{out}"
+    );
 }
