@@ -80,7 +80,7 @@ fn tiny_sync_run_writes_a_consistent_summary() {
 fn a_written_config_reloads_and_flags_override_it() {
     let dir = fresh_dir("reload");
     let config = dir.join("my.toml");
-    std::fs::write(&config, "env = \"pendulum\"\nsteps = 50\nstart_steps = 50\neval_every = 50\neval_episodes = 1\nsync = true\nhidden_dim = 8\n").unwrap();
+    std::fs::write(&config, "env = \"pendulum\"\nsteps = 50\nstart_steps = 50\neval_every = 50\neval_episodes = 1\nsync = true\nhidden_dim = 8\nbatch_size = 16\n").unwrap();
     let run = dir.join("run");
     sqt_ok(&[
         "train",
@@ -183,7 +183,7 @@ fn bad_config_files_are_refused_with_the_reason() {
 fn a_non_empty_run_directory_is_left_alone() {
     let dir = fresh_dir("nonempty");
     std::fs::write(dir.join("notes.txt"), "keep me").unwrap();
-    let err = sqt_err(&["train", "--run", dir.to_str().unwrap(), "--steps", "10"]);
+    let err = sqt_err(&["train", "--run", dir.to_str().unwrap(), "--steps", "300"]);
     assert!(err.contains("is not empty"), "{err}");
     assert_eq!(
         std::fs::read_to_string(dir.join("notes.txt")).unwrap(),

@@ -40,8 +40,16 @@ macro_rules! run_config {
         }
 
         impl RunConfig {
-            /// Every field's own `#[check]`s, in the field list's order.
+            /// Every field's own `#[check]`s, in the field list's order, after every integer
+            /// field's bound: `config.toml` must hold the config, and TOML integers are i64.
             fn check_fields(&self) -> Result<(), ConfigError> {
+                $( if let Some(value) = self.$field.beyond_toml() {
+                    return Err(ConfigError::Invalid {
+                        field: stringify!($field),
+                        value,
+                        why: BEYOND_TOML,
+                    });
+                } )*
                 $( $(
                     let $field = self.$field;
                     check($ok, stringify!($field), &$field, $why)?;
@@ -119,6 +127,7 @@ run_config! {
     /// multiple (so a resumed actor starts a fresh episode), and one more at the end of the run
     /// (default 10,000).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(checkpoint_every > 0, AT_LEAST_ONE)]
     checkpoint_every: u64 = 10_000;
     /// Store the replay buffer in every checkpoint, so a resumed run continues exactly where it
     /// stopped (default false: a resumed run refills the replay from new experience).
@@ -230,6 +239,7 @@ run_config! {
     /// Assessment episodes of a checkpoint candidate after the switch (default 20, TD7
     /// `max_eps_when_checkpointing`; 1 before it).
     #[arg(value_parser = parse_positive_u64)]
+    #[check(checkpoint_max_episodes > 0, AT_LEAST_ONE)]
     checkpoint_max_episodes: u64 = 20;
     /// Training updates after which candidates are assessed on `checkpoint_max_episodes`
     /// episodes and the best minimum is scaled by `checkpoint_reset_weight` (default 750,000,
@@ -315,6 +325,23 @@ pub enum ConfigError {
         /// What it must be.
         why: &'static str,
     },
+    /// A minibatch larger than the replay will ever hold: every update would draw the same
+    /// rows over and over (and free-running, wait for more rows than the run has).
+    #[error(
+        "config field `batch_size` = {batch_size} is invalid: the replay never holds more than \
+         {most_rows} transitions (`{bound}` = {most_rows}), so every batch would repeat its rows; \
+         use --batch-size {most_rows} or less, or raise --{flag}"
+    )]
+    BatchLargerThanReplay {
+        /// The batch size.
+        batch_size: usize,
+        /// The most transitions the replay holds: the smaller of `steps` and `replay_capacity`.
+        most_rows: u64,
+        /// The field that bounds it.
+        bound: &'static str,
+        /// Its flag.
+        flag: &'static str,
+    },
 }
 
 /// What most counts must be.
@@ -323,6 +350,61 @@ const AT_LEAST_ONE: &str = "must be at least 1";
 const POSITIVE: &str = "must be a positive number";
 /// What noise scales and exponents must be.
 const NOT_NEGATIVE: &str = "must be zero or positive";
+/// What every integer must be: the run directory keeps its config as TOML, whose integers
+/// are i64.
+const BEYOND_TOML: &str =
+    "must be at most 9223372036854775807 (the largest integer config.toml can hold)";
+
+/// The largest integer a TOML file holds (its integers are i64).
+pub const TOML_INTEGER_MAX: u64 = i64::MAX as u64;
+
+/// A field's value that `config.toml` cannot hold.
+trait TomlRange {
+    /// The value as text if it lies beyond TOML's integers, else `None`.
+    fn beyond_toml(&self) -> Option<String>;
+}
+
+impl TomlRange for u64 {
+    fn beyond_toml(&self) -> Option<String> {
+        (*self > TOML_INTEGER_MAX).then(|| self.to_string())
+    }
+}
+
+impl TomlRange for usize {
+    fn beyond_toml(&self) -> Option<String> {
+        (*self as u64).beyond_toml()
+    }
+}
+
+impl<T: TomlRange> TomlRange for Option<T> {
+    fn beyond_toml(&self) -> Option<String> {
+        self.as_ref().and_then(T::beyond_toml)
+    }
+}
+
+/// Field types every value of which TOML holds.
+macro_rules! always_within_toml {
+    ($($ty:ty),*) => {
+        $(impl TomlRange for $ty {
+            fn beyond_toml(&self) -> Option<String> {
+                None
+            }
+        })*
+    };
+}
+always_within_toml!(
+    bool,
+    u32,
+    f64,
+    String,
+    Algo,
+    ClipOrder,
+    DeviceChoice,
+    Penalty,
+    PenaltyPlacement,
+    PhysicsEngine,
+    Precision
+);
 
 /// [`ConfigError::Invalid`] for `field` with `value`, unless `ok`.
 fn check(
@@ -427,7 +509,25 @@ impl RunConfig {
             &self.ensemble,
             "a penalty (sqt, sqta) needs at least 2 critic heads: the std of one head is \
              undefined; use --ensemble 2 or more, or --penalty none",
-        )
+        )?;
+        let (most_rows, bound, flag) = if self.steps <= self.replay_capacity as u64 {
+            (self.steps, "steps", "steps")
+        } else {
+            (
+                self.replay_capacity as u64,
+                "replay_capacity",
+                "replay-capacity",
+            )
+        };
+        if self.batch_size as u64 > most_rows {
+            return Err(ConfigError::BatchLargerThanReplay {
+                batch_size: self.batch_size,
+                most_rows,
+                bound,
+                flag,
+            });
+        }
+        Ok(())
     }
 
     /// The layout of the actor network this run's learner exports for an env of these widths.
@@ -497,9 +597,10 @@ fn parse_positive(s: &str, max: u64) -> Result<u64, String> {
     }
 }
 
+/// At most [`TOML_INTEGER_MAX`], which `config.toml` can hold.
 #[cfg(feature = "cli")]
 fn parse_positive_u64(s: &str) -> Result<u64, String> {
-    parse_positive(s, u64::MAX)
+    parse_positive(s, TOML_INTEGER_MAX)
 }
 
 #[cfg(feature = "cli")]
@@ -507,9 +608,10 @@ fn parse_positive_u32(s: &str) -> Result<u32, String> {
     parse_positive(s, u64::from(u32::MAX)).map(|v| v as u32)
 }
 
+/// At most [`TOML_INTEGER_MAX`] (or `usize::MAX` where that is less).
 #[cfg(feature = "cli")]
 fn parse_positive_usize(s: &str) -> Result<usize, String> {
-    parse_positive(s, usize::MAX as u64).map(|v| v as usize)
+    parse_positive(s, TOML_INTEGER_MAX.min(usize::MAX as u64)).map(|v| v as usize)
 }
 
 #[cfg(test)]
@@ -613,6 +715,95 @@ mod tests {
         };
         assert!(c.validate().unwrap_err().to_string().contains("discount"));
         assert!(RunConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn checks_of_the_flags_also_hold_for_files() {
+        // Fields whose flag refuses 0 refuse it from a file too (`checkpoint_every` = 0 once
+        // divided by zero in the learner).
+        for field in ["checkpoint_every", "checkpoint_max_episodes"] {
+            let c = RunConfig::from_toml_str(&format!("{field} = 0")).unwrap();
+            let err = c.validate().unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("`{field}` = 0")) && err.contains("at least 1"),
+                "{err}"
+            );
+        }
+    }
+
+    #[test]
+    fn integers_config_toml_cannot_hold_are_refused_with_their_field() {
+        for (c, field) in [
+            (
+                RunConfig {
+                    steps: u64::MAX,
+                    ..RunConfig::default()
+                },
+                "steps",
+            ),
+            (
+                RunConfig {
+                    seed: TOML_INTEGER_MAX + 1,
+                    ..RunConfig::default()
+                },
+                "seed",
+            ),
+            (
+                RunConfig {
+                    start_steps: Some(u64::MAX),
+                    ..RunConfig::default()
+                },
+                "start_steps",
+            ),
+        ] {
+            let err = c.validate().unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("`{field}`")) && err.contains("at most 9223372036854775807"),
+                "{err}"
+            );
+        }
+        let largest = RunConfig {
+            seed: TOML_INTEGER_MAX,
+            ..RunConfig::default()
+        };
+        largest.validate().unwrap();
+        assert_eq!(
+            RunConfig::from_toml_str(&largest.to_toml()).unwrap(),
+            largest
+        );
+    }
+
+    #[test]
+    fn a_batch_larger_than_the_replay_ever_holds_is_refused() {
+        let c = RunConfig {
+            steps: 1500,
+            batch_size: 200_000,
+            ..RunConfig::default()
+        };
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("`batch_size` = 200000")
+                && err.contains("`steps` = 1500")
+                && err.contains("--batch-size 1500 or less"),
+            "{err}"
+        );
+        let c = RunConfig {
+            replay_capacity: 100,
+            batch_size: 101,
+            ..RunConfig::default()
+        };
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("`replay_capacity` = 100") && err.contains("--replay-capacity"),
+            "{err}"
+        );
+        RunConfig {
+            replay_capacity: 100,
+            batch_size: 100,
+            ..RunConfig::default()
+        }
+        .validate()
+        .unwrap();
     }
 
     #[test]
@@ -863,15 +1054,17 @@ mod tests {
         assert!(parse_positive_u64("x")
             .unwrap_err()
             .contains("not an integer"));
-        // Too large says so, beyond u64 and beyond i128 alike, with the limit.
+        // Too large says so, beyond TOML's integers, u64 and i128 alike, with the limit.
         for big in [
+            "9223372036854775808",
+            "18446744073709551615",
             "18446744073709551616",
             "99999999999999999999999",
             &"9".repeat(60),
         ] {
             let e = parse_positive_u64(big).unwrap_err();
             assert!(
-                e.contains("is too large") && e.contains("at most 18446744073709551615"),
+                e.contains("is too large") && e.contains("at most 9223372036854775807"),
                 "{e}"
             );
         }
