@@ -11,9 +11,15 @@ use super::{Learner, LearnerError};
 
 /// Samples-per-insert rate limiting (Reverb's `SampleToInsertRatio`). From `train_from`
 /// inserts on, updates × batch_size follows `samples_per_insert` × inserts: actors may run ahead of
-/// the ratio by one message's worth of rows (`slack_inserts`), the learner by `tolerance`
-/// (relative). So the measured ratio stays within [1 − slack/inserts, 1 + tolerance] of the
-/// target whichever side is faster, instead of settling at the slow side's edge of a ±band.
+/// the ratio by `slack_inserts` rows, the learner by `tolerance` (relative). So the measured
+/// ratio stays within [1 − slack/inserts, 1 + tolerance] of the target whichever side is
+/// faster, instead of settling at the slow side's edge of a ±band.
+///
+/// The slack is one message's worth of rows, or one update's worth (batch_size /
+/// samples_per_insert inserts) where that is more. An update cannot be split: with less slack
+/// than an update's worth the actors would use up their credits before the rows that pay for
+/// the next update were in, and each side would wait for the other for good (samples per
+/// insert 4 at batch 256 is 64 inserts an update, more than the 32 rows of a message).
 #[derive(Clone, Copy, Debug)]
 pub(super) struct RateLimiter {
     /// The insert count at which updates begin: one past `start_steps` (the first policy
@@ -36,7 +42,10 @@ impl RateLimiter {
             warmup_inserts,
             updates_per_insert: config.samples_per_insert / config.batch_size as f64,
             tolerance: config.rate_tolerance,
-            slack_inserts: config.transitions_per_batch as u64,
+            slack_inserts: (config.transitions_per_batch as u64).max(inserts_per_update(
+                config.batch_size,
+                config.samples_per_insert,
+            )),
         }
     }
 
@@ -80,6 +89,13 @@ impl RateLimiter {
     pub(super) fn trains_after(&self, inserts: u64) -> bool {
         self.train_from.is_some_and(|from| inserts >= from)
     }
+}
+
+/// Inserts that pay for one update: batch_size / samples_per_insert, rounded up (at least 1).
+fn inserts_per_update(batch_size: usize, samples_per_insert: f64) -> u64 {
+    // Saturating: a tiny ratio pays for no update within any run, and the credits stop at
+    // the run's steps anyway.
+    (batch_size as f64 / samples_per_insert).ceil().max(1.0) as u64
 }
 
 /// What the learner knows about one actor's credits.
@@ -252,6 +268,50 @@ mod tests {
         assert!(l.may_update(0, 401));
         assert!(l.trains_after(401));
         assert_eq!(l.allowed_inserts(100), 401 + 100 + 4);
+    }
+
+    /// Issue 30: `--samples-per-insert 4` at batch 256 (64 inserts an update, 32 rows a
+    /// message) granted 32 rows past start-up and then waited for an update those rows could
+    /// not pay for. Actors that use every credit they get and a learner that updates whenever
+    /// the limiter allows must reach the run's end for any ratio, message and tolerance.
+    #[test]
+    fn credits_always_pay_for_the_next_update() {
+        for (batch_size, samples_per_insert) in [
+            (256, 4.0),
+            (256, 256.0),
+            (256, 0.5),
+            (200_000, 256.0),
+            (100, 3.0),
+            (7, 1.0),
+        ] {
+            for transitions_per_batch in [1, 32, 64, 1000] {
+                for rate_tolerance in [0.0, 0.1] {
+                    let config = RunConfig {
+                        batch_size,
+                        samples_per_insert,
+                        transitions_per_batch,
+                        rate_tolerance,
+                        ..RunConfig::default()
+                    };
+                    let (train_from, steps) = (1001, 20_000);
+                    let l = RateLimiter::new(&config, Some(train_from), train_from);
+                    let (mut inserts, mut updates) = (0u64, 0u64);
+                    while inserts < steps {
+                        let granted = l.allowed_inserts(updates).min(steps);
+                        let mut progressed = granted > inserts;
+                        inserts = inserts.max(granted);
+                        while l.may_update(updates, inserts) {
+                            updates += 1;
+                            progressed = true;
+                        }
+                        assert!(
+                            progressed,
+                            "stalled at {inserts} inserts and {updates} updates: {config:?}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
