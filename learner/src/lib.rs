@@ -13,6 +13,7 @@
 //! - `agents/`: the [`Agent`] trait, TD3 and TD7 with their variants, the SQT target rule;
 //! - `nets.rs`, `sale.rs`, `ensemble.rs`, `adam.rs`: the networks and the optimiser;
 //! - `torch_runtime.rs`: libtorch's threads, device, allocator and bf16 check;
+//! - `memory.rs`: what a run needs in memory, estimated before anything is allocated;
 //! - `checkpoint/`: the checkpoint file format (`state.rs` its entries, `file.rs` the file).
 #![warn(missing_docs)]
 
@@ -22,6 +23,7 @@ mod checkpoint;
 mod core_share;
 mod ensemble;
 mod learner_loop;
+mod memory;
 mod nets;
 mod omp_pair;
 mod replay;
@@ -47,6 +49,7 @@ pub use learner_loop::{
     run_learner, run_learner_from, LagStats, LearnerError, LearnerEvent, LearnerOutcome,
     LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY, PROGRESS_PERIOD,
 };
+pub use memory::{LargestShare, MemoryEstimate};
 pub use nets::{
     compute_kind, detached_copies, polyak_update, pytorch_linear_bound, pytorch_linear_init,
     set_requires_grad, uniform_tensor, MlpActor,
