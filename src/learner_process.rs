@@ -17,7 +17,7 @@ use crate::cli::LearnerArgs;
 use crate::learner_session::LearnerSession;
 use crate::run_dir::{self, RunDir};
 use crate::summary::{RemoteSummary, RunSummary};
-use crate::train::{build_learner_agent, resolve, stopped_by_signal_error};
+use crate::train::{build_learner_agent, resolve, stopped_early_error};
 
 /// How long a finished learner waits for its remote actors to leave.
 const REMOTE_DEPARTURES: std::time::Duration = std::time::Duration::from_secs(3);
@@ -173,7 +173,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
     // exits right after sending can lose the sample).
     std::thread::sleep(std::time::Duration::from_millis(200));
-    stopped_by_signal_error(&args.run, &outcome)
+    stopped_early_error(&args.run, &outcome)
 }
 
 /// Adds who joined over zenoh to the learner's summary.json.

@@ -15,7 +15,7 @@ use crate::progress::ProgressPrinter;
 use crate::run_dir::RunDir;
 use crate::stop_signal::{self, SecondSignal, STOP_REQUESTED};
 #[cfg(doc)]
-use crate::train::{build_learner_agent, stopped_by_signal_error};
+use crate::train::{build_learner_agent, stopped_early_error};
 use crate::train::{finish_run, RunOutputs};
 
 /// One run's learner, from its agent to its written results.
@@ -96,7 +96,7 @@ impl<'r> LearnerSession<'r> {
     }
 
     /// The run's end: closes its recording, writes its results and says what could not be
-    /// saved. A run stopped by a signal then ends in [`stopped_by_signal_error`].
+    /// saved. A run stopped by a signal then ends in [`stopped_early_error`].
     ///
     /// # Errors
     /// An output that could not be saved.

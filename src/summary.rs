@@ -184,6 +184,11 @@ pub struct RunSummary {
     pub stopped_early: bool,
     /// Stopped by a signal: resumable, not finished.
     pub stopped_by_signal: bool,
+    /// Stopped because training diverged: where and how (`diverged at update 12: the critic
+    /// loss is NaN; …`). Its evaluations are those before; the newest checkpoint holds the
+    /// last good weights, and no `final_policy.bin` is written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diverged: Option<String>,
     /// Every evaluation, in the order taken.
     pub evaluations: Vec<EvaluationSummary>,
     /// Transition batches the learner refused (malformed rows).

@@ -174,7 +174,7 @@ fn train_in_process(
     // Its message holds its cause's text already: as a chain it would say it twice.
     actor_stats.map_err(|e| anyhow::anyhow!("{e}"))?;
     session.finish(&outcome)?;
-    stopped_by_signal_error(&run.path, &outcome)
+    stopped_early_error(&run.path, &outcome)
 }
 
 /// The end of a run in either mode: closes its recording, writes `final_policy.bin` and
@@ -220,8 +220,15 @@ pub(crate) fn finish_run(
     )
 }
 
-/// The error a run stopped by a signal ends with (after its checkpoint and summary are written).
-pub(crate) fn stopped_by_signal_error(run_dir: &Path, outcome: &LearnerOutcome) -> Result<()> {
+/// The error a run stopped by a signal or by divergence ends with (after its summary, and
+/// for a signal its checkpoint, are written).
+pub(crate) fn stopped_early_error(run_dir: &Path, outcome: &LearnerOutcome) -> Result<()> {
+    if let Some(d) = &outcome.diverged {
+        bail!(
+            "{d}. summary.json in {} holds the evaluations before it, and any checkpoint there predates it",
+            run_dir.display()
+        );
+    }
     if outcome.stopped_by_signal {
         let signal = stop_signal::first_signal().unwrap_or(libc::SIGTERM);
         return Err(stop_signal::StoppedBySignal {
@@ -348,15 +355,19 @@ pub(crate) fn write_results(
         .flat_map(|v| v.to_le_bytes())
         .collect();
     let mut unsaved = vec![];
-    if let Err(e) = fs::write(run_dir.join(FINAL_POLICY_FILE), &policy_bytes) {
-        unsaved.push((FINAL_POLICY_FILE, e));
+    // A diverged run's weights are not finite: its newest checkpoint holds the last good ones.
+    if outcome.diverged.is_none() {
+        if let Err(e) = fs::write(run_dir.join(FINAL_POLICY_FILE), &policy_bytes) {
+            unsaved.push((FINAL_POLICY_FILE, e));
+        }
     }
-    // A run stopped by a signal may stop before its first evaluation is in.
+    // A run stopped by a signal or by divergence may stop before its first evaluation is in.
     let final_eval = match outcome.final_evaluation() {
         Some(e) => Some(e),
-        None if outcome.stopped_by_signal => None,
+        None if outcome.stopped_by_signal || outcome.diverged.is_some() => None,
         None => bail!("the run ended without an evaluation"),
     };
+    let ended_early = outcome.stopped_by_signal || outcome.diverged.is_some();
     let summary = RunSummary {
         env: config.env.clone(),
         algo: config.algo.name().to_owned(),
@@ -379,6 +390,7 @@ pub(crate) fn write_results(
         best_eval_return: outcome.best_eval_return(),
         stopped_early: outcome.stopped_early,
         stopped_by_signal: outcome.stopped_by_signal,
+        diverged: outcome.diverged.map(|d| d.to_string()),
         evaluations: outcome
             .evaluations
             .iter()
@@ -422,7 +434,9 @@ pub(crate) fn write_results(
     }
     println!(
         "{}: {} env steps, {} updates in {:.1} s ({:.0} updates/s){}",
-        if outcome.stopped_by_signal {
+        if outcome.diverged.is_some() {
+            "diverged"
+        } else if outcome.stopped_by_signal {
             "stopped"
         } else {
             "done"
@@ -438,11 +452,7 @@ pub(crate) fn write_results(
         }
     );
     if let Some(e) = final_eval {
-        let which = if outcome.stopped_by_signal {
-            "latest"
-        } else {
-            "final"
-        };
+        let which = if ended_early { "latest" } else { "final" };
         println!("{which} evaluation return: {:.2}", e.mean());
     }
     Ok(unsaved)

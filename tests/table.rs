@@ -64,6 +64,7 @@ fn write_run(dir: &Path, config: &RunConfig, evals: &[Eval]) -> PathBuf {
         best_eval_return: evals.iter().map(|e| e.1).reduce(f64::max),
         stopped_early: false,
         stopped_by_signal: false,
+        diverged: None,
         evaluations,
         rejected_batches: 0,
         single_process: true,

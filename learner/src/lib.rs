@@ -46,8 +46,9 @@ pub use checkpoint::{
 pub use core_share::ThreadCap;
 pub use ensemble::{EnsembleCritic, EnsembleLinear, Td7Critic};
 pub use learner_loop::{
-    run_learner, run_learner_from, LagStats, LearnerError, LearnerEvent, LearnerOutcome,
-    LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY, PROGRESS_PERIOD,
+    run_learner, run_learner_from, Divergence, LagStats, LearnerError, LearnerEvent,
+    LearnerOutcome, LearnerStart, LearnerTime, Progress, ResumePoint, UpdateCpu, METRICS_EVERY,
+    PROGRESS_PERIOD,
 };
 pub use memory::{LargestShare, MemoryEstimate};
 pub use nets::{

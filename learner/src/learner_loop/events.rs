@@ -196,6 +196,38 @@ pub struct LearnerOutcome {
     /// insert): `start_steps`, or for TD7 one past the first episode end beyond it; `None` if
     /// that was never reached.
     pub train_from: Option<u64>,
+    /// Set when an update gave a non-finite loss or policy weights: the run stopped there,
+    /// with no final checkpoint (the last periodic one holds the last good weights), no final
+    /// evaluation and no `final_policy`.
+    pub diverged: Option<Divergence>,
+}
+
+/// Where and how training diverged: the first non-finite quantity the learner saw.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Divergence {
+    /// The update that gave it (1-based: the count of updates done).
+    pub update: u64,
+    /// What was not finite: "the critic loss", "the actor loss", "the encoder loss", "the
+    /// mean Q value" or "the policy weights".
+    pub quantity: &'static str,
+    /// Its value (NaN or ±inf; for the weights, the first bad one).
+    pub value: f64,
+}
+
+impl std::fmt::Display for Divergence {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let value = if self.value.is_nan() {
+            "NaN".to_owned()
+        } else {
+            self.value.to_string()
+        };
+        write!(
+            f,
+            "diverged at update {}: {} is {value}; lower the learning rates (`critic_lr`, \
+             `actor_lr`, and for TD7 `encoder_lr`)",
+            self.update, self.quantity
+        )
+    }
 }
 
 impl LearnerOutcome {

@@ -17,6 +17,7 @@ impl Learner<'_> {
         }
         while self.outcome.env_steps < self.config.steps
             && !self.outcome.stopped_early
+            && self.outcome.diverged.is_none()
             && !self.stop_requested()
         {
             // Episodic agents: one episode at a time per actor, granted when it joins and
@@ -56,7 +57,10 @@ impl Learner<'_> {
                 self.take(m, transport, on_event)?;
             }
         }
-        if !self.outcome.stopped_early && !self.outcome.stopped_by_signal {
+        if !self.outcome.stopped_early
+            && !self.outcome.stopped_by_signal
+            && self.outcome.diverged.is_none()
+        {
             self.await_evaluation(transport, on_event)?;
             if !self.outcome.stopped_early {
                 self.request_evaluation(transport)?;

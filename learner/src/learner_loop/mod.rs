@@ -38,7 +38,8 @@ use crate::{Agent, ReplayBuffer, RowCheck, TrainStart};
 
 use credits::{ActorCredits, RateLimiter};
 pub use events::{
-    LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY, PROGRESS_PERIOD,
+    Divergence, LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY,
+    PROGRESS_PERIOD,
 };
 use schedule::Schedule;
 pub use state::ResumePoint;
@@ -172,9 +173,13 @@ pub fn run_learner_from<T: LearnerTransport>(
         let _ = transport.send_control(id, Control::Stop);
     }
     result?;
-    learner.checkpoint(on_event);
     learner.outcome.updates = learner.agent.updates();
-    learner.outcome.final_policy = learner.agent.policy_weights();
+    // A diverged agent's weights are not worth keeping: the last periodic checkpoint stays
+    // the newest, and no final policy is written.
+    if learner.outcome.diverged.is_none() {
+        learner.checkpoint(on_event);
+        learner.outcome.final_policy = learner.agent.policy_weights();
+    }
     learner.outcome.time = learner.clock.totals();
     learner.outcome.train_from = learner.limiter.train_from;
     Ok(learner.outcome)

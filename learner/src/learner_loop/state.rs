@@ -154,8 +154,12 @@ impl Learner<'_> {
         Ok(())
     }
 
-    /// Hands the whole state to `on_event` as a checkpoint.
+    /// Hands the whole state to `on_event` as a checkpoint; none once the run has diverged,
+    /// so the newest checkpoint holds the last good weights.
     pub(super) fn checkpoint(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
+        if self.outcome.diverged.is_some() {
+            return;
+        }
         let payload = self.save_state();
         let updates = self.agent.updates();
         let every = self.config.checkpoint_every;

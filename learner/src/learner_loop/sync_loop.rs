@@ -17,7 +17,10 @@ impl Learner<'_> {
             self.request_evaluation(transport)?;
             self.await_evaluation(transport, on_event)?;
         }
-        while self.outcome.env_steps < self.config.steps && !self.outcome.stopped_early {
+        while self.outcome.env_steps < self.config.steps
+            && !self.outcome.stopped_early
+            && self.outcome.diverged.is_none()
+        {
             self.end_random_phase_if_due(transport)?;
             transport.send_control(0, self.credits(1))?;
             let before = self.outcome.env_steps;
@@ -61,6 +64,9 @@ impl Learner<'_> {
                 && self.limiter.trains_after(self.outcome.env_steps)
             {
                 self.train(transport, on_event);
+            }
+            if self.outcome.diverged.is_some() {
+                break;
             }
             if self.eval_due(before) {
                 self.request_evaluation(transport)?;

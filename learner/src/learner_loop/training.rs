@@ -5,12 +5,19 @@ use sqt_transport::LearnerTransport;
 
 use super::events::utd_since;
 use super::timing::Phase;
-use super::{Learner, LearnerError, LearnerEvent, METRICS_EVERY};
+use super::{Divergence, Learner, LearnerError, LearnerEvent, METRICS_EVERY};
 
 impl Learner<'_> {
+    /// Broadcasts the policy, unless its weights are not finite: then the run has diverged
+    /// and the actors keep the last good policy.
     pub(super) fn publish<T: LearnerTransport>(&mut self, transport: &mut T) {
         let was = self.clock.switch(Phase::Publish);
         let weights = self.agent.policy_weights();
+        if let Some(bad) = weights.iter().find(|w| !w.is_finite()) {
+            self.diverge("the policy weights", f64::from(*bad));
+            self.clock.switch(was);
+            return;
+        }
         transport.publish_policy(PolicyMessage {
             version: self.outcome.policy_version,
             learner_step: self.agent.updates(),
@@ -30,11 +37,14 @@ impl Learner<'_> {
         n: u64,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
-        if n == 0 {
+        if n == 0 || self.outcome.diverged.is_some() {
             return Ok(());
         }
         for _ in 0..n {
             self.update();
+            if self.outcome.diverged.is_some() {
+                return Ok(());
+            }
             self.report_metrics(on_event);
             self.heartbeat_if_due(transport)?;
         }
@@ -60,11 +70,39 @@ impl Learner<'_> {
         }
     }
 
-    /// One training iteration.
+    /// One training iteration. A non-finite loss marks the run diverged
+    /// ([`LearnerOutcome::diverged`]): the loops stop before the next step.
+    ///
+    /// [`LearnerOutcome::diverged`]: super::LearnerOutcome::diverged
     pub(super) fn update(&mut self) {
         let was = self.clock.switch(Phase::Update);
-        self.outcome.last_metrics = Some(self.agent.train(&mut self.replay));
+        let metrics = self.agent.train(&mut self.replay);
         self.clock.switch(was);
+        let watched = [
+            ("the critic loss", Some(metrics.critic_loss)),
+            ("the actor loss", metrics.actor_loss),
+            ("the encoder loss", metrics.encoder_loss),
+            ("the mean Q value", Some(metrics.mean_q)),
+        ];
+        if let Some((quantity, Some(value))) = watched
+            .into_iter()
+            .find(|(_, v)| v.is_some_and(|v| !v.is_finite()))
+        {
+            self.diverge(quantity, value);
+        }
+        self.outcome.last_metrics = Some(metrics);
+    }
+
+    /// Marks the run diverged at the current update, unless it already is (the first cause
+    /// is the one reported).
+    fn diverge(&mut self, quantity: &'static str, value: f64) {
+        if self.outcome.diverged.is_none() {
+            self.outcome.diverged = Some(Divergence {
+                update: self.agent.updates(),
+                quantity,
+                value,
+            });
+        }
     }
 
     /// One training iteration, and a broadcast every `policy_every` of them.
@@ -78,6 +116,9 @@ impl Learner<'_> {
             return;
         }
         self.update();
+        if self.outcome.diverged.is_some() {
+            return;
+        }
         self.report_metrics(on_event);
         if self
             .agent
