@@ -137,10 +137,10 @@ pub struct PlotArgs {
     /// The PNG to write.
     #[arg(short, long, default_value = "curves.png")]
     pub output: PathBuf,
-    /// Image width in pixels.
+    /// Image width in pixels, 200 to 10,000.
     #[arg(long, default_value_t = 1024)]
     pub width: u32,
-    /// Image height in pixels.
+    /// Image height in pixels, 150 to 10,000.
     #[arg(long, default_value_t = 640)]
     pub height: u32,
 }

@@ -110,14 +110,26 @@ fn legend(cell: &str, runs: usize) -> String {
     format!("{cell} ({runs} run{})", if runs == 1 { "" } else { "s" })
 }
 
+/// The longest side of a plot in pixels: the image is drawn in memory, 3 bytes a pixel (300
+/// MB at the bound), and plotters indexes out of bounds on far larger ones.
+const MAX_SIDE: u32 = 10_000;
+
 /// Runs `sqt plot`.
 ///
 /// # Errors
-/// Too small an image; a DIR that does not exist or holds no run; a run with a bad config or
+/// Too small or too large an image; a DIR that does not exist or holds no run; a run with a bad config or
 /// summary; no run with anything to plot; drawing or writing the PNG.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     if args.width < 200 || args.height < 150 {
         bail!("the plot must be at least 200 x 150 pixels");
+    }
+    if args.width > MAX_SIDE || args.height > MAX_SIDE {
+        bail!(
+            "the plot must be at most {MAX_SIDE} x {MAX_SIDE} pixels (--width {} --height {} asked for {:.1} GB of pixels)",
+            args.width,
+            args.height,
+            f64::from(args.width) * f64::from(args.height) * 3.0 / 1e9
+        );
     }
     let dirs = table::find_run_dirs(&args.runs)?;
     let mut runs: Vec<(PathBuf, RunConfig, Curve)> = vec![];
