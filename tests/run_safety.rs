@@ -481,3 +481,195 @@ fn issue_30_a_learner_keeps_its_run_locked_after_its_supervisor_is_killed() {
         "{out}"
     );
 }
+
+/// Runs `sqt args`, asserting it is refused (exit 2) within 2 s with every one of `needles`
+/// in its error.
+fn refused_at_once(args: &[&str], needles: &[&str]) {
+    let started = Instant::now();
+    let err = sqt_err(args);
+    let took = started.elapsed();
+    assert!(took < Duration::from_secs(2), "{args:?} took {took:?}");
+    for needle in needles {
+        assert!(err.contains(needle), "{args:?}: no `{needle}` in:\n{err}");
+    }
+}
+
+/// Issue 30: `--samples-per-insert 4` at batch 256 is 64 inserts an update, but the rate
+/// limiter let the actors run only one 32-row message ahead of the ratio: they used their
+/// credits, the learner waited for the rows that would pay for its first update, and after
+/// 60 s of silence the run failed blaming the actors. The slack is now at least one update's
+/// worth of inserts.
+#[test]
+fn a_ratio_of_fewer_updates_than_messages_trains_to_the_end() {
+    let dir = fresh_dir("ratio");
+    let run = dir.join("run");
+    let started = Instant::now();
+    sqt_ok(&[
+        "train",
+        "--single-process",
+        "--run",
+        run.to_str().unwrap(),
+        "--steps",
+        "1500",
+        "--samples-per-insert",
+        "4",
+        "--eval-episodes",
+        "1",
+        "--hidden-dim",
+        "32",
+        "--torch-threads",
+        "1",
+        "--peer-timeout-s",
+        "20",
+    ]);
+    assert!(
+        started.elapsed() < Duration::from_secs(20),
+        "took {:?}",
+        started.elapsed()
+    );
+    let s = summary(&run);
+    assert_eq!(s["env_steps"], 1500);
+    // 499 rows past the first update's at 64 rows an update: 8 updates (7 to 9 with the
+    // tolerance and the rows in flight).
+    let updates = s["updates"].as_u64().unwrap();
+    assert!((7..=9).contains(&updates), "{updates} updates");
+    assert!(run.join("checkpoint.bin").exists());
+}
+
+/// Issue 30: configs that panicked or aborted once the run had begun (a division by zero, a
+/// config TOML cannot hold, an allocation of terabytes) or would have waited forever are
+/// refused at once with the field and what to do, by the flag and the config file alike, and
+/// change nothing: neither an existing run nor a new directory.
+#[test]
+fn configs_that_cannot_run_are_refused_at_once_and_change_nothing() {
+    let dir = fresh_dir("cannot-run");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    sqt_ok(&small_run(run_s, "300", &["--single-process"]));
+    let before = snapshot(&run);
+    let zero_checkpoints = dir.join("zero-checkpoints.toml");
+    std::fs::write(&zero_checkpoints, "checkpoint_every = 0\n").unwrap();
+    let zero_checkpoints = zero_checkpoints.to_str().unwrap();
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["--steps", "1500", "--batch-size", "200000"],
+            &[
+                "`batch_size` = 200000",
+                "`steps` = 1500",
+                "--batch-size 1500 or less",
+            ],
+        ),
+        (
+            &["--config", zero_checkpoints],
+            &["`checkpoint_every` = 0 is invalid: must be at least 1"],
+        ),
+        (
+            &["--steps", "18446744073709551615"],
+            &["--steps", "at most 9223372036854775807"],
+        ),
+        (
+            &["--seed", "18446744073709551615"],
+            &[
+                "`seed` = 18446744073709551615",
+                "at most 9223372036854775807",
+            ],
+        ),
+        (
+            &["--hidden-dim", "1000000000"],
+            &["`hidden_dim` = 1000000000", "bytes", "lower --hidden-dim"],
+        ),
+        (
+            &["--replay-capacity", "100000000000"],
+            &[
+                "`replay_capacity` = 100000000000",
+                "the replay",
+                "lower --replay-capacity",
+            ],
+        ),
+    ];
+    for (flags, needles) in cases {
+        let fresh = dir.join("fresh");
+        for target in [run_s, fresh.to_str().unwrap()] {
+            let mut args = vec!["train", "--single-process", "--run", target];
+            args.extend_from_slice(flags);
+            refused_at_once(&args, needles);
+        }
+        assert_unchanged(&run, &before, &format!("{flags:?}"));
+        assert!(!fresh.exists(), "{flags:?} created {}", fresh.display());
+    }
+
+    // A sweep refuses a bad `[base]` before any cell runs.
+    let study = dir.join("study.toml");
+    std::fs::write(
+        &study,
+        "dir = \"study\"\n\n[base]\ncheckpoint_every = 0\nsingle_process = true\n\n[[grid]]\nseed = [0, 1]\n",
+    )
+    .unwrap();
+    refused_at_once(
+        &["sweep", study.to_str().unwrap()],
+        &["cell seed=0", "`checkpoint_every` = 0"],
+    );
+    assert!(!dir.join("study").exists());
+
+    // A plot too large to draw in memory (plotters indexed out of bounds).
+    let png = dir.join("huge.png");
+    refused_at_once(
+        &[
+            "plot",
+            run_s,
+            "-o",
+            png.to_str().unwrap(),
+            "--width",
+            "100000",
+            "--height",
+            "100000",
+        ],
+        &["at most 10000 x 10000 pixels"],
+    );
+    assert!(!png.exists());
+    assert_unchanged(&run, &before, "a refused plot");
+}
+
+/// Issue 30: a diverged run broadcast NaN weights until its actor failed on a NaN action, and
+/// left no summary. The learner now sees the non-finite loss itself, stops there, writes the
+/// summary with the evaluations so far and the divergence, and no final policy or checkpoint
+/// of the diverged weights.
+#[test]
+fn a_diverged_run_stops_at_its_update_and_keeps_its_evaluations() {
+    let dir = fresh_dir("diverged");
+    let run = dir.join("run");
+    let args = small_run(
+        run.to_str().unwrap(),
+        "1500",
+        &[
+            "--single-process",
+            "--critic-lr",
+            "1e30",
+            "--actor-lr",
+            "1e30",
+        ],
+    );
+    let started = Instant::now();
+    let err = sqt_err(&args);
+    assert!(
+        started.elapsed() < Duration::from_secs(20),
+        "took {:?}",
+        started.elapsed()
+    );
+    assert!(
+        err.contains("diverged at update ")
+            && err.contains("loss is ")
+            && err.contains("lower the learning rates")
+            && !err.contains("action component"),
+        "{err}"
+    );
+    let s = summary(&run);
+    let diverged = s["diverged"]
+        .as_str()
+        .expect("summary.json says it diverged");
+    assert!(err.contains(diverged), "{diverged}\n{err}");
+    assert!(!s["evaluations"].as_array().unwrap().is_empty());
+    assert_eq!(s["evaluations"][0]["env_steps"], 0);
+    assert!(!run.join("final_policy.bin").exists());
+    assert!(!run.join("checkpoint.bin").exists());
+}
