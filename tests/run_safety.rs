@@ -637,39 +637,38 @@ fn configs_that_cannot_run_are_refused_at_once_and_change_nothing() {
 #[test]
 fn a_diverged_run_stops_at_its_update_and_keeps_its_evaluations() {
     let dir = fresh_dir("diverged");
-    let run = dir.join("run");
-    let args = small_run(
-        run.to_str().unwrap(),
-        "1500",
-        &[
-            "--single-process",
-            "--critic-lr",
-            "1e30",
-            "--actor-lr",
-            "1e30",
-        ],
-    );
-    let started = Instant::now();
-    let err = sqt_err(&args);
-    assert!(
-        started.elapsed() < Duration::from_secs(20),
-        "took {:?}",
-        started.elapsed()
-    );
-    assert!(
-        err.contains("diverged at update ")
-            && err.contains("loss is ")
-            && err.contains("lower the learning rates")
-            && !err.contains("action component"),
-        "{err}"
-    );
-    let s = summary(&run);
-    let diverged = s["diverged"]
-        .as_str()
-        .expect("summary.json says it diverged");
-    assert!(err.contains(diverged), "{diverged}\n{err}");
-    assert!(!s["evaluations"].as_array().unwrap().is_empty());
-    assert_eq!(s["evaluations"][0]["env_steps"], 0);
-    assert!(!run.join("final_policy.bin").exists());
-    assert!(!run.join("checkpoint.bin").exists());
+    // One process, and a learner process beside its actor's (the learner's error comes
+    // first, then the supervisor's).
+    for (name, mode) in [
+        ("threads", &["--single-process"][..]),
+        ("processes", &[][..]),
+    ] {
+        let run = dir.join(name);
+        let mut extra = vec!["--critic-lr", "1e30", "--actor-lr", "1e30"];
+        extra.extend_from_slice(mode);
+        let args = small_run(run.to_str().unwrap(), "1500", &extra);
+        let started = Instant::now();
+        let err = sqt_err(&args);
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "{name}: took {:?}",
+            started.elapsed()
+        );
+        assert!(
+            err.contains("diverged at update ")
+                && err.contains("loss is ")
+                && err.contains("lower the learning rates")
+                && !err.contains("action component"),
+            "{name}: {err}"
+        );
+        let s = summary(&run);
+        let diverged = s["diverged"]
+            .as_str()
+            .expect("summary.json says it diverged");
+        assert!(err.contains(diverged), "{name}: {diverged}\n{err}");
+        assert!(!s["evaluations"].as_array().unwrap().is_empty());
+        assert_eq!(s["evaluations"][0]["env_steps"], 0);
+        assert!(!run.join("final_policy.bin").exists(), "{name}");
+        assert!(!run.join("checkpoint.bin").exists(), "{name}");
+    }
 }
