@@ -20,11 +20,15 @@ pub fn avg_l1_norm(x: &Tensor) -> Tensor {
     x / mean_abs
 }
 
-/// ELU in place, for `x` a fresh layer output that nothing else holds (a linear layer's
-/// backward keeps its inputs, not its output): one allocation less, and autograd's backward of
-/// the in-place ELU uses the result (grad·(y + 1) where x ≤ 0) instead of recomputing exp(x).
-pub(crate) fn elu(mut x: Tensor) -> Tensor {
-    x.elu_()
+/// ELU, out of place as TD7.py's `F.elu`: its backward takes exp(x) from the input. The
+/// in-place ELU (one allocation less) differentiates from the result, grad·(y + 1), and in f32
+/// y + 1 keeps only the digits of y's spacing near −1 (6e-8): where a unit saturates the
+/// gradient is off by 1e-3 at x = −10, by tens of percent at −15 and 0 below −17. Those tiny
+/// gradients feed Adam's normalised steps; the whole-loop comparison with sfujim's TD7 found
+/// an actor unit 200 times further from the reference at update 250 than float rounding put
+/// it, gone with this ([docs/parity.md](../../docs/parity.md#the-whole-loop)).
+pub(crate) fn elu(x: Tensor) -> Tensor {
+    x.elu()
 }
 
 /// One `nn.Linear`: weight `[out, in]`, bias `[out]`, f32, and the number format its product
@@ -314,18 +318,16 @@ mod tests {
     }
 
     #[test]
-    fn in_place_elu_has_elus_values_and_gradients() {
-        tch::manual_seed(1);
-        let x = (Tensor::randn([64, 32], (Kind::Float, Device::Cpu)) * 3.0).set_requires_grad(true);
-        let w = Tensor::randn([32, 32], (Kind::Float, Device::Cpu));
-        let reference = x.mm(&w).elu();
-        let ours = elu(x.mm(&w));
-        assert!((&reference - &ours).abs().max().double_value(&[]) < 1e-6);
-        let g_ref =
-            Tensor::run_backward(&[reference.square().sum(Kind::Float)], &[&x], false, false);
-        let g = Tensor::run_backward(&[ours.square().sum(Kind::Float)], &[&x], false, false);
-        let scale = g_ref[0].abs().max().double_value(&[]);
-        assert!((&g_ref[0] - &g[0]).abs().max().double_value(&[]) < 1e-5 * scale);
+    fn elu_gradient_is_exp_of_the_input_where_it_saturates() {
+        // d elu(x)/dx = exp(x) for x < 0, to f32 precision even where elu(x) rounds to -1.
+        let x =
+            Tensor::linspace(-20.0, -1.0, 96, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        // A fresh layer output, as the encoders and the critic pass it.
+        let out = elu(&x * 1.0);
+        let g = Tensor::run_backward(&[out.sum(Kind::Float)], &[&x], false, false);
+        let want = x.detach().exp();
+        let worst = ((&g[0] - &want).abs() / &want).max().double_value(&[]);
+        assert!(worst < 1e-5, "relative gradient error {worst}");
     }
 
     #[test]
