@@ -87,6 +87,31 @@ pub enum Metric {
     QBias,
 }
 
+/// A float flag that must be a number: `nan` and `inf` parse as `f64` but no return reaches
+/// them, so a table asked for one would count no run and say nothing of why.
+fn parse_finite(text: &str) -> Result<f64, String> {
+    match text.trim().parse::<f64>() {
+        Ok(value) if value.is_finite() => Ok(value),
+        Ok(value) => Err(format!("must be a finite number, not {value}")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// The longest wait a seconds flag takes: 31 years, far inside what `Instant + Duration` holds.
+const MAX_WAIT_S: f64 = 1e9;
+
+/// A wait in seconds, from 0 to [`MAX_WAIT_S`] (`Duration::from_secs_f64` panics on a NaN or a
+/// negative one, and adding a huge one to `Instant::now()` overflows).
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    let seconds = parse_finite(text)?;
+    if !(0.0..=MAX_WAIT_S).contains(&seconds) {
+        return Err(format!(
+            "must lie in [0, {MAX_WAIT_S:e}] seconds, not {seconds}"
+        ));
+    }
+    Ok(seconds)
+}
+
 /// `sqt table`.
 #[derive(Debug, clap::Args)]
 pub struct TableArgs {
@@ -99,7 +124,7 @@ pub struct TableArgs {
     pub at: Vec<u64>,
     /// Also count the runs whose evaluation mean reached R, with the median env steps and
     /// wall-clock seconds at which they first did.
-    #[arg(long, value_name = "R", allow_negative_numbers = true)]
+    #[arg(long, value_name = "R", allow_negative_numbers = true, value_parser = parse_finite)]
     pub target_return: Option<f64>,
     /// `return`, or `q_bias` to tabulate the overestimation probe.
     #[arg(long, value_enum, default_value = "return")]
@@ -288,7 +313,7 @@ pub struct ActorArgs {
     pub env: Option<String>,
     /// Seconds to wait for the run's `config.toml` to appear (or, with `--connect`, for the
     /// learner to admit the actor).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
     pub config_timeout_s: f64,
     /// Number of this actor's first episode (a resumed run's episodes so far).
     #[arg(long, default_value_t = 0)]
