@@ -1,12 +1,13 @@
 //! The study file, its cells, and where each cell is on disk.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeSet, HashMap, HashSet};
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use sqt_common::{config_changes, RunConfig, RESUMABLE_FIELDS};
+use sqt_common::{config_changes, PhysicsEngine, RunConfig, RESUMABLE_FIELDS};
+use sqt_envs::make_env;
 
 use crate::run_dir::{CONFIG_FILE, SUMMARY_FILE};
 use crate::summary::RunSummary;
@@ -127,13 +128,15 @@ impl StudyFile {
     /// has the same seeds of every algorithm), then env, algo and the other axes.
     ///
     /// # Errors
-    /// A field that is no config field, a value of the wrong type or out of range (the cell is
-    /// named), two grids that define one cell differently.
+    /// A field that is no config field, a value of the wrong type or out of range, an env that
+    /// cannot be built on the cell's physics engine (the cell is named), two grids that define
+    /// one cell differently.
     pub fn cells(&self) -> Result<Vec<Cell>> {
         let dir = self.dir();
         let base = self.base_table();
         let mut cells: Vec<Cell> = Vec::new();
         let mut seen: HashMap<String, String> = HashMap::new();
+        let mut usable_envs: HashSet<(String, PhysicsEngine)> = HashSet::new();
         for (g, grid) in self.grid.iter().enumerate() {
             let mut axes: Vec<(&String, &Vec<toml::Value>)> = grid
                 .iter()
@@ -158,6 +161,12 @@ impl StudyFile {
                 config
                     .validate()
                     .with_context(|| format!("grid {}, cell {}", g + 1, describe(&combo)))?;
+                // The task is built here, before any cell runs: a misspelt env or one its
+                // physics engine lacks failed only when its cell started, after the good ones.
+                if usable_envs.insert((config.env.clone(), config.physics)) {
+                    make_env(&config.env, config.physics)
+                        .with_context(|| format!("grid {}, cell {}", g + 1, describe(&combo)))?;
+                }
                 let extra: Vec<String> = combo
                     .iter()
                     .filter(|(k, _)| rank(k) == 3)
