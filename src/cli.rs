@@ -159,7 +159,7 @@ pub struct PlotArgs {
     /// `return`, or `q_bias` to plot the overestimation probe.
     #[arg(long, value_enum, default_value = "return")]
     pub metric: Metric,
-    /// The PNG to write.
+    /// The PNG to write (its name must end in `.png`).
     #[arg(short, long, default_value = "curves.png")]
     pub output: PathBuf,
     /// Image width in pixels, 200 to 10,000.

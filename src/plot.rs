@@ -114,10 +114,35 @@ fn legend(cell: &str, runs: usize) -> String {
 /// MB at the bound), and plotters indexes out of bounds on far larger ones.
 const MAX_SIDE: u32 = 10_000;
 
+/// The image formats `sqt plot` writes, by file extension: PNG only (the pixels go to the `png`
+/// crate; plotters is built without its image encoders).
+const OUTPUT_EXTENSIONS: &[&str] = &["png"];
+
+/// Refuses an output file whose extension names a format the plot is not written in: `-o
+/// out.jpg` wrote PNG bytes under a JPEG name, which image viewers and LaTeX then reject.
+fn check_output_format(output: &Path) -> Result<()> {
+    let extension = output
+        .extension()
+        .map(|e| e.to_string_lossy().to_lowercase());
+    match extension {
+        Some(e) if OUTPUT_EXTENSIONS.contains(&e.as_str()) => Ok(()),
+        _ => bail!(
+            "-o {}: sqt plot writes only {} images; give a file name ending in {}",
+            output.display(),
+            OUTPUT_EXTENSIONS.join(", ").to_uppercase(),
+            OUTPUT_EXTENSIONS
+                .iter()
+                .map(|e| format!(".{e}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
 /// Runs `sqt plot`.
 ///
 /// # Errors
-/// Too small or too large an image; a DIR that does not exist or holds no run; a run with a bad config or
+/// Too small or too large an image; an output file not named `.png`; a DIR that does not exist or holds no run; a run with a bad config or
 /// summary; no run with anything to plot; drawing or writing the PNG.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     if args.width < 200 || args.height < 150 {
@@ -131,6 +156,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
             f64::from(args.width) * f64::from(args.height) * 3.0 / 1e9
         );
     }
+    check_output_format(&args.output)?;
     let dirs = table::find_run_dirs(&args.runs)?;
     let mut runs: Vec<(PathBuf, RunConfig, Curve)> = vec![];
     let mut empty = vec![];
