@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use sqt_common::{config_changes, ConfigChange, RunConfig, RunConfigOverrides};
-use sqt_learner::{write_checkpoint, StateReader};
+use sqt_learner::{write_checkpoint, ResumePoint, StateReader};
 
 mod survey;
 
@@ -201,6 +201,9 @@ impl RunDir {
 
         let checkpoint =
             survey.resumable_checkpoint(saved.as_ref(), &changes, blocking.is_empty())?;
+        if let Some(checkpoint) = &checkpoint {
+            refuse_fewer_steps_than_done(&path, &checkpoint.reader, &config)?;
+        }
 
         // Accepted: from here on the directory changes.
         let Some(checkpoint) = checkpoint else {
@@ -247,6 +250,27 @@ impl RunDir {
     pub fn save_checkpoint(&self, payload: &[u8]) -> Result<PathBuf> {
         Ok(write_checkpoint(&self.path, payload)?)
     }
+}
+
+/// Refuses a resume whose `steps` is below the env steps its checkpoint has done. Such a run
+/// would stop at once, yet append a second final evaluation, rotate the checkpoints, write
+/// another recording segment and leave `config.toml` saying fewer steps than were run.
+fn refuse_fewer_steps_than_done(
+    dir: &Path,
+    checkpoint: &StateReader,
+    config: &RunConfig,
+) -> Result<()> {
+    let done = ResumePoint::of(checkpoint)?.env_steps;
+    if config.steps >= done {
+        return Ok(());
+    }
+    bail!(
+        "run {} has already done {done} env steps (its latest checkpoint), more than the {} asked for (`steps`, from --steps or the config); to train it further, pass --steps above {done}; its results so far are in its {SUMMARY_FILE}; to start it over with {} steps, pass --force ({}), or use a new --run directory",
+        dir.display(),
+        config.steps,
+        config.steps,
+        force_does(dir)
+    )
 }
 
 /// What `--force` does, as the refusals say it.
