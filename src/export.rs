@@ -1,5 +1,7 @@
 //! `sqt export DIR --csv`: the run's recorded training metrics (every `/metrics` message of
-//! `run.mcap` and its resumed segments) as CSV, one row per message, in recording order.
+//! `run.mcap` and its resumed segments) as CSV, one row per message, in recording order. A
+//! segment cut short (its writer killed, or the file truncated) gives the rows before the cut,
+//! and stderr says what was cut.
 
 use std::io::Write;
 
@@ -9,6 +11,11 @@ use crate::cli::ExportArgs;
 use crate::record::{read_topic, recording_paths, METRICS_FIELDS, METRICS_TOPIC};
 
 /// Runs `sqt export`.
+///
+/// # Errors
+/// A run without a recording; a segment that cannot be read or is not MCAP; segments cut
+/// short before any `/metrics` message (so nothing could be exported); the output file cannot
+/// be written.
 pub fn export(args: &ExportArgs) -> Result<()> {
     let paths = recording_paths(&args.run);
     if paths.is_empty() {
@@ -21,8 +28,18 @@ pub fn export(args: &ExportArgs) -> Result<()> {
     let header: Vec<&str> = METRICS_FIELDS.iter().map(|(name, _)| *name).collect();
     text.push_str(&header.join(","));
     text.push('\n');
+    let mut rows = 0usize;
+    let mut cuts = vec![];
     for path in &paths {
-        for message in read_topic(path, METRICS_TOPIC)? {
+        let read = read_topic(path, METRICS_TOPIC)?;
+        if let Some(cut) = read.cut {
+            cuts.push(format!(
+                "{} is cut short: {} {METRICS_TOPIC} rows read before the cut; {cut}",
+                path.display(),
+                read.messages.len()
+            ));
+        }
+        for message in read.messages {
             let row: Vec<String> = METRICS_FIELDS
                 .iter()
                 .map(|(name, _)| match &message[*name] {
@@ -32,7 +49,19 @@ pub fn export(args: &ExportArgs) -> Result<()> {
                 .collect();
             text.push_str(&row.join(","));
             text.push('\n');
+            rows += 1;
         }
+    }
+    // A header alone with exit 0 read as "this run recorded no metrics".
+    if rows == 0 && !cuts.is_empty() {
+        bail!(
+            "no {METRICS_TOPIC} message of {} could be read: {}",
+            args.run.display(),
+            cuts.join("; ")
+        );
+    }
+    for cut in &cuts {
+        eprintln!("warning: {cut}");
     }
     match &args.output {
         Some(file) => {

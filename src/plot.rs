@@ -48,7 +48,11 @@ fn run_evaluations(dir: &Path, config: &RunConfig) -> Result<Vec<Evaluation>> {
         }
     } else {
         for path in recording_paths(dir) {
-            for (i, e) in read_topic(&path, EVALUATION_TOPIC)?.into_iter().enumerate() {
+            for (i, e) in read_topic(&path, EVALUATION_TOPIC)?
+                .messages
+                .into_iter()
+                .enumerate()
+            {
                 let e: EvaluationSummary = serde_json::from_value(e).with_context(|| {
                     format!("{}: /evaluations message {i} does not read", path.display())
                 })?;

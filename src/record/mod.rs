@@ -319,28 +319,112 @@ pub fn recording_paths(dir: &Path) -> Vec<std::path::PathBuf> {
     paths
 }
 
+/// The messages of one topic read from an MCAP file, and what of the file could not be read.
+#[derive(Debug)]
+pub struct TopicMessages {
+    /// The JSON messages of the topic, in order, up to the first unreadable record.
+    pub messages: Vec<Value>,
+    /// Where the file is cut short (no end record), `None` for a complete file.
+    pub cut: Option<RecordingCut>,
+}
+
+/// How an MCAP file without its end record ends: its writer was killed, is still writing, or
+/// the file was truncated. Messages its writer had not yet flushed were never written.
+#[derive(Debug, PartialEq)]
+pub struct RecordingCut {
+    /// Bytes at the end of the file that belong to a record the file does not hold whole.
+    pub unfinished_bytes: u64,
+    /// Why reading stopped before the end of the whole records, if it did (a record that does
+    /// not decode).
+    pub error: Option<String>,
+}
+
+impl std::fmt::Display for RecordingCut {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "it has no end record (its writer was killed, is still writing, or the file was cut)"
+        )?;
+        if self.unfinished_bytes > 0 {
+            write!(
+                f,
+                "; its last {} bytes are an unfinished record and cannot be read",
+                self.unfinished_bytes
+            )?;
+        } else {
+            write!(f, "; it ends at a whole record")?;
+        }
+        if let Some(e) = &self.error {
+            write!(f, "; reading stopped at a record that does not decode: {e}")?;
+        }
+        write!(
+            f,
+            "; messages its writer had not yet flushed (up to {FLUSH_EVERY}, or those since the last evaluation) were never written"
+        )
+    }
+}
+
+/// Bytes of an MCAP record's opcode and length, before its content.
+const RECORD_HEADER_LEN: usize = 1 + 8;
+
+/// Offset just past the last whole record of an MCAP file (opcode, u64 little-endian length,
+/// content, after the 8-byte magic): where a cut file's unfinished record begins.
+fn end_of_whole_records(bytes: &[u8]) -> usize {
+    let mut offset = mcap::MAGIC.len().min(bytes.len());
+    while let Some(header) = bytes.get(offset..offset + RECORD_HEADER_LEN) {
+        let length = u64::from_le_bytes(header[1..].try_into().expect("8 bytes"));
+        let end = u64::try_from(offset + RECORD_HEADER_LEN)
+            .ok()
+            .and_then(|start| start.checked_add(length));
+        match end {
+            Some(end) if end <= bytes.len() as u64 => offset = end as usize,
+            _ => break,
+        }
+    }
+    offset
+}
+
 /// The JSON messages of `topic` in the MCAP file `path`, in order, up to the first unreadable
-/// record (a killed writer's unfinished chunk).
+/// record (a killed writer's unfinished chunk), and where the file is cut if it is.
 ///
 /// # Errors
-/// If the file cannot be read or is not MCAP.
-pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<Value>> {
+/// If the file cannot be read or is not MCAP, or a message of `topic` is not JSON.
+pub fn read_topic(path: &Path, topic: &str) -> Result<TopicMessages> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let stream =
         mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
             .with_context(|| format!("{} is not an MCAP file", path.display()))?;
-    let mut out = vec![];
+    let mut messages = vec![];
+    let mut error = None;
     for message in stream {
-        let Ok(m) = message else { break };
+        let m = match message {
+            Ok(m) => m,
+            Err(e) => {
+                error = Some(e.to_string());
+                break;
+            }
+        };
         if m.channel.topic == topic {
-            out.push(
+            messages.push(
                 serde_json::from_slice(&m.data).with_context(|| {
                     format!("a {topic} message of {} is not JSON", path.display())
                 })?,
             );
         }
     }
-    Ok(out)
+    let complete = bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC);
+    let unfinished_bytes = if complete {
+        0
+    } else {
+        (bytes.len() - end_of_whole_records(&bytes)) as u64
+    };
+    // A cut file's stream ends in an error at its unfinished record: that is the cut itself.
+    let error = error.filter(|_| unfinished_bytes == 0);
+    let cut = (!complete || error.is_some()).then_some(RecordingCut {
+        unfinished_bytes,
+        error,
+    });
+    Ok(TopicMessages { messages, cut })
 }
 
 /// Simulated nanoseconds of `step` env steps of `dt` seconds.
