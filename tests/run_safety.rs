@@ -16,6 +16,11 @@
 //! checkpoints and summaries, and the first reported a result the directory did not hold. Now
 //! every process that writes into a run directory holds its lock (`D/.run.lock`) while it
 //! lives, and a second writer is refused at once, naming the first, before it changes a file.
+//!
+//! Issue 30, wrong or misleading messages: inputs that were taken and then misled (a resume
+//! with fewer steps than done, a NaN flag, a JPEG name for a PNG, a misspelt env in a sweep's
+//! later cell) are refused at once and change nothing; an export of a cut recording says what
+//! was cut.
 
 mod util;
 
@@ -671,4 +676,215 @@ fn a_diverged_run_stops_at_its_update_and_keeps_its_evaluations() {
         assert!(!run.join("final_policy.bin").exists(), "{name}");
         assert!(!run.join("checkpoint.bin").exists(), "{name}");
     }
+}
+
+/// Issue 30, wrong or misleading messages: a resume asked for fewer steps than it has done
+/// stopped at once yet appended a second final evaluation, rotated the checkpoints, wrote
+/// another recording segment and left `config.toml` saying fewer steps than were run;
+/// `sqt table --target-return nan` was taken (no run reaches NaN); `sqt plot -o out.jpg` wrote
+/// PNG bytes under a JPEG name. Each is refused within 2 s and changes no file of the run.
+#[test]
+fn issue_30_fewer_steps_than_done_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
+    let dir = fresh_dir("misleading");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    sqt_ok(&small_run(run_s, "900", &["--single-process"]));
+    let before = snapshot(&run);
+
+    // One process and several: both resume through the same check, before anything starts.
+    for mode in [&["--single-process"][..], &[][..]] {
+        refused_at_once(
+            &small_run(run_s, "600", mode),
+            &[
+                "has already done 900 env steps",
+                "more than the 600 asked for",
+                "pass --steps above 900",
+                "--force",
+            ],
+        );
+        assert_unchanged(&run, &before, "a resume with fewer steps than done");
+    }
+
+    for value in ["nan", "inf", "-inf", "NaN"] {
+        refused_at_once(
+            &["table", run_s, &format!("--target-return={value}")],
+            &["--target-return", "must be a finite number"],
+        );
+    }
+    // The other float flags of train: a NaN or infinity is refused by the config check.
+    let fresh = dir.join("fresh");
+    for (flag, field) in [
+        ("--tau", "`tau`"),
+        ("--discount", "`discount`"),
+        ("--exploration-noise", "`exploration_noise`"),
+        ("--stop-at-return", "`stop_at_return`"),
+        ("--samples-per-insert", "`samples_per_insert`"),
+        ("--peer-timeout-s", "`peer_timeout_s`"),
+    ] {
+        for value in ["nan", "inf"] {
+            for target in [run_s, fresh.to_str().unwrap()] {
+                let mut args = vec!["train", "--single-process", "--run", target];
+                args.extend_from_slice(&[flag, value]);
+                refused_at_once(&args, &[field]);
+            }
+        }
+    }
+    assert!(
+        !fresh.exists(),
+        "a refused config created {}",
+        fresh.display()
+    );
+    // sqt-actor's wait: Duration::from_secs_f64 panicked on a NaN one.
+    for value in ["nan", "-1", "1e300"] {
+        let started = Instant::now();
+        let out = Command::new(env!("CARGO_BIN_EXE_sqt-actor"))
+            .args(["--run", run_s, "--id", "0"])
+            .arg(format!("--config-timeout-s={value}"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{value}: {err}");
+        assert!(
+            err.contains("--config-timeout-s") && !err.contains("panicked"),
+            "{value}: {err}"
+        );
+        assert!(started.elapsed() < Duration::from_secs(2), "{value}");
+    }
+
+    for name in ["out.jpg", "out.svg", "out"] {
+        let image = dir.join(name);
+        refused_at_once(
+            &["plot", run_s, "-o", image.to_str().unwrap()],
+            &["writes only PNG images", "ending in .png"],
+        );
+        assert!(!image.exists(), "{name} was written");
+    }
+    assert_unchanged(&run, &before, "refused table, train, actor and plot");
+}
+
+/// Issue 30: a sweep checked every config value up front but the env, so a cell with env
+/// `hoper` (or a task its physics engine lacks) failed after the good cells had run. Every
+/// cell's task is built before any cell runs, and the refusal names the cell and the known
+/// envs.
+#[test]
+fn issue_30_a_sweep_with_an_unknown_env_is_refused_before_any_cell_runs() {
+    let dir = fresh_dir("sweep-env");
+    let study = dir.join("study.toml");
+    let cases: &[(&str, &[&str])] = &[
+        (
+            "[[grid]]\nenv = [\"pendulum\", \"hoper\"]\nseed = [0]\n",
+            &[
+                "grid 1, cell seed=0,env=hoper",
+                "unknown env `hoper`",
+                "known envs: pendulum, inverted-pendulum, hopper",
+            ],
+        ),
+        (
+            "[[grid]]\nseed = [0]\n\n[[grid]]\nenv = [\"pendulum\"]\nphysics = [\"mujoco\"]\nseed = [1]\n",
+            &["grid 2, cell", "physics=", "`pendulum` has no MuJoCo model"],
+        ),
+    ];
+    for (grids, needles) in cases {
+        std::fs::write(
+            &study,
+            format!("dir = \"study\"\n\n[base]\nsingle_process = true\nsteps = 300\n\n{grids}"),
+        )
+        .unwrap();
+        refused_at_once(&["sweep", study.to_str().unwrap()], needles);
+        // `--dry-run` lists the cells only after the same check.
+        refused_at_once(&["sweep", study.to_str().unwrap(), "--dry-run"], needles);
+        assert!(!dir.join("study").exists(), "a cell ran: {grids}");
+    }
+}
+
+/// Issue 30: `sqt export --csv` on a run killed with SIGKILL or on a truncated `run.mcap`
+/// printed the rows it could read, or only the header, with exit 0 and no word of the cut. It
+/// now exports what reads, says on stderr where the file is cut and how many bytes cannot be
+/// read, and fails (exit 2) when nothing could be read.
+#[test]
+fn issue_30_export_of_a_cut_recording_says_what_was_cut() {
+    let dir = fresh_dir("export-cut");
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    sqt_ok(&small_run(run_s, "900", &["--single-process"]));
+    let whole = exported(&run);
+    let out = sqt(&["export", run_s, "--csv"]);
+    assert!(
+        out.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let recording = std::fs::read(run.join("run.mcap")).unwrap();
+
+    let cut = dir.join("cut");
+    std::fs::create_dir_all(&cut).unwrap();
+    std::fs::copy(run.join("config.toml"), cut.join("config.toml")).unwrap();
+    let cut_s = cut.to_str().unwrap();
+    let mcap = cut.join("run.mcap");
+    // Cut in the middle: the rows of the whole chunks before it, and the bytes after.
+    std::fs::write(&mcap, &recording[..recording.len() * 2 / 3]).unwrap();
+    let before = snapshot(&cut);
+    let out = sqt(&["export", cut_s, "--csv"]);
+    let (stdout, err) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    let rows = stdout.lines().count() - 1;
+    assert!(
+        rows > 0 && rows < whole.len(),
+        "{rows} of {} rows",
+        whole.len()
+    );
+    assert!(
+        err.contains("run.mcap is cut short")
+            && err.contains(&format!("{rows} /metrics rows read before the cut"))
+            && err.contains("bytes are an unfinished record and cannot be read"),
+        "{err}"
+    );
+    assert_unchanged(&cut, &before, "export of a cut recording");
+
+    // Cut before its first metrics: nothing to export is an error, not a bare header.
+    std::fs::write(&mcap, &recording[..2000]).unwrap();
+    let before = snapshot(&cut);
+    refused_at_once(
+        &["export", cut_s, "--csv"],
+        &["no /metrics message", "could be read", "cut short"],
+    );
+    assert_unchanged(&cut, &before, "a refused export");
+
+    // A run killed with SIGKILL once it has recorded metrics.
+    let killed = dir.join("killed");
+    let killed_s = killed.to_str().unwrap();
+    let mut train = spawn(
+        env!("CARGO_BIN_EXE_sqt"),
+        &small_run(killed_s, "1000000", &["--single-process"]),
+    );
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let recorded = loop {
+        let out = sqt(&["export", killed_s, "--csv"]);
+        let rows = String::from_utf8_lossy(&out.stdout).lines().count();
+        if out.status.success() && rows > 1 {
+            break rows - 1;
+        }
+        assert!(Instant::now() < deadline, "no metrics within 120 s");
+        assert!(train.try_wait().unwrap().is_none(), "sqt train exited");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    kill9(train.id());
+    wait_exit(&mut train, Duration::from_secs(10), "the killed sqt train");
+    let before = snapshot(&killed);
+    let out = sqt(&["export", killed_s, "--csv"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    let rows = String::from_utf8_lossy(&out.stdout).lines().count() - 1;
+    assert!(
+        rows >= recorded,
+        "{rows} rows after the kill, {recorded} before"
+    );
+    assert!(
+        err.contains("run.mcap is cut short") && err.contains("no end record"),
+        "{err}"
+    );
+    assert_unchanged(&killed, &before, "export of a killed run");
 }
