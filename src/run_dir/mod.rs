@@ -202,7 +202,7 @@ impl RunDir {
         let checkpoint =
             survey.resumable_checkpoint(saved.as_ref(), &changes, blocking.is_empty())?;
         if let Some(checkpoint) = &checkpoint {
-            refuse_fewer_steps_than_done(&path, &checkpoint.reader, &config)?;
+            refuse_no_steps_left(&path, &checkpoint.reader, survey.finished_at(), &config)?;
         }
 
         // Accepted: from here on the directory changes.
@@ -252,23 +252,29 @@ impl RunDir {
     }
 }
 
-/// Refuses a resume whose `steps` is below the env steps its checkpoint has done. Such a run
-/// would stop at once, yet append a second final evaluation, rotate the checkpoints, write
-/// another recording segment and leave `config.toml` saying fewer steps than were run.
-fn refuse_fewer_steps_than_done(
+/// Refuses a resume with no steps left: `steps` below the env steps its checkpoint has done,
+/// or equal to them in a run whose summary says it ran to its end (one killed after its final
+/// checkpoint, before its summary, still resumes to write it). Such a resume stopped at once,
+/// yet appended a second final evaluation, rotated the checkpoints, wrote another recording
+/// segment, and (below) left `config.toml` saying fewer steps than were run.
+fn refuse_no_steps_left(
     dir: &Path,
     checkpoint: &StateReader,
+    finished_at: Option<u64>,
     config: &RunConfig,
 ) -> Result<()> {
     let done = ResumePoint::of(checkpoint)?.env_steps;
-    if config.steps >= done {
+    let steps = config.steps;
+    let what = if steps < done {
+        format!("has already done {done} env steps (its latest checkpoint), more than the {steps} asked for (`steps`, from --steps or the config)")
+    } else if steps == done && finished_at == Some(done) {
+        format!("has already run its {done} env steps to the end (its {SUMMARY_FILE}); there is nothing left to do")
+    } else {
         return Ok(());
-    }
+    };
     bail!(
-        "run {} has already done {done} env steps (its latest checkpoint), more than the {} asked for (`steps`, from --steps or the config); to train it further, pass --steps above {done}; its results so far are in its {SUMMARY_FILE}; to start it over with {} steps, pass --force ({}), or use a new --run directory",
+        "run {} {what}; to train it further, pass --steps above {done}; to start it over with {steps} steps, pass --force ({}), or use a new --run directory",
         dir.display(),
-        config.steps,
-        config.steps,
         force_does(dir)
     )
 }

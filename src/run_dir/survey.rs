@@ -110,6 +110,15 @@ impl Survey {
         self.summary.is_some() || self.final_policy
     }
 
+    /// Env steps of a `summary.json` that says the run ran to its end: neither stopped by a
+    /// signal nor diverged.
+    pub(super) fn finished_at(&self) -> Option<u64> {
+        match &self.summary {
+            Some(Some(s)) if !s.stopped_by_signal && s.diverged.is_none() => Some(s.env_steps),
+            _ => None,
+        }
+    }
+
     /// The checkpoint to resume from, or why the run cannot be resumed, with what to do.
     /// `saved`: its `config.toml`; `changes`: how the new config differs from the
     /// run's; `all_resumable`: whether a resume may make every one of them. `None`: the run
