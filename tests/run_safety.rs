@@ -678,13 +678,14 @@ fn a_diverged_run_stops_at_its_update_and_keeps_its_evaluations() {
     }
 }
 
-/// Issue 30, wrong or misleading messages: a resume asked for fewer steps than it has done
-/// stopped at once yet appended a second final evaluation, rotated the checkpoints, wrote
-/// another recording segment and left `config.toml` saying fewer steps than were run;
+/// Issue 30, wrong or misleading messages: a resume asked for fewer steps than it has done (or
+/// a finished run's own number again) stopped at once yet appended a second final evaluation,
+/// rotated the checkpoints, wrote another recording segment and left `config.toml` saying
+/// fewer steps than were run;
 /// `sqt table --target-return nan` was taken (no run reaches NaN); `sqt plot -o out.jpg` wrote
 /// PNG bytes under a JPEG name. Each is refused within 2 s and changes no file of the run.
 #[test]
-fn issue_30_fewer_steps_than_done_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
+fn issue_30_no_steps_left_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
     let dir = fresh_dir("misleading");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -703,6 +704,16 @@ fn issue_30_fewer_steps_than_done_a_nan_flag_and_a_jpg_plot_are_refused_at_once(
             ],
         );
         assert_unchanged(&run, &before, "a resume with fewer steps than done");
+        // The same command again: the run finished, so nothing is left to do.
+        refused_at_once(
+            &small_run(run_s, "900", mode),
+            &[
+                "has already run its 900 env steps to the end",
+                "nothing left to do",
+                "pass --steps above 900",
+            ],
+        );
+        assert_unchanged(&run, &before, "a resume of a finished run");
     }
 
     for value in ["nan", "inf", "-inf", "NaN"] {
