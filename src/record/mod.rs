@@ -577,3 +577,33 @@ pub fn record_rollouts(
     recorder.flush()?;
     Ok(returns)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An MCAP record: opcode, little-endian length, content.
+    fn record(opcode: u8, content: &[u8]) -> Vec<u8> {
+        let mut bytes = vec![opcode];
+        bytes.extend_from_slice(&(content.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(content);
+        bytes
+    }
+
+    #[test]
+    fn whole_records_end_before_an_unfinished_one_whatever_its_length_field_says() {
+        let whole = [mcap::MAGIC, &record(0x01, b"head")].concat();
+        assert_eq!(end_of_whole_records(&whole), whole.len());
+        for length in [5, 1 << 40, u64::MAX - 3, u64::MAX] {
+            let mut cut = whole.clone();
+            cut.push(0x06);
+            cut.extend_from_slice(&length.to_le_bytes());
+            cut.extend_from_slice(b"abc");
+            assert_eq!(end_of_whole_records(&cut), whole.len(), "length {length}");
+        }
+        // Cut inside a record's header, or inside the magic.
+        assert_eq!(end_of_whole_records(&whole[..13]), 8);
+        assert_eq!(end_of_whole_records(&whole[..5]), 5);
+        assert_eq!(end_of_whole_records(&[]), 0);
+    }
+}
