@@ -59,11 +59,13 @@ def main():
         if not os.path.exists(summary):
             continue
         seed = seed_of(run)
+        s = json.load(open(summary))
+        if s["stopped_by_signal"] or s["stopped_early"]:
+            continue  # stopped part-way: it resumes, and counts once it has finished
         dest = os.path.join(args.out, args.algo, f"s{seed}")
         os.makedirs(dest, exist_ok=True)
         for name in ("config.toml", "summary.json"):
             shutil.copyfile(os.path.join(run, name), os.path.join(dest, name))
-        s = json.load(open(summary))
         sqt[seed] = {"best": s["best_eval_return"], "final": s["final_eval_return"]}
 
     reference = {}

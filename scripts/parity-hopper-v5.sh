@@ -28,7 +28,8 @@ job() {
     local kind=$1 seed=$2
     if [ "$kind" = sqt ]; then
         local run="$DIR/$ALGO/s$seed"
-        [ -f "$run/summary.json" ] && return 0
+        # A run stopped by a signal writes its summary too, and resumes.
+        grep -qs '"stopped_by_signal": *false' "$run/summary.json" && return 0
         nice "$SQT" train --run "$run" --env hopper --physics mujoco --algo "$ALGO" \
             --single-process --sync --steps 100000 --seed "$seed" --torch-threads 1 \
             --save-replay >"$DIR/$ALGO/s$seed.log" 2>&1
