@@ -22,6 +22,7 @@ mkdir -p "$dir/bin" "$dir/$algo" "$dir/reference/$algo"
 # studies/parity-hopper-v5/bin/ is as deep as target/release/, so the binary's rpath to
 # .venv holds.
 cp target/release/sqt "$dir/bin/sqt.$algo.$$"
+trap 'rm -f "$dir/bin/sqt.$algo.$$"' EXIT
 export SQT="$dir/bin/sqt.$algo.$$" ALGO=$algo REFERENCE=$reference DIR=$dir
 
 job() {
