@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use sqt_common::{Control, PolicyMessage};
 
 use crate::ipc::IpcLearner;
-use crate::remote::learner::Taken;
+use crate::remote::UplinkItem;
 use crate::remote::{RemoteCensus, ZenohLearner};
 use crate::{Incoming, LearnerTransport, Lent, TransportError};
 
@@ -31,7 +31,7 @@ enum Side {
 /// What a side has: the local one a message to take, the remote one what it took.
 enum Got {
     Local,
-    Remote(Taken),
+    Remote(UplinkItem),
 }
 
 impl LocalAndRemote {

@@ -14,7 +14,7 @@ use super::frame::{
     FrameReader, FrameWriter, LEARNER,
 };
 use super::key::{RunKey, MAC_LEN};
-use super::learner::{decode_uplink, Taken};
+use super::uplink::{decode_uplink, UplinkItem};
 use crate::codec::{
     decode_control, decode_policy, encode_control, encode_policy, encode_report, row_layout_hash,
     BatchCheck, HeldProbeRows, WireBatchHeader, WireReportHeader,
@@ -153,19 +153,19 @@ fn read(
     match head.kind {
         FrameKind::Batch | FrameKind::Report => {
             match decode_uplink(head.sender, head.kind, body, check, rows_buf, held) {
-                Taken::Batch(h) => {
+                UplinkItem::Batch(h) => {
                     // A batch that decodes holds exactly its header's rows.
                     let len = 2 * h.obs_dim as usize + h.act_dim as usize + 3;
                     assert_eq!(rows_buf.len() % len.max(1), 0);
                     Outcome::Batch
                 }
-                Taken::Message(Incoming::Malformed { .. }) => Outcome::Malformed,
-                Taken::Message(Incoming::Report(ActorReport::Evaluation(e))) => {
+                UplinkItem::Message(Incoming::Malformed { .. }) => Outcome::Malformed,
+                UplinkItem::Message(Incoming::Report(ActorReport::Evaluation(e))) => {
                     assert_eq!(e.returns.len(), e.lengths.len());
                     Outcome::Report
                 }
-                Taken::Message(_) => Outcome::Report,
-                Taken::Nothing => Outcome::Kept,
+                UplinkItem::Message(_) => Outcome::Report,
+                UplinkItem::Nothing => Outcome::Kept,
             }
         }
         FrameKind::Policy => {

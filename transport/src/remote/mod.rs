@@ -33,11 +33,13 @@ mod key;
 pub(crate) mod learner;
 mod link;
 mod refused_links;
+mod uplink;
 
 pub use actor::{Admission, ZenohActor, ZenohActorEndpoint};
 pub use key::{KeyFileError, NewKeyFile, RunKey, KEY_FILE};
 pub use learner::{RemoteCensus, ZenohLearner, ZenohLearnerEndpoint};
 pub use link::{RemoteOpenError, ZenohLink};
+pub(crate) use uplink::UplinkItem;
 
 #[cfg(test)]
 mod fuzz_tests;

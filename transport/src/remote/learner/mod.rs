@@ -6,7 +6,7 @@ use std::collections::{BTreeSet, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use rand::RngCore;
-use sqt_common::{BatchHeader, Control, PolicyMessage, RowLayout};
+use sqt_common::{Control, PolicyMessage, RowLayout};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
@@ -16,16 +16,17 @@ use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
 
 use super::broadcast::PolicyBroadcaster;
-use super::frame::{
-    get_batch, get_report, put_control, FrameHead, FrameKind, FrameReader, FrameWriter, LEARNER,
-};
-use super::key::{RunKey, KEY_FILE};
+use super::frame::{put_control, FrameHead, FrameKind, FrameReader, FrameWriter, LEARNER};
+use super::key::RunKey;
 use super::link::{declare_error, open_session, RemoteOpenError, RunKeys, Side, ZenohLink, JOIN};
 use super::refused_links;
-use crate::codec::{
-    decode_report, encode_control, row_layout_hash, BatchCheck, HeldProbeRows, ReportKind,
-};
+use super::uplink::{decode_uplink, UplinkItem};
+use crate::codec::{encode_control, row_layout_hash, BatchCheck, HeldProbeRows};
 use crate::{Incoming, LearnerTransport, Lent, LentBatch, TransportError};
+use admission::Member;
+pub(crate) use admission::SQT_VERSION;
+
+mod admission;
 
 /// Batches (and reports) the learner's uplink buffer holds before zenoh stops reading the
 /// actors' links, which makes them wait: lossless, like the iceoryx2 transport's buffer.
@@ -33,9 +34,6 @@ const UPLINK_BUFFER: usize = 1024;
 
 /// The longest a waiting learner goes without looking at joins and departures.
 const WAIT_SLICE: Duration = Duration::from_millis(20);
-
-/// The sqt version a joining actor must run (the wire formats are the build's).
-pub(crate) const SQT_VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// What the learner needs to serve remote actors.
 #[derive(Clone, Debug)]
@@ -64,18 +62,6 @@ pub struct RemoteCensus {
     /// Connections to the learner's port that zenoh closed before they became a session (not
     /// a zenoh peer: random bytes, another protocol), seen since this learner opened.
     pub refused_connections: u64,
-}
-
-/// A remote actor admitted to the run.
-#[derive(Clone, Copy, Debug)]
-struct Member {
-    /// The incarnation the learner gave it (its frames carry it).
-    incarnation: u64,
-    /// Its join's nonce, which names its liveliness token.
-    nonce: [u8; 16],
-    /// Counter of the last frame taken from it, its join's at first (a replayed or
-    /// reordered frame is dropped).
-    last_counter: u64,
 }
 
 /// The learner's end of the zenoh transport.
@@ -114,16 +100,6 @@ pub struct ZenohLearner {
     census: RemoteCensus,
     /// Keeps the declarations above alive; dropped last, after the broadcast thread ended.
     _session: Session,
-}
-
-/// What one uplink sample turned out to be.
-pub(crate) enum Taken {
-    /// Rows now in `rows_buf`.
-    Batch(BatchHeader),
-    /// A message to hand over.
-    Message(Incoming),
-    /// Nothing to hand over (probe rows kept for their evaluation, a stale frame).
-    Nothing,
 }
 
 impl ZenohLearner {
@@ -242,101 +218,6 @@ impl ZenohLearner {
         self.ready.push_back(Incoming::Refused { actor_id, reason });
     }
 
-    /// Answers a join: a welcome with the run's config, or the reason it is refused.
-    fn answer(&mut self, query: &Query) {
-        let payload = query
-            .payload()
-            .map(|p| p.to_bytes().into_owned())
-            .unwrap_or_default();
-        match self.admit(&payload) {
-            Ok((actor_id, welcome)) => {
-                if query.reply(JOIN, welcome).wait().is_ok() {
-                    self.census.joined.insert(actor_id);
-                    self.ready.push_back(Incoming::Joined { actor_id });
-                    self.send_latest_policy();
-                } else {
-                    self.members[actor_id as usize] = None;
-                }
-            }
-            Err((actor_id, reason)) => {
-                self.census.refused_joins += 1;
-                let _ = query.reply_err(reason.clone()).wait();
-                self.ready.push_back(Incoming::Refused {
-                    actor_id,
-                    reason: format!("join refused: {reason}"),
-                });
-            }
-        }
-    }
-
-    /// The admitted actor and its welcome, or the claimed id and why it is refused.
-    fn admit(&mut self, payload: &[u8]) -> Result<(u32, Vec<u8>), (u32, String)> {
-        let claimed = payload.get(8..12).map_or(u32::MAX, |b| {
-            u32::from_le_bytes(b.try_into().expect("4 bytes"))
-        });
-        let (head, mut body) = FrameReader::open(&self.key, payload).map_err(|e| {
-            (
-                claimed,
-                format!("{e}: its --key-file is not the key of this learner's run (`{KEY_FILE}` in the learner's run directory)"),
-            )
-        })?;
-        let id = head.sender;
-        if head.kind != FrameKind::Join {
-            return Err((
-                id,
-                format!("a {:?} message where a join was expected", head.kind),
-            ));
-        }
-        let nonce: [u8; 16] = body.array().map_err(|e| (id, e.to_string()))?;
-        let version = String::from_utf8_lossy(body.rest()).into_owned();
-        if version != SQT_VERSION {
-            return Err((
-                id,
-                format!("it runs sqt {version} and the learner sqt {SQT_VERSION}: run the same sqt build on every machine"),
-            ));
-        }
-        if id as usize >= self.members.len() {
-            return Err((
-                id,
-                format!(
-                    "actor id {id} is outside this run's 0..{}",
-                    self.members.len()
-                ),
-            ));
-        }
-        if self.held_locally.contains(&id) {
-            return Err((id, format!("actor id {id} is taken by a local actor of the run: give the remote actor another --id")));
-        }
-        if let Some(m) = self.members[id as usize] {
-            if m.incarnation >= head.incarnation {
-                return Err((
-                    id,
-                    format!("actor {id} is in the run already: give the new one another --id"),
-                ));
-            }
-        }
-        if !self.used_nonces.insert(nonce) {
-            return Err((id, "its join was replayed".to_owned()));
-        }
-        // A process that asks for an incarnation of this id seen before (a restarted
-        // `sqt-actor --id K`) gets the next one, so its seeds are new.
-        let incarnation = self.admitted[id as usize]
-            .map_or(head.incarnation, |seen| head.incarnation.max(seen + 1));
-        self.admitted[id as usize] = Some(incarnation);
-        self.members[id as usize] = Some(Member {
-            incarnation,
-            nonce,
-            last_counter: head.counter,
-        });
-        let head = self.head(FrameKind::Welcome);
-        let mut w = FrameWriter::new(head, 16 + 8 + 4 + self.config_text.len());
-        w.bytes(&nonce)
-            .u64(incarnation)
-            .u32(self.members.len() as u32)
-            .bytes(self.config_text.as_bytes());
-        Ok((id, w.seal(&self.key)))
-    }
-
     /// Sends the latest policy again (a newly joined actor has none: zenoh keeps no history).
     fn send_latest_policy(&mut self) {
         if let Some(policy) = self.latest.clone() {
@@ -351,7 +232,7 @@ impl ZenohLearner {
     }
 
     /// Takes one uplink sample: checks its code, its sender and its order, then decodes it.
-    fn take(&mut self, sample: &Sample) -> Taken {
+    fn take(&mut self, sample: &Sample) -> UplinkItem {
         let from = self.keys.parse_up(sample.key_expr().as_str());
         let bytes = sample.payload().to_bytes();
         let (head, body) = match FrameReader::open(&self.key, &bytes) {
@@ -359,7 +240,7 @@ impl ZenohLearner {
             Err(e) => {
                 let reason = format!("message dropped: {e}");
                 self.refuse(from.unwrap_or(u32::MAX), reason);
-                return Taken::Nothing;
+                return UplinkItem::Nothing;
             }
         };
         let id = head.sender;
@@ -369,14 +250,14 @@ impl ZenohLearner {
         let Some(member) = member.filter(|m| m.incarnation == head.incarnation) else {
             // A message of an incarnation that left, or of one that never joined.
             self.census.refused_messages += 1;
-            return Taken::Nothing;
+            return UplinkItem::Nothing;
         };
         if head.counter <= member.last_counter {
             self.refuse(
                 id,
                 format!("message {} of actor {id} replayed", head.counter),
             );
-            return Taken::Nothing;
+            return UplinkItem::Nothing;
         }
         member.last_counter = head.counter;
         decode_uplink(
@@ -452,11 +333,11 @@ impl ZenohLearner {
     /// The next message without waiting (a batch's rows left in `rows_buf`): what is ready,
     /// else the next uplink sample that is one (`sample` first, if given), else a departure or a
     /// join.
-    pub(crate) fn next(&mut self, mut sample: Option<Sample>) -> Option<Taken> {
+    pub(crate) fn next(&mut self, mut sample: Option<Sample>) -> Option<UplinkItem> {
         let mut looked = false;
         loop {
             if let Some(m) = self.ready.pop_front() {
-                return Some(Taken::Message(m));
+                return Some(UplinkItem::Message(m));
             }
             let next = match sample.take() {
                 Some(s) => Some(s),
@@ -464,7 +345,7 @@ impl ZenohLearner {
             };
             if let Some(s) = next {
                 match self.take(&s) {
-                    Taken::Nothing => continue,
+                    UplinkItem::Nothing => continue,
                     taken => return Some(taken),
                 }
             }
@@ -483,14 +364,14 @@ impl ZenohLearner {
     }
 
     /// What [`ZenohLearner::next`] took, as the transport hands it over.
-    pub(crate) fn lend(&self, taken: Taken) -> Option<Lent<'_>> {
+    pub(crate) fn lend(&self, taken: UplinkItem) -> Option<Lent<'_>> {
         match taken {
-            Taken::Batch(header) => Some(Lent::Transitions(LentBatch {
+            UplinkItem::Batch(header) => Some(Lent::Transitions(LentBatch {
                 header,
                 rows: &self.rows_buf,
             })),
-            Taken::Message(m) => Some(Lent::Message(m)),
-            Taken::Nothing => None,
+            UplinkItem::Message(m) => Some(Lent::Message(m)),
+            UplinkItem::Nothing => None,
         }
     }
 }
@@ -569,68 +450,5 @@ impl ZenohLearner {
             return true;
         }
         !self.ready.is_empty() || !self.uplink.is_empty()
-    }
-}
-
-/// What the body of an uplink frame from actor `id` holds, once its code, sender and order
-/// have checked: a batch (its rows left in `rows_buf`), a report, a refusal, or nothing yet
-/// (probe rows kept in `probe_rows` for the evaluation they precede).
-pub(crate) fn decode_uplink(
-    id: u32,
-    kind: FrameKind,
-    mut body: FrameReader<'_>,
-    check: &BatchCheck,
-    rows_buf: &mut Vec<f32>,
-    probe_rows: &mut HeldProbeRows,
-) -> Taken {
-    let malformed = |reason: String| {
-        Taken::Message(Incoming::Malformed {
-            actor_id: id,
-            rows: 0,
-            reason,
-        })
-    };
-    match kind {
-        FrameKind::Batch => {
-            let h = match get_batch(&mut body) {
-                Ok(h) if h.actor_id == id => h,
-                Ok(h) => {
-                    return malformed(format!(
-                        "a batch of actor {} on actor {id}'s link",
-                        h.actor_id
-                    ))
-                }
-                Err(e) => return malformed(e.to_string()),
-            };
-            if let Err(e) = body.f32s_into(rows_buf) {
-                return malformed(e.to_string());
-            }
-            match check.decode_batch(h, rows_buf.len()) {
-                Ok(header) => Taken::Batch(header),
-                Err(m) => Taken::Message(*m),
-            }
-        }
-        FrameKind::Report => {
-            let h = match get_report(&mut body) {
-                Ok(h) if h.actor_id == id => h,
-                Ok(h) => {
-                    return malformed(format!(
-                        "a report of actor {} on actor {id}'s link",
-                        h.actor_id
-                    ))
-                }
-                Err(e) => return malformed(e.to_string()),
-            };
-            let bytes = body.rest();
-            if h.kind == ReportKind::ProbeRows as u32 {
-                return match probe_rows.keep(id, h.incarnation, bytes, check.own) {
-                    Some(refused) => Taken::Message(refused),
-                    None => Taken::Nothing,
-                };
-            }
-            let held = probe_rows.take(id, h.incarnation);
-            Taken::Message(decode_report(h, bytes, held.as_deref(), check.own))
-        }
-        other => malformed(format!("a {other:?} message on an actor's link")),
     }
 }
