@@ -162,112 +162,10 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         );
     }
     check_output_format(&args.output)?;
-    let dirs = table::find_run_dirs(&args.runs)?;
-    let mut runs: Vec<(PathBuf, RunConfig, Curve)> = vec![];
-    let mut empty = vec![];
-    for dir in dirs {
-        let config = table::read_config(&dir)?;
-        let curve: Curve = run_evaluations(&dir, &config)?
-            .iter()
-            .filter_map(|e| match args.metric {
-                Metric::Return => Some((e.at, e.mean())),
-                Metric::QBias => e.record.probe.q_bias.map(|q| (e.at, q)),
-                Metric::Length => e.mean_length().map(|l| (e.at, l)),
-            })
-            .collect();
-        if curve.is_empty() {
-            empty.push(dir);
-        } else {
-            runs.push((dir, config, curve));
-        }
-    }
-    let what = match args.metric {
-        Metric::Return => "no evaluations yet",
-        Metric::QBias => "no evaluation with a q_bias (the overestimation probe)",
-        Metric::Length => "no evaluation with episode lengths (runs made before sqt recorded them)",
-    };
-    if runs.is_empty() {
-        bail!(
-            "nothing to plot: {} {} {what} (no summary.json, nothing in run.mcap)",
-            table::list_paths(&empty),
-            if empty.len() == 1 { "has" } else { "have" },
-        );
-    }
-    if !empty.is_empty() {
-        eprintln!(
-            "left out {} run{} with {what}: {}",
-            empty.len(),
-            if empty.len() == 1 { "" } else { "s" },
-            table::list_paths(&empty)
-        );
-    }
-    let configs: Vec<&RunConfig> = runs.iter().map(|r| &r.1).collect();
-    let (labels, notes) = table::label_cells(&configs);
-    for note in notes {
-        eprintln!("{note}");
-    }
-    // env -> cell -> curves.
-    let mut panels: BTreeMap<String, BTreeMap<String, Vec<Curve>>> = BTreeMap::new();
-    for ((_, config, curve), label) in runs.into_iter().zip(&labels) {
-        panels
-            .entry(config.env)
-            .or_default()
-            .entry(label.clone())
-            .or_default()
-            .push(curve);
-    }
-    // One colour per cell, the same on every panel.
-    let cells: Vec<String> = labels
-        .iter()
-        .cloned()
-        .collect::<BTreeSet<_>>()
-        .into_iter()
-        .collect();
-    let panels: Vec<(String, Vec<Series>)> = panels
-        .into_iter()
-        .map(|(env, by_cell)| {
-            let series = by_cell
-                .into_iter()
-                .map(|(cell, curves)| Series {
-                    cell,
-                    runs: curves.len(),
-                    points: aggregate(&curves),
-                })
-                .collect();
-            (env, series)
-        })
-        .collect();
-
-    let has_font = register_font();
-    if !has_font {
-        eprintln!(
-            "warning: no TTF font found (tried {}); the plot has no labels",
-            FONT_PATHS.join(", ")
-        );
-    }
+    let runs = read_curves(&args.runs, args.metric)?;
+    let (cells, panels) = panels(runs);
     let (w, h) = (args.width, args.height);
-    let mut pixels = vec![0u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
-        let legend_rows = cells.len().div_ceil(legend_columns(w)) as u32;
-        let legend_height = if has_font {
-            (LEGEND_ROW * legend_rows + 6).min(h / 3)
-        } else {
-            0
-        };
-        let (charts, legend_area) = root.split_vertically(h - legend_height);
-        if has_font {
-            draw_legend(&legend_area, &cells, &panels)?;
-        }
-        let cols = (panels.len() as f64).sqrt().ceil() as usize;
-        let rows = panels.len().div_ceil(cols);
-        let areas = charts.split_evenly((rows, cols));
-        for ((env, series), area) in panels.iter().zip(&areas) {
-            draw_panel(area, env, series, &cells, args.metric, has_font)?;
-        }
-        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
-    }
+    let pixels = draw(w, h, &cells, &panels, args.metric)?;
     write_png(&args.output, w, h, &pixels)?;
     println!(
         "wrote {} ({} x {}): {}",
@@ -288,7 +186,131 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
     Ok(())
 }
 
-/// `50k`-style tick labels.
+/// Each run under `paths` with its config and its curve of `metric`; runs with nothing to plot
+/// are left out and named, and none at all is an error.
+fn read_curves(paths: &[PathBuf], metric: Metric) -> Result<Vec<(RunConfig, Curve)>> {
+    let mut runs = vec![];
+    let mut empty = vec![];
+    for dir in table::find_run_dirs(paths)? {
+        let config = table::read_config(&dir)?;
+        let curve: Curve = run_evaluations(&dir, &config)?
+            .iter()
+            .filter_map(|e| match metric {
+                Metric::Return => Some((e.at, e.mean())),
+                Metric::QBias => e.record.probe.q_bias.map(|q| (e.at, q)),
+                Metric::Length => e.mean_length().map(|l| (e.at, l)),
+            })
+            .collect();
+        if curve.is_empty() {
+            empty.push(dir);
+        } else {
+            runs.push((config, curve));
+        }
+    }
+    let what = match metric {
+        Metric::Return => "no evaluations yet",
+        Metric::QBias => "no evaluation with a q_bias (the overestimation probe)",
+        Metric::Length => "no evaluation with episode lengths (runs made before sqt recorded them)",
+    };
+    if runs.is_empty() {
+        bail!(
+            "nothing to plot: {} {} {what} (no summary.json, nothing in run.mcap)",
+            table::list_paths(&empty),
+            if empty.len() == 1 { "has" } else { "have" },
+        );
+    }
+    if !empty.is_empty() {
+        eprintln!(
+            "left out {} run{} with {what}: {}",
+            empty.len(),
+            if empty.len() == 1 { "" } else { "s" },
+            table::list_paths(&empty)
+        );
+    }
+    Ok(runs)
+}
+
+/// The cells' labels (one colour each, the same on every panel) and one panel per env with
+/// each cell's aggregated curve.
+fn panels(runs: Vec<(RunConfig, Curve)>) -> (Vec<String>, Vec<(String, Vec<Series>)>) {
+    let configs: Vec<&RunConfig> = runs.iter().map(|r| &r.0).collect();
+    let (labels, notes) = table::label_cells(&configs);
+    for note in notes {
+        eprintln!("{note}");
+    }
+    // env -> cell -> curves.
+    let mut by_env: BTreeMap<String, BTreeMap<String, Vec<Curve>>> = BTreeMap::new();
+    for ((config, curve), label) in runs.into_iter().zip(&labels) {
+        by_env
+            .entry(config.env)
+            .or_default()
+            .entry(label.clone())
+            .or_default()
+            .push(curve);
+    }
+    let cells: Vec<String> = labels
+        .iter()
+        .cloned()
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let panels = by_env
+        .into_iter()
+        .map(|(env, by_cell)| {
+            let series = by_cell
+                .into_iter()
+                .map(|(cell, curves)| Series {
+                    cell,
+                    runs: curves.len(),
+                    points: aggregate(&curves),
+                })
+                .collect();
+            (env, series)
+        })
+        .collect();
+    (cells, panels)
+}
+
+/// The RGB pixels of a `w` x `h` plot: the panels in a grid, the legend below them.
+fn draw(
+    w: u32,
+    h: u32,
+    cells: &[String],
+    panels: &[(String, Vec<Series>)],
+    metric: Metric,
+) -> Result<Vec<u8>> {
+    let has_font = register_font();
+    if !has_font {
+        eprintln!(
+            "warning: no TTF font found (tried {}); the plot has no labels",
+            FONT_PATHS.join(", ")
+        );
+    }
+    let mut pixels = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+        let legend_rows = cells.len().div_ceil(legend_columns(w)) as u32;
+        let legend_height = if has_font {
+            (LEGEND_ROW * legend_rows + 6).min(h / 3)
+        } else {
+            0
+        };
+        let (charts, legend_area) = root.split_vertically(h - legend_height);
+        if has_font {
+            draw_legend(&legend_area, cells, panels)?;
+        }
+        let cols = (panels.len() as f64).sqrt().ceil() as usize;
+        let rows = panels.len().div_ceil(cols);
+        let areas = charts.split_evenly((rows, cols));
+        for ((env, series), area) in panels.iter().zip(&areas) {
+            draw_panel(area, env, series, cells, metric, has_font)?;
+        }
+        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
+    }
+    Ok(pixels)
+}
+
 /// An x tick: `250`, `1.5k`, `20k`, `1.25M`, with as many decimals (up to 3) as it has, so
 /// ticks closer than the unit never read alike ("1k 1k 1k" for 1,000, 1,250 and 1,500).
 fn steps_label(x: &f64) -> String {

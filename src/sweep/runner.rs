@@ -7,7 +7,7 @@ use std::fs;
 use std::io::{BufRead, BufReader, IsTerminal, Seek, SeekFrom};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -120,25 +120,19 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         if args.dry_run {
             return slurm::submit(&study, &args.study, &cells, &args.slurm_settings, true);
         }
-        fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         // A local sweep of the study, or a second submission at the same moment, waits for
         // nothing: it is refused.
-        let mut lock = DirLock::take(&dir, STUDY_LOCK_FILE)?;
-        lock.begin_writing();
-        write_study(&study, &saved_path)?;
+        let _lock = take_study(&study)?;
         return slurm::submit(&study, &args.study, &cells, &args.slurm_settings, false);
     }
-    let submissions = slurm::submissions(&dir)?;
-    if !submissions.is_empty() && !args.dry_run {
-        let queued = slurm::queued_cells(&submissions)?;
-        if !queued.is_empty() {
-            bail!(
-                "{} cell(s) of this study are in Slurm's queue (job(s) of `sqt sweep --slurm`): running the study here too would run them twice. Wait for them (`sqt sweep {} --status`), or cancel them first (`sqt sweep {} --cancel`)",
-                queued.len(),
-                args.study.display(),
-                args.study.display()
-            );
-        }
+    sweep_here(args, &study, cells)
+}
+
+/// Runs the study's unfinished cells on this machine (`sqt sweep` without `--slurm`).
+fn sweep_here(args: &SweepArgs, study: &StudyFile, cells: Vec<Cell>) -> Result<()> {
+    let dir = study.dir();
+    if !args.dry_run {
+        refuse_if_queued_on_slurm(&dir, &args.study)?;
     }
     let mut states = Vec::with_capacity(cells.len());
     for c in &cells {
@@ -165,11 +159,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         }
         return Ok(());
     }
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut lock = DirLock::take(&dir, STUDY_LOCK_FILE)?;
-    lock.begin_writing();
-    write_study(&study, &saved_path)?;
-
+    let _lock = take_study(study)?;
     let pending: Vec<Cell> = cells
         .into_iter()
         .zip(&states)
@@ -186,24 +176,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         dir.display()
     );
     if let Some(signal) = stop_signal::first_signal() {
-        let how = if outcome.killed.is_empty() {
-            "every run stopped at its safe point".to_owned()
-        } else {
-            format!(
-                "a second {} killed {} at once (each resumes from its latest periodic checkpoint, or starts over without one); the others stopped at their safe point",
-                stop_signal::signal_name(signal),
-                outcome.killed.join(", ")
-            )
-        };
-        return Err(StoppedBySignal {
-            signal,
-            message: format!(
-                "sweep stopped by {}: {how}; run `sqt sweep {}` again to resume",
-                stop_signal::signal_name(signal),
-                args.study.display()
-            ),
-        }
-        .into());
+        return Err(stopped_by(signal, &outcome, &args.study).into());
     }
     if !outcome.failed.is_empty() {
         bail!(
@@ -215,22 +188,101 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     Ok(())
 }
 
-/// Keeps the study file in the study directory ([`STUDY_FILE`]).
-fn write_study(study: &StudyFile, saved_path: &Path) -> Result<()> {
+/// Refuses to run the study here while cells of it are in Slurm's queue.
+fn refuse_if_queued_on_slurm(dir: &Path, study: &Path) -> Result<()> {
+    let submissions = slurm::submissions(dir)?;
+    if submissions.is_empty() {
+        return Ok(());
+    }
+    let queued = slurm::queued_cells(&submissions)?;
+    if !queued.is_empty() {
+        bail!(
+            "{} cell(s) of this study are in Slurm's queue (job(s) of `sqt sweep --slurm`): running the study here too would run them twice. Wait for them (`sqt sweep {} --status`), or cancel them first (`sqt sweep {} --cancel`)",
+            queued.len(),
+            study.display(),
+            study.display()
+        );
+    }
+    Ok(())
+}
+
+/// The error of a sweep stopped by `signal`: which runs stopped at their safe point, which
+/// were killed, and how to resume.
+fn stopped_by(signal: i32, outcome: &SweepOutcome, study: &Path) -> StoppedBySignal {
+    let name = stop_signal::signal_name(signal);
+    let how = if outcome.killed.is_empty() {
+        "every run stopped at its safe point".to_owned()
+    } else {
+        format!(
+            "a second {name} killed {} at once (each resumes from its latest periodic checkpoint, or starts over without one); the others stopped at their safe point",
+            outcome.killed.join(", ")
+        )
+    };
+    StoppedBySignal {
+        signal,
+        message: format!(
+            "sweep stopped by {name}: {how}; run `sqt sweep {}` again to resume",
+            study.display()
+        ),
+    }
+}
+
+/// Takes the study directory for this sweep (creating it), and keeps the study file in it
+/// ([`STUDY_FILE`]): a second sweep of the study is refused while the lock is held.
+fn take_study(study: &StudyFile) -> Result<DirLock> {
+    let dir = study.dir();
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut lock = DirLock::take(&dir, STUDY_LOCK_FILE)?;
+    lock.begin_writing();
+    let saved_path = dir.join(STUDY_FILE);
     fs::write(
-        saved_path,
+        &saved_path,
         toml::to_string(study).expect("a study serialises"),
     )
-    .with_context(|| format!("writing {}", saved_path.display()))
+    .with_context(|| format!("writing {}", saved_path.display()))?;
+    Ok(lock)
 }
 
 /// What [`run_cells`] did.
 struct SweepOutcome {
     finished: usize,
+    /// The steps of the finished cells.
+    finished_steps: u64,
     failed: Vec<String>,
     /// Cells the second Ctrl-C killed.
     killed: Vec<String>,
     not_started: usize,
+}
+
+/// How far a stop has come: the first signal passed on to the runs, the second's kill sent.
+#[derive(Clone, Copy, Default)]
+struct Stopping {
+    requested: bool,
+    forwarded: bool,
+    killed: bool,
+}
+
+impl Stopping {
+    /// Notes a stop signal, and passes it on to the runs once: SIGINT on the first (each run
+    /// stops at its safe point), SIGKILL on the second.
+    fn pass_on(&mut self, running: &[Running]) {
+        self.requested = STOP_REQUESTED.load(Ordering::SeqCst);
+        if self.requested && !self.forwarded {
+            self.forwarded = true;
+            println!(
+                "stopping: each run stops at its safe point (a checkpoint); a second Ctrl-C kills them"
+            );
+            for r in running {
+                signal_child(&r.child, libc::SIGINT);
+            }
+        }
+        if stop_signal::second_signal() && !self.killed {
+            self.killed = true;
+            for r in running {
+                signal_child(&r.child, libc::SIGKILL);
+            }
+        }
+    }
 }
 
 /// Runs `pending` with at most `at_once` children at a time until all are done or a stop
@@ -243,18 +295,22 @@ fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutc
     let mut running: Vec<Running> = Vec::new();
     let mut outcome = SweepOutcome {
         finished: 0,
+        finished_steps: 0,
         failed: Vec::new(),
         killed: Vec::new(),
         not_started: 0,
     };
-    let mut done_steps = 0u64;
     let started = Instant::now();
     let mut last_report = Instant::now();
-    let terminal = std::io::stdout().is_terminal();
-    let (mut forwarded, mut killed) = (false, false);
+    let report_period = if std::io::stdout().is_terminal() {
+        Duration::from_secs(10)
+    } else {
+        REPORT_PERIOD
+    };
+    let mut stopping = Stopping::default();
     loop {
-        let stopping = STOP_REQUESTED.load(Ordering::SeqCst);
-        while !stopping && running.len() < at_once {
+        stopping.pass_on(&running);
+        while !stopping.requested && running.len() < at_once {
             let Some(cell) = queue.pop_front() else { break };
             match start(&exe, dir, &cell) {
                 Ok(r) => {
@@ -267,22 +323,9 @@ fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutc
                 }
             }
         }
-        if stopping && !forwarded {
-            forwarded = true;
-            println!(
-                "stopping: each run stops at its safe point (a checkpoint); a second Ctrl-C kills them"
-            );
-            for r in &running {
-                signal_child(&r.child, libc::SIGINT);
-            }
-        }
-        if stop_signal::second_signal() && !killed {
-            killed = true;
-            for r in &running {
-                signal_child(&r.child, libc::SIGKILL);
-            }
-        }
-        if running.is_empty() && (queue.is_empty() || stopping) {
+        // A stop signal that came while the runs started reaches them too.
+        stopping.pass_on(&running);
+        if running.is_empty() && (queue.is_empty() || stopping.requested) {
             break;
         }
         std::thread::sleep(POLL);
@@ -291,89 +334,72 @@ fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutc
             running[i].update();
             match running[i].child.try_wait() {
                 Ok(None) => i += 1,
-                Ok(Some(status)) => {
-                    let mut r = running.remove(i);
-                    let steps = r.latest.env_steps;
-                    if status.success() {
-                        outcome.finished += 1;
-                        done_steps += r.cell.config.steps;
-                        println!(
-                            "finished {} in {:.0} s{}",
-                            r.cell.id,
-                            r.started.elapsed().as_secs_f64(),
-                            r.latest
-                                .eval_return
-                                .map_or_else(String::new, |e| format!(", last eval {e:.1}"))
-                        );
-                    } else if stopping && status.code().is_some_and(|c| c > 128) {
-                        // Where it stopped is in its summary: the log's last line is older.
-                        let at = RunSummary::read(&r.cell.dir.join(SUMMARY_FILE))
-                            .map_or(steps, |s| s.env_steps);
-                        println!("stopped {} at {at} env steps", r.cell.id);
-                    } else if (killed && status.signal() == Some(libc::SIGKILL))
-                        || (stopping
-                            && matches!(status.signal(), Some(libc::SIGINT | libc::SIGTERM)))
-                    {
-                        // Killed by the second Ctrl-C, or by the first before the run had
-                        // set up its stop (it was starting): either way it resumes from its
-                        // latest checkpoint.
-                        println!("killed {} at about {steps} env steps", r.cell.id);
-                        outcome.killed.push(r.cell.id.clone());
-                    } else {
-                        let how = match (status.code(), status.signal()) {
-                            (Some(c), _) => format!("exit code {c}"),
-                            (None, Some(s)) => format!("killed by signal {s}"),
-                            _ => "ended".to_owned(),
-                        };
-                        // What the run said it failed of (another process holds the cell,
-                        // an env that cannot start, ...), so a failure needs no log to read.
-                        r.update();
-                        let why = r
-                            .last_error
-                            .as_ref()
-                            .map_or_else(String::new, |line| format!(": {line}"));
-                        eprintln!(
-                            "error: {} failed ({how}){why}; see {}",
-                            r.cell.id,
-                            r.log.display()
-                        );
-                        outcome.failed.push(format!(
-                            "{} ({how}, log {})",
-                            r.cell.id,
-                            r.log.display()
-                        ));
-                    }
-                }
+                Ok(Some(status)) => ended(running.remove(i), status, stopping, &mut outcome),
                 Err(e) => {
                     let r = running.remove(i);
                     outcome.failed.push(format!("{}: {e}", r.cell.id));
                 }
             }
         }
-        let period = if terminal {
-            Duration::from_secs(10)
-        } else {
-            REPORT_PERIOD
-        };
-        if last_report.elapsed() >= period && !running.is_empty() {
+        if last_report.elapsed() >= report_period && !running.is_empty() {
             last_report = Instant::now();
-            let running_steps: u64 = running.iter().map(|r| r.latest.env_steps).sum();
             print!(
                 "{}",
-                status_block(
-                    &running,
-                    &outcome,
-                    queue.len(),
-                    started,
-                    total_steps,
-                    done_steps,
-                    running_steps
-                )
+                status_block(&running, &outcome, queue.len(), started, total_steps)
             );
         }
     }
     outcome.not_started = queue.len();
     Ok(outcome)
+}
+
+/// Says how run `r` ended with `status`, and counts it in `outcome`.
+fn ended(mut r: Running, status: ExitStatus, stopping: Stopping, outcome: &mut SweepOutcome) {
+    let steps = r.latest.env_steps;
+    if status.success() {
+        outcome.finished += 1;
+        outcome.finished_steps += r.cell.config.steps;
+        println!(
+            "finished {} in {:.0} s{}",
+            r.cell.id,
+            r.started.elapsed().as_secs_f64(),
+            r.latest
+                .eval_return
+                .map_or_else(String::new, |e| format!(", last eval {e:.1}"))
+        );
+    } else if stopping.requested && status.code().is_some_and(|c| c > 128) {
+        // Where it stopped is in its summary: the log's last line is older.
+        let at = RunSummary::read(&r.cell.dir.join(SUMMARY_FILE)).map_or(steps, |s| s.env_steps);
+        println!("stopped {} at {at} env steps", r.cell.id);
+    } else if (stopping.killed && status.signal() == Some(libc::SIGKILL))
+        || (stopping.requested && matches!(status.signal(), Some(libc::SIGINT | libc::SIGTERM)))
+    {
+        // Killed by the second Ctrl-C, or by the first before the run had set up its stop (it
+        // was starting): either way it resumes from its latest checkpoint.
+        println!("killed {} at about {steps} env steps", r.cell.id);
+        outcome.killed.push(r.cell.id.clone());
+    } else {
+        let how = match (status.code(), status.signal()) {
+            (Some(c), _) => format!("exit code {c}"),
+            (None, Some(s)) => format!("killed by signal {s}"),
+            _ => "ended".to_owned(),
+        };
+        // What the run said it failed of (another process holds the cell, an env that cannot
+        // start, ...), so a failure needs no log to read.
+        r.update();
+        let why = r
+            .last_error
+            .as_ref()
+            .map_or_else(String::new, |line| format!(": {line}"));
+        eprintln!(
+            "error: {} failed ({how}){why}; see {}",
+            r.cell.id,
+            r.log.display()
+        );
+        outcome
+            .failed
+            .push(format!("{} ({how}, log {})", r.cell.id, r.log.display()));
+    }
 }
 
 /// The study's progress: each running cell, and the ETA from the rates of the running ones.
@@ -383,12 +409,11 @@ fn status_block(
     waiting: usize,
     started: Instant,
     total_steps: u64,
-    done_steps: u64,
-    running_steps: u64,
 ) -> String {
     let mut s = String::new();
     let rate: f64 = running.iter().filter_map(Running::rate).sum();
-    let left = total_steps.saturating_sub(done_steps + running_steps);
+    let running_steps: u64 = running.iter().map(|r| r.latest.env_steps).sum();
+    let left = total_steps.saturating_sub(outcome.finished_steps + running_steps);
     let eta = if rate > 0.0 {
         format_duration(left as f64 / rate)
     } else {

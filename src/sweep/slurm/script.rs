@@ -68,6 +68,43 @@ pub(super) fn batch_script(
         "# sqt sweep --slurm: study {}, {count} cell(s); task i runs line i + 1 of its cells file.",
         study.name.as_deref().unwrap_or("")
     );
+    let options = sbatch_options(study, settings, dir, count, config);
+    for o in options {
+        let _ = writeln!(s, "#SBATCH {o}");
+    }
+    let libs: Vec<String> = library_dirs()
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect();
+    if !libs.is_empty() {
+        let _ = writeln!(
+            s,
+            "# The libraries sqt was built against (libtorch, MuJoCo), where the submitter found them."
+        );
+        let _ = writeln!(
+            s,
+            "export LD_LIBRARY_PATH={}${{LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}}",
+            shell_quote(&libs.join(":"))
+        );
+    }
+    let _ = writeln!(
+        s,
+        "exec {} slurm-task --study-dir {} --cells {}",
+        shell_quote(&binary.display().to_string()),
+        shell_quote(&dir.display().to_string()),
+        shell_quote(&cells_file.display().to_string())
+    );
+    s
+}
+
+/// The `#SBATCH` options of a submission of `count` cells.
+fn sbatch_options(
+    study: &StudyFile,
+    settings: &SlurmSettings,
+    dir: &Path,
+    count: usize,
+    config: &sqt_common::RunConfig,
+) -> Vec<String> {
     let name: String = study
         .name
         .as_deref()
@@ -108,32 +145,7 @@ pub(super) fn batch_script(
         }
     }
     options.extend(settings.sbatch_args.iter().cloned());
-    for o in options {
-        let _ = writeln!(s, "#SBATCH {o}");
-    }
-    let libs: Vec<String> = library_dirs()
-        .iter()
-        .map(|d| d.display().to_string())
-        .collect();
-    if !libs.is_empty() {
-        let _ = writeln!(
-            s,
-            "# The libraries sqt was built against (libtorch, MuJoCo), where the submitter found them."
-        );
-        let _ = writeln!(
-            s,
-            "export LD_LIBRARY_PATH={}${{LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}}",
-            shell_quote(&libs.join(":"))
-        );
-    }
-    let _ = writeln!(
-        s,
-        "exec {} slurm-task --study-dir {} --cells {}",
-        shell_quote(&binary.display().to_string()),
-        shell_quote(&dir.display().to_string()),
-        shell_quote(&cells_file.display().to_string())
-    );
-    s
+    options
 }
 
 /// CPUs a task asks for when the settings do not say: the learner's libtorch threads and one

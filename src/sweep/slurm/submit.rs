@@ -1,17 +1,19 @@
 //! `sqt sweep --slurm`: the study's unfinished cells that Slurm does not hold, as one job array.
 
+use std::collections::HashMap;
 use std::fs;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use sqt_common::DeviceChoice;
 
 use super::script::{batch_script, study_binary};
 use super::{
-    queued_cells, slurm_command, submissions, write_new, write_replacing, Submission, SLURM_DIR,
-    STARTED_DIR, SUBMISSIONS_FILE,
+    queued_cells, slurm_command, submissions, write_new, write_replacing, QueuedTask, Submission,
+    SLURM_DIR, STARTED_DIR, SUBMISSIONS_FILE,
 };
 use crate::cli::SlurmSettings;
+use crate::sweep::runner::write_cell_config;
 use crate::sweep::study::{cell_state, Cell, CellState, StudyFile};
 use crate::unix_time::unix_time;
 
@@ -34,40 +36,13 @@ pub fn submit(
         .with_context(|| format!("finding {}", study.dir().display()))?;
     let slurm_dir = dir.join(SLURM_DIR);
     let mut past = submissions(&dir)?;
-    let queued = queued_cells(&past)?;
-    let states = cells.iter().map(cell_state).collect::<Result<Vec<_>>>()?;
-    let finished = states.iter().filter(|s| **s == CellState::Finished).count();
-    // What a submission now runs: not finished, and not in the queue.
-    let pending: Vec<&Cell> = cells
-        .iter()
-        .zip(&states)
-        .filter(|(c, s)| **s != CellState::Finished && !queued.contains_key(&c.id))
-        .map(|(c, _)| c)
-        .collect();
-    println!(
-        "sqt sweep {} --slurm: {} cells in {} ({finished} finished, {} in Slurm's queue, {} to submit)",
-        study.name.as_deref().unwrap_or(""),
-        cells.len(),
-        dir.display(),
-        queued.len(),
-        pending.len(),
-    );
+    let pending = to_submit(study, cells, &dir, &queued_cells(&past)?)?;
     if pending.is_empty() {
         println!("nothing to submit");
         return Ok(());
     }
     let number = past.len();
-    let binary = match &settings.sqt_binary {
-        Some(b) => std::path::absolute(b).with_context(|| format!("finding {}", b.display()))?,
-        None => study_binary(&slurm_dir, dry_run)?,
-    };
-    if let Some(other) = past.last().map(|s| &s.binary).filter(|b| **b != binary) {
-        println!(
-            "note: earlier tasks of this study ran {}, these run {}: the study's runs then come from two builds",
-            other.display(),
-            binary.display()
-        );
-    }
+    let binary = study_binary_for(&settings, &past, &slurm_dir, dry_run)?;
     let cells_file = slurm_dir.join(format!("array-{number}.cells"));
     let script = batch_script(
         study,
@@ -85,9 +60,7 @@ pub fn submit(
         );
         print!("{script}");
         println!("its cells:");
-        for c in &pending {
-            println!("  {}", c.id);
-        }
+        pending.iter().for_each(|c| println!("  {}", c.id));
         return Ok(());
     }
     fs::create_dir_all(slurm_dir.join(STARTED_DIR))
@@ -97,32 +70,13 @@ pub fn submit(
         if settings.asks_for_gpu() && config.device == DeviceChoice::Cpu {
             config.device = DeviceChoice::Cuda;
         }
-        crate::sweep::runner::write_cell_config(&dir, &c.id, &config)?;
+        write_cell_config(&dir, &c.id, &config)?;
     }
     let ids: Vec<String> = pending.iter().map(|c| c.id.clone()).collect();
     write_new(&cells_file, &(ids.join("\n") + "\n"))?;
     let script_file = slurm_dir.join(format!("array-{number}.sbatch"));
     write_new(&script_file, &script)?;
-    let sbatch = script_file
-        .to_str()
-        .context("a study path that is not UTF-8")
-        .and_then(|script| slurm_command("sbatch", &["--parsable", script]));
-    let out = match sbatch {
-        Ok(out) => out,
-        Err(e) => {
-            // Nothing was submitted: the next submission takes this number again.
-            let _ = fs::remove_file(&cells_file);
-            let _ = fs::remove_file(&script_file);
-            return Err(e.context("Slurm refused the job array; nothing was submitted"));
-        }
-    };
-    let job_id = out
-        .trim()
-        .split(';')
-        .next()
-        .filter(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()))
-        .with_context(|| format!("sbatch printed `{}`, not a job id", out.trim()))?
-        .to_owned();
+    let job_id = sbatch(&cells_file, &script_file)?;
     past.push(Submission {
         job_id: job_id.clone(),
         cells: ids,
@@ -145,4 +99,77 @@ pub fn submit(
         dir.join("logs").display()
     );
     Ok(())
+}
+
+/// Submits `script_file` (its array's cells in `cells_file`) and returns the job id; if Slurm
+/// refuses it, removes both files, so that the next submission takes their number again.
+fn sbatch(cells_file: &Path, script_file: &Path) -> Result<String> {
+    let sbatch = script_file
+        .to_str()
+        .context("a study path that is not UTF-8")
+        .and_then(|script| slurm_command("sbatch", &["--parsable", script]));
+    let out = match sbatch {
+        Ok(out) => out,
+        Err(e) => {
+            let _ = fs::remove_file(cells_file);
+            let _ = fs::remove_file(script_file);
+            return Err(e.context("Slurm refused the job array; nothing was submitted"));
+        }
+    };
+    let job_id = out
+        .trim()
+        .split(';')
+        .next()
+        .filter(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()))
+        .with_context(|| format!("sbatch printed `{}`, not a job id", out.trim()))?;
+    Ok(job_id.to_owned())
+}
+
+/// What a submission now runs: the cells neither finished nor in Slurm's queue (`queued`);
+/// says how many of each there are.
+fn to_submit<'a>(
+    study: &StudyFile,
+    cells: &'a [Cell],
+    dir: &Path,
+    queued: &HashMap<String, QueuedTask>,
+) -> Result<Vec<&'a Cell>> {
+    let states = cells.iter().map(cell_state).collect::<Result<Vec<_>>>()?;
+    let finished = states.iter().filter(|s| **s == CellState::Finished).count();
+    let pending: Vec<&Cell> = cells
+        .iter()
+        .zip(&states)
+        .filter(|(c, s)| **s != CellState::Finished && !queued.contains_key(&c.id))
+        .map(|(c, _)| c)
+        .collect();
+    println!(
+        "sqt sweep {} --slurm: {} cells in {} ({finished} finished, {} in Slurm's queue, {} to submit)",
+        study.name.as_deref().unwrap_or(""),
+        cells.len(),
+        dir.display(),
+        queued.len(),
+        pending.len(),
+    );
+    Ok(pending)
+}
+
+/// The sqt binary the array's tasks run: `sqt_binary`, else the study's copy of this one; a
+/// note if earlier submissions ran another.
+fn study_binary_for(
+    settings: &SlurmSettings,
+    past: &[Submission],
+    slurm_dir: &Path,
+    dry_run: bool,
+) -> Result<PathBuf> {
+    let binary = match &settings.sqt_binary {
+        Some(b) => std::path::absolute(b).with_context(|| format!("finding {}", b.display()))?,
+        None => study_binary(slurm_dir, dry_run)?,
+    };
+    if let Some(other) = past.last().map(|s| &s.binary).filter(|b| **b != binary) {
+        println!(
+            "note: earlier tasks of this study ran {}, these run {}: the study's runs then come from two builds",
+            other.display(),
+            binary.display()
+        );
+    }
+    Ok(binary)
 }

@@ -2,6 +2,7 @@
 
 use std::fs;
 use std::os::fd::AsRawFd;
+use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
@@ -86,43 +87,48 @@ pub fn slurm_task(args: &SlurmTaskArgs) -> Result<()> {
             unsafe {
                 libc::signal(libc::SIGTERM, libc::SIG_IGN);
             }
-            let stopped_at = steps_done();
-            // A time limit too short for the run to get anywhere would requeue forever; one
-            // warning that came while the run was starting would not.
-            let stalls = args
-                .study_dir
-                .join(SLURM_DIR)
-                .join(STARTED_DIR)
-                .join(format!("{id}.stalled"));
-            if stopped_at > started_at {
-                let _ = fs::remove_file(&stalls);
-            } else {
-                let count = fs::read_to_string(&stalls)
-                    .ok()
-                    .and_then(|t| t.trim().parse::<u32>().ok())
-                    .unwrap_or(0)
-                    + 1;
-                let _ = fs::write(&stalls, format!("{count}\n"));
-                if count >= MAX_STALLS {
-                    bail!(
-                        "task {id} stopped {count} times in a row at {stopped_at} env steps, where it started: not requeued, as it would only stop there again. Give the tasks more time (`time`, `signal_before_end_s` in [slurm]), then `sqt sweep --slurm` submits the cell again"
-                    );
-                }
-            }
-            match task_state(&id) {
-                Some((state, _)) if state == "RUNNING" => {
-                    match slurm_command("scontrol", &["requeue", &id]) {
-                        Ok(_) => println!("requeued task {id}: it resumes from this checkpoint"),
-                        Err(e) => println!("could not requeue task {id}: {e:#}"),
-                    }
-                }
-                Some((state, _)) => println!(
-                    "task {id} is {state}: Slurm requeues it or not, as its job says; the run resumes from this checkpoint when it starts again"
-                ),
-                None => println!("Slurm does not know task {id}: not requeued"),
-            }
-            Ok(())
+            requeue(&args.study_dir, &id, started_at, steps_done())
         }
         Err(e) => Err(e),
     }
+}
+
+/// After a stop signal stopped task `id`'s run (from `started_at` to `stopped_at` env steps):
+/// requeues the task while Slurm still runs it, so that it resumes, unless it stopped
+/// [`MAX_STALLS`] times in a row without progress.
+fn requeue(study_dir: &Path, id: &str, started_at: u64, stopped_at: u64) -> Result<()> {
+    // A time limit too short for the run to get anywhere would requeue forever; one
+    // warning that came while the run was starting would not.
+    let stalls = study_dir
+        .join(SLURM_DIR)
+        .join(STARTED_DIR)
+        .join(format!("{id}.stalled"));
+    if stopped_at > started_at {
+        let _ = fs::remove_file(&stalls);
+    } else {
+        let count = fs::read_to_string(&stalls)
+            .ok()
+            .and_then(|t| t.trim().parse::<u32>().ok())
+            .unwrap_or(0)
+            + 1;
+        let _ = fs::write(&stalls, format!("{count}\n"));
+        if count >= MAX_STALLS {
+            bail!(
+                "task {id} stopped {count} times in a row at {stopped_at} env steps, where it started: not requeued, as it would only stop there again. Give the tasks more time (`time`, `signal_before_end_s` in [slurm]), then `sqt sweep --slurm` submits the cell again"
+            );
+        }
+    }
+    match task_state(id) {
+        Some((state, _)) if state == "RUNNING" => {
+            match slurm_command("scontrol", &["requeue", id]) {
+                Ok(_) => println!("requeued task {id}: it resumes from this checkpoint"),
+                Err(e) => println!("could not requeue task {id}: {e:#}"),
+            }
+        }
+        Some((state, _)) => println!(
+            "task {id} is {state}: Slurm requeues it or not, as its job says; the run resumes from this checkpoint when it starts again"
+        ),
+        None => println!("Slurm does not know task {id}: not requeued"),
+    }
+    Ok(())
 }
