@@ -3,12 +3,14 @@
 //! single-process run.
 
 use anyhow::{Context, Result};
-use sqt_common::RowLayout;
+use std::path::PathBuf;
+
+use sqt_common::{RowLayout, RunConfig};
 use sqt_envs::make_run_env;
 use sqt_learner::ResumePoint;
 use sqt_transport::ipc::{IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_transport::remote::{
-    RemoteCensus, RunKey, ZenohLearner, ZenohLearnerEndpoint, ZenohLink, KEY_FILE,
+    NewKeyFile, RemoteCensus, RunKey, ZenohLearner, ZenohLearnerEndpoint, ZenohLink, KEY_FILE,
 };
 use sqt_transport::LocalAndRemote;
 
@@ -50,23 +52,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     };
     // The port is taken before the run directory changes: a learner refused there (another
     // learner on the port) leaves the run's files, and its key, as they were.
-    let key_path = args.run.join(KEY_FILE);
-    let remote = if config.listen.is_empty() {
-        None
-    } else {
-        let (key, new_key) = RunKey::read_or_generate(&key_path)?;
-        let zenoh = ZenohLearner::open(ZenohLearnerEndpoint {
-            link: ZenohLink {
-                endpoints: vec![config.listen.clone()],
-                config_file: args.zenoh_config.clone(),
-            },
-            key,
-            num_actors: config.actors,
-            rows,
-            config_text: config.to_toml(),
-        })?;
-        Some((zenoh, new_key))
-    };
+    let remote = open_remote(args, &config, rows)?;
     let run = prepared.open()?;
     let domain = IpcDomain::for_run_dir(&args.run)
         .with_context(|| format!("resolving run directory {}", args.run.display()))?;
@@ -76,20 +62,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
         rows,
         policy_params: layout.num_params(),
     })?;
-    let remote = match remote {
-        None => None,
-        Some((zenoh, new_key)) => {
-            if let Some(new_key) = new_key {
-                new_key.write()?;
-            }
-            println!(
-                "sqt-learner: serving remote actors at {}: on their machines, `sqt-actor --connect tcp/THIS_HOST:PORT --key-file run.key --id K` with a copy of {}",
-                config.listen,
-                key_path.display()
-            );
-            Some(zenoh)
-        }
-    };
+    let remote = remote.map(|r| r.announce(&config.listen)).transpose()?;
     println!(
         "sqt-learner: {} on {}, serving {} actor(s) for run {}",
         config.algo,
@@ -130,8 +103,59 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
     // Keep the ports alive a moment so the Stop commands reach the actors (a publisher that
     // exits right after sending can lose the sample).
     std::thread::sleep(std::time::Duration::from_millis(200));
-    // `sqt train` refuses a config with `listen`: such a run resumes here.
-    let resume = if config.listen.is_empty() {
+    stopped_early_error(&args.run, &outcome, &resume_command(args, &config))
+}
+
+/// The zenoh side of a learner with `listen`, open and its key ready, not yet announced.
+struct Remote {
+    zenoh: ZenohLearner,
+    key_path: PathBuf,
+    /// A key generated for this run, written once the run directory is open.
+    new_key: Option<NewKeyFile>,
+}
+
+/// Opens the zenoh side if the run listens (`listen`), reading or generating the run key.
+fn open_remote(args: &LearnerArgs, config: &RunConfig, rows: RowLayout) -> Result<Option<Remote>> {
+    if config.listen.is_empty() {
+        return Ok(None);
+    }
+    let key_path = args.run.join(KEY_FILE);
+    let (key, new_key) = RunKey::read_or_generate(&key_path)?;
+    let zenoh = ZenohLearner::open(ZenohLearnerEndpoint {
+        link: ZenohLink {
+            endpoints: vec![config.listen.clone()],
+            config_file: args.zenoh_config.clone(),
+        },
+        key,
+        num_actors: config.actors,
+        rows,
+        config_text: config.to_toml(),
+    })?;
+    Ok(Some(Remote {
+        zenoh,
+        key_path,
+        new_key,
+    }))
+}
+
+impl Remote {
+    /// Writes a new key into the run directory and says how remote actors join.
+    fn announce(self, listen: &str) -> Result<ZenohLearner> {
+        if let Some(new_key) = self.new_key {
+            new_key.write()?;
+        }
+        println!(
+            "sqt-learner: serving remote actors at {listen}: on their machines, `sqt-actor --connect tcp/THIS_HOST:PORT --key-file run.key --id K` with a copy of {}",
+            self.key_path.display()
+        );
+        Ok(self.zenoh)
+    }
+}
+
+/// The command that resumes this run: `sqt train` refuses a config with `listen`, so such a
+/// run resumes with `sqt-learner`.
+fn resume_command(args: &LearnerArgs, config: &RunConfig) -> String {
+    if config.listen.is_empty() {
         format!(
             "`sqt train --run {0}` (or `sqt-learner --run {0}`, for a learner started by hand)",
             args.run.display()
@@ -142,8 +166,7 @@ pub fn run(args: &LearnerArgs) -> Result<()> {
             args.run.display(),
             config.listen
         )
-    };
-    stopped_early_error(&args.run, &outcome, &resume)
+    }
 }
 
 /// Adds who joined over zenoh to the learner's summary.json.

@@ -226,8 +226,6 @@ pub(crate) fn write_results(
     outcome: &LearnerOutcome,
     wall_s: f64,
 ) -> Result<Vec<(&'static str, std::io::Error)>> {
-    let start_steps = config.start_steps.unwrap_or(0);
-    let expected = config.policy_layout(spec.obs_dim, spec.act_dim);
     let policy_bytes: Vec<u8> = outcome
         .final_policy
         .iter()
@@ -246,14 +244,30 @@ pub(crate) fn write_results(
         None if outcome.stopped_by_signal || outcome.diverged.is_some() => None,
         None => bail!("the run ended without an evaluation"),
     };
-    let ended_early = outcome.stopped_by_signal || outcome.diverged.is_some();
-    let summary = RunSummary {
+    let summary = summary_of(config, spec, outcome, final_eval, &policy_bytes, wall_s);
+    if let Err(e) = summary.write(&run_dir.join(SUMMARY_FILE)) {
+        unsaved.push((SUMMARY_FILE, e));
+    }
+    print_closing(outcome, final_eval, wall_s);
+    Ok(unsaved)
+}
+
+/// The run's `summary.json`: its settings, what it did, its evaluations and its timings.
+fn summary_of(
+    config: &RunConfig,
+    spec: &EnvSpec,
+    outcome: &LearnerOutcome,
+    final_eval: Option<&EvaluationReport>,
+    policy_bytes: &[u8],
+    wall_s: f64,
+) -> RunSummary {
+    RunSummary {
         sqt_version: Some(crate::summary::SQT_BUILD.to_owned()),
         env: config.env.clone(),
         algo: config.algo.name().to_owned(),
         seed: config.seed,
         sync: config.sync,
-        start_steps,
+        start_steps: config.start_steps.unwrap_or(0),
         critic_heads: config.critic_heads(),
         penalty: config.resolved_penalty().name().to_owned(),
         alpha: config.alpha,
@@ -296,8 +310,8 @@ pub(crate) fn write_results(
             max: outcome.policy_lag.max,
             batches: outcome.policy_lag.batches,
         },
-        policy_layout: expected.describe(),
-        policy_weights_fnv1a: format!("{:016x}", fnv1a(&policy_bytes)),
+        policy_layout: config.policy_layout(spec.obs_dim, spec.act_dim).describe(),
+        policy_weights_fnv1a: format!("{:016x}", fnv1a(policy_bytes)),
         learner_time_s: LearnerTimeSummary {
             waiting: outcome.time.waiting.as_secs_f64(),
             ingest: outcome.time.ingest.as_secs_f64(),
@@ -308,10 +322,11 @@ pub(crate) fn write_results(
         wall_s,
         env_steps_per_s: outcome.env_steps as f64 / wall_s,
         updates_per_s: outcome.updates as f64 / wall_s,
-    };
-    if let Err(e) = summary.write(&run_dir.join(SUMMARY_FILE)) {
-        unsaved.push((SUMMARY_FILE, e));
     }
+}
+
+/// The closing lines: how the run ended, its steps and updates, its last evaluation.
+fn print_closing(outcome: &LearnerOutcome, final_eval: Option<&EvaluationReport>, wall_s: f64) {
     println!(
         "{}: {} env steps, {} updates in {:.1} s ({:.0} updates/s){}",
         if outcome.diverged.is_some() {
@@ -332,8 +347,8 @@ pub(crate) fn write_results(
         }
     );
     if let Some(e) = final_eval {
+        let ended_early = outcome.stopped_by_signal || outcome.diverged.is_some();
         let which = if ended_early { "latest" } else { "final" };
         println!("{which} evaluation return: {:.2}", e.mean());
     }
-    Ok(unsaved)
 }

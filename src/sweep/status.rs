@@ -45,6 +45,12 @@ struct CellStatus {
     detail: String,
 }
 
+impl CellStatus {
+    fn new(state: &'static str, detail: String) -> CellStatus {
+        CellStatus { state, detail }
+    }
+}
+
 /// Prints every cell's state.
 ///
 /// # Errors
@@ -133,41 +139,62 @@ fn cell_status(
         )
     };
     if let Some(summary) = summary.as_ref().filter(|_| state == CellState::Finished) {
-        return Ok(CellStatus {
-            state: "finished",
-            detail: format!(
+        return Ok(CellStatus::new(
+            "finished",
+            format!(
                 ": {} env steps, final eval {}",
                 summary.env_steps,
                 summary
                     .final_eval_return
                     .map_or_else(|| "-".to_owned(), |e| format!("{e:.1}"))
             ),
-        });
+        ));
     }
     if let Some(task) = queued {
         if task.state == "RUNNING" {
-            return Ok(CellStatus {
-                state: "running",
-                detail: format!("{} (Slurm task {})", progress(&log.progress), task.id),
-            });
+            return Ok(CellStatus::new(
+                "running",
+                format!("{} (Slurm task {})", progress(&log.progress), task.id),
+            ));
         }
-        return Ok(CellStatus {
-            state: "queued",
-            detail: format!(" (Slurm task {}, {}, {})", task.id, task.state, task.reason),
-        });
+        return Ok(CellStatus::new(
+            "queued",
+            format!(" (Slurm task {}, {}, {})", task.id, task.state, task.reason),
+        ));
     }
     if let Some(holder) = dir_lock::holder_now(&cell.dir, RUN_LOCK_FILE) {
-        return Ok(CellStatus {
-            state: "running",
-            detail: format!("{} (pid {})", progress(&log.progress), holder.pid),
-        });
+        return Ok(CellStatus::new(
+            "running",
+            format!("{} (pid {})", progress(&log.progress), holder.pid),
+        ));
     }
     if state == CellState::New {
-        return Ok(CellStatus {
-            state: "new",
-            detail: String::new(),
-        });
+        return Ok(CellStatus::new("new", String::new()));
     }
+    if let Some(detail) = failure(latest_task, &log, &log_path) {
+        return Ok(CellStatus::new("failed", detail));
+    }
+    let stopped_at = summary
+        .as_ref()
+        .and_then(|s| s.stopped_by_signal.then_some(s.env_steps));
+    // A later segment that got further than the stop's summary was killed.
+    if let Some(at) = stopped_at.filter(|&at| log.progress.env_steps <= at) {
+        return Ok(CellStatus::new(
+            "stopped",
+            format!(": at {at} env steps, resumes from its checkpoint"),
+        ));
+    }
+    Ok(CellStatus::new(
+        "interrupted",
+        format!(
+            ": at about {} env steps, resumes from its latest checkpoint",
+            log.progress.env_steps
+        ),
+    ))
+}
+
+/// Why a cell failed, if it did: its latest Slurm task's failure, its log's error.
+fn failure(latest_task: Option<&str>, log: &LogTail, log_path: &Path) -> Option<String> {
     // A cancel or a preemption is not a failure: the cell resumes when submitted again.
     let slurm_failed = latest_task
         .and_then(|t| Some((t, slurm::task_state(t)?)))
@@ -181,28 +208,9 @@ fn cell_status(
             let _ = write!(detail, " {e};");
         }
         let _ = write!(detail, " log {}", log_path.display());
-        return Ok(CellStatus {
-            state: "failed",
-            detail,
-        });
+        return Some(detail);
     }
-    let stopped_at = summary
-        .as_ref()
-        .and_then(|s| s.stopped_by_signal.then_some(s.env_steps));
-    // A later segment that got further than the stop's summary was killed.
-    if let Some(at) = stopped_at.filter(|&at| log.progress.env_steps <= at) {
-        return Ok(CellStatus {
-            state: "stopped",
-            detail: format!(": at {at} env steps, resumes from its checkpoint"),
-        });
-    }
-    Ok(CellStatus {
-        state: "interrupted",
-        detail: format!(
-            ": at about {} env steps, resumes from its latest checkpoint",
-            log.progress.env_steps
-        ),
-    })
+    None
 }
 
 /// What a cell's log says of its latest segment.
