@@ -3,8 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use sqt_common::probe::QProbe;
-use sqt_common::{ActorReport, Control};
+use sqt_common::{ActorReport, Control, EpisodeSummary};
 use sqt_transport::{Incoming, LearnerTransport, Lent, LentBatch, PeerWait};
 
 use super::credits::ActorCredits;
@@ -155,73 +154,8 @@ impl Learner<'_> {
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
         match report {
-            ActorReport::Episode(e) => {
-                self.outcome.episodes += 1;
-                on_event(&LearnerEvent::Episode(&e));
-                if self.schedule.trains_in_bursts() && self.limiter.train_from.is_some() {
-                    let owed = self
-                        .agent
-                        .end_episode(u64::from(e.length), e.episode_return);
-                    self.train_burst(transport, owed, on_event)?;
-                }
-                // TD7.py: training is allowed from the episode after the one that takes step
-                // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
-                // the same episode end at which the actors leave the random phase. Without
-                // policy checkpoints it trains once per step from the next step on.
-                if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
-                    self.limiter.train_from = Some(self.outcome.env_steps + 1);
-                    // Before the credits of the next episode below: it is the policy's.
-                    self.end_random_phase_if_due(transport)?;
-                }
-                if self.schedule.trains_in_bursts() {
-                    if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
-                        // Its episode is over: the credits it had left are void.
-                        a.outstanding = 0;
-                    }
-                    if self.schedule.grants_episodes() && self.outcome.env_steps < self.config.steps
-                    {
-                        self.grant_episode(transport, e.actor_id)?;
-                    }
-                }
-                Ok(())
-            }
-            ActorReport::Evaluation(mut e) => {
-                // The critic's estimate on the states the evaluation visited; the states
-                // themselves are not kept.
-                if let Some(states) = e.probe_states.take() {
-                    let q = self.agent.critic_values(&states.obs, &states.actions);
-                    e.q_probe = QProbe::from_critic(&states, &q);
-                }
-                e.wall_s = Some(self.clock.totals().total().as_secs_f64());
-                let answered = matches!(
-                    self.pending_eval,
-                    Some(Control::Evaluate { request, .. }) if request == e.request
-                );
-                if answered {
-                    self.pending_eval = None;
-                }
-                on_event(&LearnerEvent::Evaluation(&e));
-                let weights = self
-                    .agent
-                    .eval_policy_weights()
-                    .unwrap_or_else(|| self.agent.policy_weights());
-                on_event(&LearnerEvent::EvaluatedPolicy {
-                    report: &e,
-                    weights: &weights,
-                });
-                if self.config.stop_at_return.is_some_and(|r| e.mean() >= r) {
-                    self.outcome.stopped_early = true;
-                }
-                self.outcome.evaluations.push(e);
-                if answered
-                    && std::mem::take(&mut self.evaluation_owed)
-                    && !self.outcome.stopped_early
-                    && self.outcome.env_steps < self.config.steps
-                {
-                    self.request_evaluation(transport)?;
-                }
-                Ok(())
-            }
+            ActorReport::Episode(e) => self.episode_ended(&e, transport, on_event),
+            ActorReport::Evaluation(e) => self.evaluated(e, transport, on_event),
             ActorReport::Failed { actor_id, message } if transport.actors_restart() => {
                 self.outcome.actor_failures += 1;
                 on_event(&LearnerEvent::ActorFailed {
@@ -237,6 +171,43 @@ impl Learner<'_> {
                 Err(LearnerError::ActorFailed { actor_id, message })
             }
         }
+    }
+
+    /// An episode's end: an episodic agent's training burst, the end of the random phase once
+    /// training may start, and the actor's next episode of credits.
+    fn episode_ended<T: LearnerTransport>(
+        &mut self,
+        e: &EpisodeSummary,
+        transport: &mut T,
+        on_event: &mut dyn FnMut(&LearnerEvent<'_>),
+    ) -> Result<(), LearnerError> {
+        self.outcome.episodes += 1;
+        on_event(&LearnerEvent::Episode(e));
+        if self.schedule.trains_in_bursts() && self.limiter.train_from.is_some() {
+            let owed = self
+                .agent
+                .end_episode(u64::from(e.length), e.episode_return);
+            self.train_burst(transport, owed, on_event)?;
+        }
+        // TD7.py: training is allowed from the episode after the one that takes step
+        // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
+        // the same episode end at which the actors leave the random phase. Without
+        // policy checkpoints it trains once per step from the next step on.
+        if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
+            self.limiter.train_from = Some(self.outcome.env_steps + 1);
+            // Before the credits of the next episode below: it is the policy's.
+            self.end_random_phase_if_due(transport)?;
+        }
+        if self.schedule.trains_in_bursts() {
+            if let Some(a) = self.actors.get_mut(e.actor_id as usize) {
+                // Its episode is over: the credits it had left are void.
+                a.outstanding = 0;
+            }
+            if self.schedule.grants_episodes() && self.outcome.env_steps < self.config.steps {
+                self.grant_episode(transport, e.actor_id)?;
+            }
+        }
+        Ok(())
     }
 
     /// The next message, waiting up to `wait` (`None`: only what is queued). A batch is

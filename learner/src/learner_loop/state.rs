@@ -165,31 +165,7 @@ impl Learner<'_> {
         }
         o.evaluations.clear();
         for i in 0..r.u64("learner.evaluations")? {
-            // Checkpoints from before the probe and the evaluation times have neither.
-            let probe = format!("learner.evaluation.{i}.q_probe");
-            let q_probe = if r.has(&probe) {
-                Some(QProbe::from_f64s(r.f64s(&probe)?).ok_or_else(|| {
-                    CheckpointLoadError::Malformed(format!("{probe} is not 6 values"))
-                })?)
-            } else {
-                None
-            };
-            let wall = format!("learner.evaluation.{i}.wall_s");
-            let returns = r.f64s(&format!("learner.evaluation.{i}.returns"))?.to_vec();
-            o.evaluations.push(EvaluationReport {
-                request: r.u64(&format!("learner.evaluation.{i}.request"))?,
-                policy_version: r.u64(&format!("learner.evaluation.{i}.policy_version"))?,
-                env_steps: r.u64(&format!("learner.evaluation.{i}.env_steps"))?,
-                lengths: evaluation_lengths(r, i, returns.len())?,
-                returns,
-                q_probe,
-                wall_s: if r.has(&wall) {
-                    Some(r.f64(&wall)?)
-                } else {
-                    None
-                },
-                probe_states: None,
-            });
+            o.evaluations.push(read_evaluation(r, i)?);
         }
         // An early stop holds only while the threshold does (a resume may raise it).
         o.stopped_early = self
@@ -230,6 +206,36 @@ impl Learner<'_> {
             self.checkpoint(on_event);
         }
     }
+}
+
+/// Evaluation `i` of the checkpoint.
+fn read_evaluation(r: &StateReader, i: u64) -> Result<EvaluationReport, CheckpointLoadError> {
+    // Checkpoints from before the probe and the evaluation times have neither.
+    let probe = format!("learner.evaluation.{i}.q_probe");
+    let q_probe =
+        if r.has(&probe) {
+            Some(QProbe::from_f64s(r.f64s(&probe)?).ok_or_else(|| {
+                CheckpointLoadError::Malformed(format!("{probe} is not 6 values"))
+            })?)
+        } else {
+            None
+        };
+    let wall = format!("learner.evaluation.{i}.wall_s");
+    let returns = r.f64s(&format!("learner.evaluation.{i}.returns"))?.to_vec();
+    Ok(EvaluationReport {
+        request: r.u64(&format!("learner.evaluation.{i}.request"))?,
+        policy_version: r.u64(&format!("learner.evaluation.{i}.policy_version"))?,
+        env_steps: r.u64(&format!("learner.evaluation.{i}.env_steps"))?,
+        lengths: evaluation_lengths(r, i, returns.len())?,
+        returns,
+        q_probe,
+        wall_s: if r.has(&wall) {
+            Some(r.f64(&wall)?)
+        } else {
+            None
+        },
+        probe_states: None,
+    })
 }
 
 /// Evaluation `i`'s episode lengths (u32, little-endian), one per return; none in checkpoints
