@@ -188,9 +188,8 @@ impl Td7 {
             });
         }
         let (h, zs) = (config.hidden_dim, config.zs_dim);
-        let stream =
-            |i| ChaCha8Rng::seed_from_u64(derive_seed(config.seed, &[AGENT_SEED_STREAM, i]));
-        let mut init_rng = stream(0);
+        let seed = |i| derive_seed(config.seed, &[AGENT_SEED_STREAM, i]);
+        let mut init_rng = ChaCha8Rng::seed_from_u64(seed(0));
         let kind = compute_kind(config.precision);
         let encoder_vs = nn::VarStore::new(device);
         let encoder = SaleEncoder::new(&encoder_vs.root(), obs_dim, act_dim, h, zs, &mut init_rng)
@@ -209,22 +208,10 @@ impl Td7 {
             &mut init_rng,
         )
         .compute_in(kind);
-        let encoder_opt = Adam::new(encoder.params(), config.encoder_lr);
-        let actor_opt = Adam::new(actor.params(), config.actor_lr);
-        let critic_opt = Adam::new(critic.params(), config.critic_lr);
-        let lap_seed = derive_seed(config.seed, &[AGENT_SEED_STREAM, 2]);
         // TD7.py starts with checkpoint copies of the initial actor and encoder.
-        let checkpoints = config.use_checkpoints.then(|| Checkpoints {
-            max_episodes_after_switch: config.checkpoint_max_episodes,
-            switch_at: config.checkpoint_switch_updates,
-            reset_weight: config.checkpoint_reset_weight,
-            eps_since_update: 0,
-            timesteps_since_update: 0,
-            max_eps_before_update: 1,
-            min_return: 1e8,
-            best_min_return: -1e8,
-            weights: td7_policy_weights(&encoder, &actor),
-        });
+        let checkpoints = config
+            .use_checkpoints
+            .then(|| Checkpoints::new(config, td7_policy_weights(&encoder, &actor)));
         Ok(Td7 {
             device,
             obs_dim,
@@ -243,23 +230,23 @@ impl Td7 {
             compute: kind,
             fixed_encoder: encoder.detached_copy(),
             fixed_encoder_target: encoder.detached_copy(),
+            encoder_opt: Adam::new(encoder.params(), config.encoder_lr),
             encoder,
-            encoder_opt,
             actor_target: actor.detached_copy(),
+            actor_opt: Adam::new(actor.params(), config.actor_lr),
             actor,
-            actor_opt,
             critic_params: critic.params(),
             critic_target: critic.detached_copy(),
+            critic_opt: Adam::new(critic.params(), config.critic_lr),
             critic,
-            critic_opt,
             _encoder_vs: encoder_vs,
             _actor_vs: actor_vs,
             _critic_vs: critic_vs,
-            lap: LapSampler::new(config.lap_alpha, config.lap_min_priority, lap_seed),
+            lap: LapSampler::new(config.lap_alpha, config.lap_min_priority, seed(2)),
             replay_capacity: config.replay_capacity,
             value_clip: ValueClip::default(),
             batch: Batch::new(obs_dim, act_dim, config.batch_size, device),
-            noise_rng: stream(1),
+            noise_rng: ChaCha8Rng::seed_from_u64(seed(1)),
             noise_buf: vec![0.0; config.batch_size * act_dim],
             last_noise: None,
             training_steps: 0,

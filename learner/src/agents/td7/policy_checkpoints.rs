@@ -1,5 +1,7 @@
 //! TD7's policy checkpoints: the assessment state that picks the policy evaluations use.
 
+use sqt_common::RunConfig;
+
 /// TD7's policy checkpoints (docs/algorithms.md#policy-checkpoints). The current policy collects data
 /// and is frozen while it is assessed; a candidate that survives its assessment episodes with
 /// a minimum return at least the best one so far becomes the checkpoint, which is the policy
@@ -23,6 +25,31 @@ pub(super) struct Checkpoints {
 }
 
 impl Checkpoints {
+    /// TD7.py's start: short assessments, no best minimum yet, and a checkpoint copy of the
+    /// initial policy (`weights`).
+    pub(super) fn new(config: &RunConfig, weights: Vec<f32>) -> Checkpoints {
+        Checkpoints {
+            max_episodes_after_switch: config.checkpoint_max_episodes,
+            switch_at: config.checkpoint_switch_updates,
+            reset_weight: config.checkpoint_reset_weight,
+            eps_since_update: 0,
+            timesteps_since_update: 0,
+            max_eps_before_update: 1,
+            min_return: 1e8,
+            best_min_return: -1e8,
+            weights,
+        }
+    }
+
+    /// The one-time switch to long assessments (inside TD7's `train_and_reset` loop), at
+    /// training step `switch_at`.
+    pub(super) fn switch_if_due(&mut self, training_steps: u64) {
+        if training_steps == self.switch_at {
+            self.best_min_return *= self.reset_weight;
+            self.max_eps_before_update = self.max_episodes_after_switch;
+        }
+    }
+
     /// TD7 `train_and_reset` without the training: the updates owed, and a fresh assessment.
     pub(super) fn reset_assessment(&mut self) -> u64 {
         let owed = self.timesteps_since_update;

@@ -9,7 +9,7 @@ use tch::{Kind, Tensor};
 use super::{td7_policy_weights, Td7};
 use crate::adam::Adam;
 use crate::agents::agent::{host_rows, host_values, Agent, HostSync, TrainStart, UpdateMetrics};
-use crate::agents::sqt::sqt_target;
+use crate::agents::sqt::{sqt_target, SqtTarget};
 use crate::agents::td3_steps::{actor_step, smoothed_target_action, target_noise};
 use crate::omp_pair::run_pair;
 use crate::replay::{lap_huber, ReplayBuffer};
@@ -42,6 +42,36 @@ impl Td7 {
         )
     }
 
+    /// Counts the update starting now and returns the updates done before it; TD7's one-time
+    /// switch to long assessments falls on its update.
+    fn count_update(&mut self) -> u64 {
+        let updates_done = self.training_steps;
+        if let Some(c) = &mut self.checkpoints {
+            c.switch_if_due(updates_done);
+        }
+        self.training_steps += 1;
+        updates_done
+    }
+
+    /// Stage 3, the critic step toward `y` on this update's embeddings (the fixed encoder's);
+    /// returns Q, the detached LAP-Huber loss and each row's largest TD error.
+    fn critic_step(
+        &mut self,
+        fixed_zsa: &Tensor,
+        fixed_zs: &Tensor,
+        y: &Tensor,
+    ) -> (Tensor, Tensor, Tensor) {
+        let b = &self.batch;
+        let q = self
+            .critic
+            .forward(&b.state, &b.action, fixed_zsa, fixed_zs);
+        let td = (&q - y).abs();
+        let critic_loss = lap_huber(&td, self.min_priority);
+        self.critic_opt.backward_step(&critic_loss);
+        let td_max = td.detach().amax(1, false);
+        (q, critic_loss, td_max)
+    }
+
     /// Stage 4, the actor step on z_s = fixed_encoder.f(s) of this update (f32 or already in
     /// the compute format); returns the detached loss.
     pub(super) fn actor_step(&mut self, fixed_zs: &Tensor) -> Tensor {
@@ -54,8 +84,9 @@ impl Td7 {
         })
     }
 
-    /// Stage 5, the hard copies of docs/algorithms.md#td7-copies, in TD7's order (the priority reset and the clip
-    /// refresh follow in [`Agent::train`]).
+    /// Stage 5, every `target_interval` updates: the hard copies of
+    /// docs/algorithms.md#td7-copies in TD7's order, then the max priority's reset and the
+    /// value clip's refresh.
     fn copy_targets(&mut self) {
         hard_update(&self.actor_target.params(), &self.actor.params());
         hard_update(&self.critic_target.params(), &self.critic_params);
@@ -68,6 +99,72 @@ impl Td7 {
         self.critic_target.refresh_compute_copies();
         self.fixed_encoder_target.refresh_compute_copies();
         self.fixed_encoder.refresh_compute_copies();
+        self.lap.reset_max_priority();
+        self.value_clip.refresh();
+    }
+}
+
+/// What an update reads back from the device, fetched in one copy: its metrics, the target's
+/// range (for the value clip) and each row's largest TD error (its new priority).
+struct HostValues {
+    critic_loss: f64,
+    mean_q: f64,
+    encoder_loss: f64,
+    actor_loss: Option<f64>,
+    mean_std: Option<f64>,
+    mean_penalty: Option<f64>,
+    y_min: f64,
+    y_max: f64,
+    td_max: Vec<f32>,
+}
+
+impl HostValues {
+    fn fetch(
+        critic_loss: &Tensor,
+        q: &Tensor,
+        encoder_loss: &Tensor,
+        actor_loss: Option<&Tensor>,
+        target: &SqtTarget,
+        td_max: &Tensor,
+    ) -> HostValues {
+        let mut host = HostSync::default();
+        let at_loss = host.add(critic_loss).start;
+        let at_q = host.add(&q.detach().mean(Kind::Float)).start;
+        let at_encoder = host.add(encoder_loss).start;
+        let at_actor = host.add_opt(actor_loss);
+        let at_std = host.add_opt(target.mean_std.as_ref());
+        let at_penalty = host.add_opt(target.mean_penalty.as_ref());
+        let at_y = host
+            .add(&Tensor::stack(&[target.y.min(), target.y.max()], 0))
+            .start;
+        let at_td = host.add(td_max);
+        let values = host.fetch();
+        let value = |i: usize| f64::from(values[i]);
+        HostValues {
+            critic_loss: value(at_loss),
+            mean_q: value(at_q),
+            encoder_loss: value(at_encoder),
+            actor_loss: at_actor.map(value),
+            mean_std: at_std.map(value),
+            mean_penalty: at_penalty.map(value),
+            y_min: value(at_y),
+            y_max: value(at_y + 1),
+            td_max: values[at_td].to_vec(),
+        }
+    }
+
+    /// The update's metrics: the values fetched, the clip range it used and the max priority.
+    fn metrics(&self, penalty: Penalty, clip: (f64, f64), max_priority: f64) -> UpdateMetrics {
+        UpdateMetrics {
+            critic_loss: self.critic_loss,
+            actor_loss: self.actor_loss,
+            mean_q: self.mean_q,
+            encoder_loss: Some(self.encoder_loss),
+            penalty: (penalty != Penalty::None).then(|| self.mean_penalty.unwrap_or(0.0)),
+            target_std: self.mean_std,
+            clip_bounds: Some(clip),
+            max_priority: Some(max_priority),
+        }
     }
 }
 
@@ -114,19 +211,8 @@ fn sale_step(
 impl Agent for Td7 {
     fn train(&mut self, replay: &mut ReplayBuffer) -> UpdateMetrics {
         ensure_intra_threads(self.intra_threads);
-        if let Some(c) = self
-            .checkpoints
-            .as_mut()
-            .filter(|c| self.training_steps == c.switch_at)
-        {
-            // The one-time switch to long assessments (inside TD7's `train_and_reset` loop).
-            c.best_min_return *= c.reset_weight;
-            c.max_eps_before_update = c.max_episodes_after_switch;
-        }
+        let updates_done = self.count_update();
         self.lap.sample(replay, &mut self.batch);
-        let updates_done = self.training_steps;
-        self.training_steps += 1;
-        let mut host = HostSync::default();
 
         // ---- Encoder, and the critic's target and embeddings ----
         // Neither reads what the other computes (the encoder step changes only the encoder,
@@ -135,11 +221,8 @@ impl Agent for Td7 {
         let noise = self.target_noise();
         let clip = self.value_clip.bounds();
         let b = &self.batch;
-        let (state, action, next_state) = (
-            b.state.shallow_clone(),
-            b.action.shallow_clone(),
-            b.next_state.shallow_clone(),
-        );
+        let [state, action, next_state] =
+            [&b.state, &b.action, &b.next_state].map(Tensor::shallow_clone);
         let (encoder, encoder_opt) = (&mut self.encoder, &mut self.encoder_opt);
         let mut sale = move || sale_step(encoder, encoder_opt, &state, &action, &next_state);
         let k = self.compute;
@@ -176,16 +259,8 @@ impl Agent for Td7 {
         };
         self.last_noise = Some(noise);
 
-        // ---- Critic ----
-        let q = self
-            .critic
-            .forward(&b.state, &b.action, &fixed_zsa, &fixed_zs);
-        let td = (&q - &target.y).abs();
-        let critic_loss = lap_huber(&td, self.min_priority);
-        self.critic_opt.backward_step(&critic_loss);
-
-        // ---- Priorities (written after the host copy below) ----
-        let td_max = td.detach().amax(1, false);
+        // ---- Critic, and the priorities (written after the host copy below) ----
+        let (q, critic_loss, td_max) = self.critic_step(&fixed_zsa, &fixed_zs, &target.y);
 
         // ---- Actor ----
         let actor_loss = self
@@ -194,40 +269,23 @@ impl Agent for Td7 {
             .then(|| self.actor_step(&fixed_zs));
 
         // ---- One host copy of everything the host needs ----
-        let at_loss = host.add(&critic_loss).start;
-        let at_q = host.add(&q.detach().mean(Kind::Float)).start;
-        let at_encoder = host.add(&encoder_loss).start;
-        let at_actor = host.add_opt(actor_loss.as_ref());
-        let at_std = host.add_opt(target.mean_std.as_ref());
-        let at_penalty = host.add_opt(target.mean_penalty.as_ref());
-        let at_y = host
-            .add(&Tensor::stack(&[target.y.min(), target.y.max()], 0))
-            .start;
-        let at_td = host.add(&td_max);
-        let values = host.fetch();
-        let value = |i: usize| f64::from(values[i]);
+        let host = HostValues::fetch(
+            &critic_loss,
+            &q,
+            &encoder_loss,
+            actor_loss.as_ref(),
+            &target,
+            &td_max,
+        );
         self.lap
-            .update_priorities(self.batch.indices(), &values[at_td]);
-        self.value_clip.observe(value(at_y), value(at_y + 1));
+            .update_priorities(self.batch.indices(), &host.td_max);
+        self.value_clip.observe(host.y_min, host.y_max);
 
         // ---- Targets ----
         if self.training_steps.is_multiple_of(self.target_interval) {
             self.copy_targets();
-            self.lap.reset_max_priority();
-            self.value_clip.refresh();
         }
-
-        let penalty = (self.rule.penalty != Penalty::None).then(|| at_penalty.map_or(0.0, value));
-        UpdateMetrics {
-            critic_loss: value(at_loss),
-            actor_loss: at_actor.map(value),
-            mean_q: value(at_q),
-            encoder_loss: Some(value(at_encoder)),
-            penalty,
-            target_std: at_std.map(value),
-            clip_bounds: Some(clip),
-            max_priority: Some(self.lap.max_priority()),
-        }
+        host.metrics(self.rule.penalty, clip, self.lap.max_priority())
     }
 
     fn policy_layout(&self) -> PolicyLayout {
