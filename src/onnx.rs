@@ -91,56 +91,13 @@ pub fn policy_model(
     let mut graph = Graph::default();
     let layers = net.linear_layers();
     let pre_tanh = match layout {
-        PolicyLayout::Mlp { hidden, .. } => {
-            let mut x = INPUT.to_owned();
-            for (i, layer) in layers.iter().enumerate() {
-                x = graph.linear(&format!("actor.l{i}"), &x, layer);
-                if i + 1 < layers.len() {
-                    x = graph.activation(*hidden, &format!("actor.act{i}"), &x);
-                }
-            }
-            x
-        }
-        PolicyLayout::Td7 { .. } => {
-            let [f0, f1, f2, a0, a1, a2, a3] = &layers[..] else {
-                unreachable!("PolicyLayout::Td7 has seven linear layers")
-            };
-            // The fixed encoder's f: z_s = AvgL1Norm(L(ELU(L(ELU(L(s)))))).
-            let x = graph.linear("f.l0", INPUT, f0);
-            let x = graph.elu("f.elu0", &x);
-            let x = graph.linear("f.l1", &x, f1);
-            let x = graph.elu("f.elu1", &x);
-            let x = graph.linear("f.l2", &x, f2);
-            let zs = graph.avg_l1_norm("zs", &x);
-            // The actor: [AvgL1Norm(L(s)), z_s] → L ReLU → L ReLU → L.
-            let x = graph.linear("actor.l0", INPUT, a0);
-            let x = graph.avg_l1_norm("actor.norm0", &x);
-            let x = graph.node(
-                "Concat",
-                "actor.cat",
-                &[&x, &zs],
-                vec![int_attribute("axis", 1)],
-            );
-            let x = graph.linear("actor.l1", &x, a1);
-            let x = graph.node("Relu", "actor.relu1", &[&x], vec![]);
-            let x = graph.linear("actor.l2", &x, a2);
-            let x = graph.node("Relu", "actor.relu2", &[&x], vec![]);
-            graph.linear("actor.l3", &x, a3)
-        }
+        PolicyLayout::Mlp { hidden, .. } => graph.mlp_actor(*hidden, &layers),
+        PolicyLayout::Td7 { .. } => graph.td7_actor(&layers),
     };
     let normalized = graph.node("Tanh", "actor.tanh", &[&pre_tanh], vec![]);
     graph.output_in_task_units(&normalized, spec);
 
-    let mut body = Message::new();
-    body.string(GRAPH_NAME, "sqt_policy");
-    for node in &graph.nodes {
-        body.message(GRAPH_NODE, node);
-    }
-    for tensor in &graph.initializers {
-        body.message(GRAPH_INITIALIZER, tensor);
-    }
-    body.message(GRAPH_INPUT, &value_info(INPUT, layout.obs_dim()))
-        .message(GRAPH_OUTPUT, &value_info(OUTPUT, act_dim));
+    let body = graph.into_message(layout.obs_dim(), act_dim);
 
     let mut opset = Message::new();
     opset.varint(OPSET_ID_VERSION, OPSET_VERSION);
@@ -176,6 +133,61 @@ struct Graph {
 }
 
 impl Graph {
+    /// The MLP actor's layers, `hidden` between them; returns the pre-tanh output.
+    fn mlp_actor(&mut self, hidden: Activation, layers: &[Linear<'_>]) -> String {
+        let mut x = INPUT.to_owned();
+        for (i, layer) in layers.iter().enumerate() {
+            x = self.linear(&format!("actor.l{i}"), &x, layer);
+            if i + 1 < layers.len() {
+                x = self.activation(hidden, &format!("actor.act{i}"), &x);
+            }
+        }
+        x
+    }
+
+    /// TD7's actor on the fixed encoder's z_s; returns the pre-tanh output.
+    fn td7_actor(&mut self, layers: &[Linear<'_>]) -> String {
+        let [f0, f1, f2, a0, a1, a2, a3] = &layers[..] else {
+            unreachable!("PolicyLayout::Td7 has seven linear layers")
+        };
+        // The fixed encoder's f: z_s = AvgL1Norm(L(ELU(L(ELU(L(s)))))).
+        let x = self.linear("f.l0", INPUT, f0);
+        let x = self.elu("f.elu0", &x);
+        let x = self.linear("f.l1", &x, f1);
+        let x = self.elu("f.elu1", &x);
+        let x = self.linear("f.l2", &x, f2);
+        let zs = self.avg_l1_norm("zs", &x);
+        // The actor: [AvgL1Norm(L(s)), z_s] → L ReLU → L ReLU → L.
+        let x = self.linear("actor.l0", INPUT, a0);
+        let x = self.avg_l1_norm("actor.norm0", &x);
+        let x = self.node(
+            "Concat",
+            "actor.cat",
+            &[&x, &zs],
+            vec![int_attribute("axis", 1)],
+        );
+        let x = self.linear("actor.l1", &x, a1);
+        let x = self.node("Relu", "actor.relu1", &[&x], vec![]);
+        let x = self.linear("actor.l2", &x, a2);
+        let x = self.node("Relu", "actor.relu2", &[&x], vec![]);
+        self.linear("actor.l3", &x, a3)
+    }
+
+    /// The graph as an ONNX `GraphProto`, `obs_dim` wide in and `act_dim` wide out.
+    fn into_message(self, obs_dim: usize, act_dim: usize) -> Message {
+        let mut body = Message::new();
+        body.string(GRAPH_NAME, "sqt_policy");
+        for node in &self.nodes {
+            body.message(GRAPH_NODE, node);
+        }
+        for tensor in &self.initializers {
+            body.message(GRAPH_INITIALIZER, tensor);
+        }
+        body.message(GRAPH_INPUT, &value_info(INPUT, obs_dim))
+            .message(GRAPH_OUTPUT, &value_info(OUTPUT, act_dim));
+        body
+    }
+
     /// An f32 initializer of shape `dims` (none: a scalar); returns its name.
     fn constant(&mut self, name: &str, dims: &[usize], values: &[f32]) -> String {
         debug_assert_eq!(dims.iter().product::<usize>(), values.len());

@@ -444,49 +444,54 @@ pub(super) fn csv(runs: &[Run], budgets: &[u64], target: Option<f64>) -> String 
         ))
     });
     for run in sorted {
-        let mut cells = vec![
-            csv_field(&run.config.env),
-            run.config.algo.name().to_owned(),
-            csv_field(&run.cell),
-            run.config.seed.to_string(),
-            run.env_steps.to_string(),
-            run.evaluations.len().to_string(),
-        ];
-        cells.extend(measures.iter().map(|m| csv_num(m.of(run))));
-        if let Some(t) = target {
-            let hit = first_reaching(run, t);
-            cells.push(hit.is_some().to_string());
-            cells.push(hit.map_or_else(String::new, |e| e.record.env_steps.to_string()));
-            cells.push(csv_num(hit.and_then(|e| e.record.wall_s)));
-        }
-        for m in [Measure::Best, Measure::Final] {
-            let e = m.evaluation(run);
-            cells.push(csv_num(e.and_then(Evaluation::mean_length)));
-            cells.push(csv_num(e.and_then(Evaluation::return_per_step)));
-        }
-        let p = probe(run);
-        cells.push(csv_num(
-            run.evaluations.last().and_then(|e| e.record.wall_s),
-        ));
-        cells.push(csv_num(
-            p.last.as_ref().and_then(|l| l.record.probe.q_estimate),
-        ));
-        cells.push(csv_num(
-            p.last.as_ref().and_then(|l| l.record.probe.mc_return),
-        ));
-        cells.push(csv_num(p.last.as_ref().and_then(|l| l.record.probe.q_bias)));
-        cells.push(csv_num(
-            p.last.as_ref().and_then(|l| l.record.probe.q_bias_relative),
-        ));
-        cells.push(csv_num(p.mean_q_bias));
-        cells.push(csv_num(p.mean_q_bias_relative));
-        cells.push(
-            p.last
-                .and_then(|l| l.record.probe.probe_states)
-                .map_or_else(String::new, |n| n.to_string()),
-        );
-        cells.push(csv_field(&run.dir.display().to_string()));
-        out += &(cells.join(",") + "\n");
+        out += &(csv_row(run, &measures, target).join(",") + "\n");
     }
     out
+}
+
+/// The CSV cells of one run, in the columns' order.
+fn csv_row(run: &Run, measures: &[Measure], target: Option<f64>) -> Vec<String> {
+    let mut cells = vec![
+        csv_field(&run.config.env),
+        run.config.algo.name().to_owned(),
+        csv_field(&run.cell),
+        run.config.seed.to_string(),
+        run.env_steps.to_string(),
+        run.evaluations.len().to_string(),
+    ];
+    cells.extend(measures.iter().map(|m| csv_num(m.of(run))));
+    if let Some(t) = target {
+        let hit = first_reaching(run, t);
+        cells.push(hit.is_some().to_string());
+        cells.push(hit.map_or_else(String::new, |e| e.record.env_steps.to_string()));
+        cells.push(csv_num(hit.and_then(|e| e.record.wall_s)));
+    }
+    for m in [Measure::Best, Measure::Final] {
+        let e = m.evaluation(run);
+        cells.push(csv_num(e.and_then(Evaluation::mean_length)));
+        cells.push(csv_num(e.and_then(Evaluation::return_per_step)));
+    }
+    let p = probe(run);
+    cells.push(csv_num(
+        run.evaluations.last().and_then(|e| e.record.wall_s),
+    ));
+    cells.push(csv_num(
+        p.last.as_ref().and_then(|l| l.record.probe.q_estimate),
+    ));
+    cells.push(csv_num(
+        p.last.as_ref().and_then(|l| l.record.probe.mc_return),
+    ));
+    cells.push(csv_num(p.last.as_ref().and_then(|l| l.record.probe.q_bias)));
+    cells.push(csv_num(
+        p.last.as_ref().and_then(|l| l.record.probe.q_bias_relative),
+    ));
+    cells.push(csv_num(p.mean_q_bias));
+    cells.push(csv_num(p.mean_q_bias_relative));
+    cells.push(
+        p.last
+            .and_then(|l| l.record.probe.probe_states)
+            .map_or_else(String::new, |n| n.to_string()),
+    );
+    cells.push(csv_field(&run.dir.display().to_string()));
+    cells
 }

@@ -192,54 +192,8 @@ pub(super) fn build_report(
 ) -> Report {
     let measures = measures(budgets);
     let boot = Bootstrap { resamples, seed };
-    // (env, cell) -> runs.
-    let mut cells: BTreeMap<(String, String), Vec<&Run>> = BTreeMap::new();
-    for run in &found.runs {
-        cells
-            .entry((run.config.env.clone(), run.cell.clone()))
-            .or_default()
-            .push(run);
-    }
-    let cell_reports = cells
-        .iter()
-        .map(|((env, cell), runs)| {
-            let mut seeds: Vec<u64> = runs.iter().map(|r| r.config.seed).collect();
-            seeds.sort_unstable();
-            if seeds.windows(2).any(|w| w[0] == w[1]) {
-                notes.push(format!(
-                    "warning: two runs of {env} {cell} have the same seed (seeds {seeds:?})"
-                ));
-            }
-            CellReport {
-                env: env.clone(),
-                cell: cell.clone(),
-                runs: runs.len(),
-                seeds,
-                measures: measures
-                    .iter()
-                    .map(|m| MeasureStat {
-                        measure: m.key(),
-                        stat: Stat::of(&runs.iter().filter_map(|r| m.of(r)).collect::<Vec<_>>()),
-                    })
-                    .collect(),
-                target: target.map(|t| target_stat(runs, t)),
-                q_bias: (metric == Metric::QBias).then(|| q_bias_stat(runs, budgets)),
-                lengths: (metric != Metric::QBias).then(|| length_stat(runs)),
-            }
-        })
-        .collect();
-
-    let envs: BTreeSet<&str> = found.runs.iter().map(|r| r.config.env.as_str()).collect();
-    let normalisation: Vec<TaskReference> = references
-        .iter()
-        .filter(|r| envs.contains(r.env.as_str()))
-        .cloned()
-        .collect();
-    let not_normalised: Vec<String> = envs
-        .iter()
-        .filter(|e| !references.iter().any(|r| r.env == **e))
-        .map(|e| e.to_string())
-        .collect();
+    let cell_reports = cell_reports(found, &measures, budgets, target, metric, &mut notes);
+    let (normalisation, not_normalised) = normalisation(found, references);
     let (iqm, pairs) = if metric == Metric::Return {
         (
             iqm_rows(&found.runs, &normalisation, &measures, boot),
@@ -267,6 +221,71 @@ pub(super) fn build_report(
         iqm,
         probability_of_improvement: pairs,
     }
+}
+
+/// Each (env, cell)'s statistics over its runs; a warning in `notes` for two runs of a cell
+/// with the same seed.
+fn cell_reports(
+    found: &Found,
+    measures: &[Measure],
+    budgets: &[u64],
+    target: Option<f64>,
+    metric: Metric,
+    notes: &mut Vec<String>,
+) -> Vec<CellReport> {
+    // (env, cell) -> runs.
+    let mut cells: BTreeMap<(String, String), Vec<&Run>> = BTreeMap::new();
+    for run in &found.runs {
+        cells
+            .entry((run.config.env.clone(), run.cell.clone()))
+            .or_default()
+            .push(run);
+    }
+    cells
+        .iter()
+        .map(|((env, cell), runs)| {
+            let mut seeds: Vec<u64> = runs.iter().map(|r| r.config.seed).collect();
+            seeds.sort_unstable();
+            if seeds.windows(2).any(|w| w[0] == w[1]) {
+                notes.push(format!(
+                    "warning: two runs of {env} {cell} have the same seed (seeds {seeds:?})"
+                ));
+            }
+            CellReport {
+                env: env.clone(),
+                cell: cell.clone(),
+                runs: runs.len(),
+                seeds,
+                measures: measures
+                    .iter()
+                    .map(|m| MeasureStat {
+                        measure: m.key(),
+                        stat: Stat::of(&runs.iter().filter_map(|r| m.of(r)).collect::<Vec<_>>()),
+                    })
+                    .collect(),
+                target: target.map(|t| target_stat(runs, t)),
+                q_bias: (metric == Metric::QBias).then(|| q_bias_stat(runs, budgets)),
+                lengths: (metric != Metric::QBias).then(|| length_stat(runs)),
+            }
+        })
+        .collect()
+}
+
+/// The references of the envs found, and the envs without one (their scores are not
+/// normalised).
+fn normalisation(found: &Found, references: &[TaskReference]) -> (Vec<TaskReference>, Vec<String>) {
+    let envs: BTreeSet<&str> = found.runs.iter().map(|r| r.config.env.as_str()).collect();
+    let normalisation: Vec<TaskReference> = references
+        .iter()
+        .filter(|r| envs.contains(r.env.as_str()))
+        .cloned()
+        .collect();
+    let not_normalised: Vec<String> = envs
+        .iter()
+        .filter(|e| !references.iter().any(|r| r.env == **e))
+        .map(|e| e.to_string())
+        .collect();
+    (normalisation, not_normalised)
 }
 
 /// Per cell label: the IQM of its runs' normalised scores pooled over the envs that have
