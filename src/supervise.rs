@@ -91,6 +91,59 @@ impl Children {
             let _ = child.wait();
         }
     }
+
+    /// Looks at every actor: one that failed is restarted while it has restarts left and the
+    /// run is not `stopping`. Returns how many still run.
+    fn tend_actors(&mut self, config: &RunConfig, stopping: bool) -> Result<usize> {
+        let mut running = 0;
+        for id in 0..config.actors {
+            let Some(child) = self.actors[id].as_mut() else {
+                continue;
+            };
+            let Some(status) = child.try_wait()? else {
+                running += 1;
+                continue;
+            };
+            self.actors[id] = None;
+            if status.success() {
+                // Stopped by the learner: the run is ending.
+                continue;
+            }
+            if stopping {
+                // Stopping: a failing actor is not restarted.
+                continue;
+            }
+            if self.restarts[id] < config.max_actor_restarts {
+                self.restarts[id] += 1;
+                eprintln!(
+                "sqt train: actor {id} exited with {status}; restarting it (restart {} of at most {})",
+                self.restarts[id], config.max_actor_restarts
+            );
+                self.spawn_actor(id)?;
+                running += 1;
+            } else {
+                eprintln!(
+                "sqt train: actor {id} exited with {status} and has used its {} restarts (max_actor_restarts); the run goes on without it",
+                config.max_actor_restarts
+            );
+            }
+        }
+        Ok(running)
+    }
+
+    /// Gives the actors [`ACTOR_GRACE`] to exit, then kills those still running.
+    fn await_actors(&mut self) {
+        let deadline = Instant::now() + ACTOR_GRACE;
+        for child in self.actors.iter_mut().flatten() {
+            while matches!(child.try_wait(), Ok(None)) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+            }
+            let _ = child.wait();
+        }
+    }
 }
 
 /// Runs a multi-process training run on `run` (its `config.toml` already written), from
@@ -221,39 +274,7 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
             stop_deadline =
                 Some(Instant::now() + Duration::from_secs_f64(config.peer_timeout_s) + TERM_GRACE);
         }
-        let mut running = 0;
-        for id in 0..config.actors {
-            let Some(child) = children.actors[id].as_mut() else {
-                continue;
-            };
-            let Some(status) = child.try_wait()? else {
-                running += 1;
-                continue;
-            };
-            children.actors[id] = None;
-            if status.success() {
-                // Stopped by the learner: the run is ending.
-                continue;
-            }
-            if stop_deadline.is_some() {
-                // Stopping: a failing actor is not restarted.
-                continue;
-            }
-            if children.restarts[id] < config.max_actor_restarts {
-                children.restarts[id] += 1;
-                eprintln!(
-                    "sqt train: actor {id} exited with {status}; restarting it (restart {} of at most {})",
-                    children.restarts[id], config.max_actor_restarts
-                );
-                children.spawn_actor(id)?;
-                running += 1;
-            } else {
-                eprintln!(
-                    "sqt train: actor {id} exited with {status} and has used its {} restarts (max_actor_restarts); the run goes on without it",
-                    config.max_actor_restarts
-                );
-            }
-        }
+        let running = children.tend_actors(config, stop_deadline.is_some())?;
         // While stopping, the actors leave on the learner's Stop before the learner is done.
         if running == 0 && children.actors.iter().all(Option::is_none) && stop_deadline.is_none() {
             if let Some(status) = children.learner.try_wait()? {
@@ -268,16 +289,7 @@ fn watch(children: &mut Children, config: &RunConfig) -> Result<ExitStatus> {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let deadline = Instant::now() + ACTOR_GRACE;
-    for child in children.actors.iter_mut().flatten() {
-        while matches!(child.try_wait(), Ok(None)) && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        if matches!(child.try_wait(), Ok(None)) {
-            let _ = child.kill();
-        }
-        let _ = child.wait();
-    }
+    children.await_actors();
     Ok(status)
 }
 

@@ -173,20 +173,7 @@ impl RunDir {
             Some(dir) if dir.exists() => (Some(lock(dir)?), Some(Survey::of(dir)?)),
             _ => (None, None),
         };
-        let saved = match survey.as_ref().and_then(|s| s.config.as_ref()) {
-            Some(Ok(config)) => Some(config.clone()),
-            Some(Err(e)) if !request.force => bail!(
-                "{} holds a run, but its {CONFIG_FILE} cannot be read (fix the file, or pass --force to start the run over): {e}",
-                survey.as_ref().expect("a survey").dir.display()
-            ),
-            _ => None,
-        };
-        // The config the run was trained with: its checkpoint's, else its config.toml.
-        let run_config: Option<RunConfig> = survey
-            .as_ref()
-            .and_then(Survey::checkpoint_config)
-            .or(saved.as_ref())
-            .cloned();
+        let (saved, run_config) = saved_configs(survey.as_ref(), request.force)?;
         let mut config = match (request.config, &saved) {
             (Some(path), _) => RunConfig::from_toml_file(path)?,
             (None, Some(saved)) => saved.clone(),
@@ -256,6 +243,27 @@ impl RunDir {
     pub fn save_checkpoint(&self, payload: &[u8]) -> Result<PathBuf> {
         Ok(write_checkpoint(&self.path, payload)?)
     }
+}
+
+/// The run's saved config (its `config.toml`; one that cannot be read is refused unless
+/// `force`) and the config it was trained with (its checkpoint's, else its `config.toml`).
+fn saved_configs(
+    survey: Option<&Survey>,
+    force: bool,
+) -> Result<(Option<RunConfig>, Option<RunConfig>)> {
+    let saved = match survey.and_then(|s| s.config.as_ref()) {
+        Some(Ok(config)) => Some(config.clone()),
+        Some(Err(e)) if !force => bail!(
+            "{} holds a run, but its {CONFIG_FILE} cannot be read (fix the file, or pass --force to start the run over): {e}",
+            survey.expect("a survey").dir.display()
+        ),
+        _ => None,
+    };
+    let run_config = survey
+        .and_then(Survey::checkpoint_config)
+        .or(saved.as_ref())
+        .cloned();
+    Ok((saved, run_config))
 }
 
 impl PreparedRun {
