@@ -88,6 +88,12 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         recorder.finish()?;
         eprintln!("recorded {episodes} episodes into {}", file.display());
     }
+    print_report(&report, episodes);
+    Ok(())
+}
+
+/// The JSON line `sqt eval` prints.
+fn print_report(report: &EvaluationReport, episodes: u32) {
     println!(
         "{}",
         json!({
@@ -101,7 +107,6 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
             "mean_length": report.mean_length(),
         })
     );
-    Ok(())
 }
 
 /// `--trace FILE`: one JSON line per env step of the evaluation, `{"episode", "step" (its
