@@ -93,6 +93,57 @@ pub struct ZenohActor {
     sent_batches: u64,
 }
 
+/// A join: the nonce and this build's sqt version, sealed under the run key.
+fn join_frame(endpoint: &ZenohActorEndpoint, nonce: &[u8; 16]) -> Vec<u8> {
+    let head = FrameHead {
+        kind: FrameKind::Join,
+        sender: endpoint.actor_id,
+        incarnation: endpoint.incarnation,
+        counter: 0,
+    };
+    let mut w = FrameWriter::new(head, 16 + SQT_VERSION.len());
+    w.bytes(nonce).bytes(SQT_VERSION.as_bytes());
+    w.seal(&endpoint.key)
+}
+
+/// What the learner's welcome says.
+struct Welcome {
+    head: FrameHead,
+    /// The incarnation the learner gave this actor.
+    incarnation: u64,
+    num_actors: usize,
+    /// The run's `config.toml`.
+    config_text: String,
+}
+
+/// The learner's answer to the join with `nonce` of actor `id`, checked: its code, its sender
+/// and the nonce it echoes.
+fn read_welcome(
+    key: &RunKey,
+    welcome: &[u8],
+    nonce: &[u8; 16],
+    id: u32,
+) -> Result<Welcome, RemoteOpenError> {
+    let refused = |reason: String| RemoteOpenError::Refused {
+        actor_id: id,
+        reason,
+    };
+    let (head, mut body) = FrameReader::open(key, welcome)
+        .map_err(|e| refused(format!("its welcome does not check: {e}")))?;
+    let echoed: [u8; 16] = body.array().map_err(|e| refused(e.to_string()))?;
+    if head.kind != FrameKind::Welcome || head.sender != LEARNER || echoed != *nonce {
+        return Err(refused("its welcome answers another join".into()));
+    }
+    let incarnation = body.u64().map_err(|e| refused(e.to_string()))?;
+    let num_actors = body.u32().map_err(|e| refused(e.to_string()))? as usize;
+    Ok(Welcome {
+        head,
+        incarnation,
+        num_actors,
+        config_text: String::from_utf8_lossy(body.rest()).into_owned(),
+    })
+}
+
 impl ZenohActor {
     /// Connects to the learner and joins its run as actor `endpoint.actor_id`, retrying until
     /// the learner answers or `peer_timeout` has passed.
@@ -135,17 +186,7 @@ impl ZenohActor {
             .declare_token(keys.actor_alive(id, &nonce))
             .wait()
             .map_err(|e| declare_error("actor liveliness token", e))?;
-        let join = {
-            let head = FrameHead {
-                kind: FrameKind::Join,
-                sender: id,
-                incarnation: endpoint.incarnation,
-                counter: 0,
-            };
-            let mut w = FrameWriter::new(head, 16 + SQT_VERSION.len());
-            w.bytes(&nonce).bytes(SQT_VERSION.as_bytes());
-            w.seal(&endpoint.key)
-        };
+        let join = join_frame(&endpoint, &nonce);
         let welcome = loop {
             if let Some(answer) = ask(&session, &join, deadline, id)? {
                 break answer;
@@ -158,29 +199,17 @@ impl ZenohActor {
             }
             std::thread::sleep(Duration::from_millis(100));
         };
-        let refused = |reason: String| RemoteOpenError::Refused {
-            actor_id: id,
-            reason,
-        };
-        let (head, mut body) = FrameReader::open(&endpoint.key, &welcome)
-            .map_err(|e| refused(format!("its welcome does not check: {e}")))?;
-        let echoed: [u8; 16] = body.array().map_err(|e| refused(e.to_string()))?;
-        if head.kind != FrameKind::Welcome || head.sender != LEARNER || echoed != nonce {
-            return Err(refused("its welcome answers another join".into()));
-        }
-        let incarnation = body.u64().map_err(|e| refused(e.to_string()))?;
-        let num_actors = body.u32().map_err(|e| refused(e.to_string()))? as usize;
-        let config_text = String::from_utf8_lossy(body.rest()).into_owned();
+        let welcome = read_welcome(&endpoint.key, &welcome, &nonce, id)?;
         let endpoint = ZenohActorEndpoint {
-            incarnation,
+            incarnation: welcome.incarnation,
             ..endpoint
         };
         Ok(Admission {
             actor: ZenohActor {
                 _session: session,
                 key: endpoint.key.clone(),
-                learner_session: head.incarnation,
-                last_control: head.counter,
+                learner_session: welcome.head.incarnation,
+                last_control: welcome.head.counter,
                 last_policy: 0,
                 endpoint,
                 rows: RowLayout {
@@ -198,9 +227,9 @@ impl ZenohActor {
                 counter: 0,
                 sent_batches: 0,
             },
-            config_text,
-            num_actors,
-            incarnation,
+            config_text: welcome.config_text,
+            num_actors: welcome.num_actors,
+            incarnation: welcome.incarnation,
         })
     }
 
