@@ -175,54 +175,19 @@ impl MujocoLocomotion {
         );
         let torso = model
             .name_to_id(MjtObjBase::mjOBJ_BODY, &task.torso)
-            .ok_or_else(|| {
-                mismatch(format!(
-                    "the model has no body `{}` (the task file's `torso`)",
-                    task.torso
-                ))
-            })?;
+            .ok_or_else(|| mismatch(task.missing_torso()))?;
         task.check_qpos_indices(nq).map_err(mismatch)?;
         if nu == 0 {
             return Err(mismatch(
                 "the model has no actuators, so there is nothing to act on".into(),
             ));
         }
-        let (mut action_low, mut action_high) = (Vec::new(), Vec::new());
-        for (range, &limited) in model
-            .actuator_ctrlrange()
-            .iter()
-            .zip(model.actuator_ctrllimited())
-        {
-            // MuJoCo clamps only limited controls; an unlimited one gets the rapier
-            // backend's default bounds, within which the policy acts.
-            let limited = limited && range[0] < range[1];
-            let [lo, hi] = if limited { *range } else { [-1.0, 1.0] };
-            action_low.push(lo as f32);
-            action_high.push(hi as f32);
-        }
+        let (action_low, action_high) = action_bounds(&model);
         let root_dofs = match model.jnt_type().first() {
             Some(MjtJoint::mjJNT_FREE) => 6,
             _ => 0,
         };
-        let body_terms = nbody - 1;
-        let obs_dim = nq - task.obs_skip_qpos
-            + nv
-            + if task.include_cinert {
-                10 * body_terms
-            } else {
-                0
-            }
-            + if task.include_cvel { 6 * body_terms } else { 0 }
-            + if task.include_qfrc_actuator {
-                nv - root_dofs
-            } else {
-                0
-            }
-            + if task.contact_forces {
-                6 * body_terms
-            } else {
-                0
-            };
+        let obs_dim = obs_dim(&task, nq, nv, nbody - 1, root_dofs);
         let dt = m.opt.timestep * task.frame_skip as f64;
         let spec = EnvSpec {
             name: task.name.clone(),
@@ -421,6 +386,48 @@ fn with_fluid(task: &TaskFile, mut model: MjModel) -> Result<MjModel, TaskFileEr
     opt.density = density;
     opt.viscosity = viscosity;
     Ok(model)
+}
+
+/// The action bounds of `model`'s actuators: a limited control's range, else the rapier
+/// backend's default of [-1, 1], within which the policy acts.
+fn action_bounds(model: &MjModel) -> (Vec<f32>, Vec<f32>) {
+    let (mut low, mut high) = (Vec::new(), Vec::new());
+    for (range, &limited) in model
+        .actuator_ctrlrange()
+        .iter()
+        .zip(model.actuator_ctrllimited())
+    {
+        // MuJoCo clamps only limited controls; an unlimited one gets the rapier
+        // backend's default bounds, within which the policy acts.
+        let limited = limited && range[0] < range[1];
+        let [lo, hi] = if limited { *range } else { [-1.0, 1.0] };
+        low.push(lo as f32);
+        high.push(hi as f32);
+    }
+    (low, high)
+}
+
+/// The observation's width: qpos without its first `obs_skip_qpos`, qvel, and what the task
+/// adds per body term (the bodies but the world) and per actuated DoF.
+fn obs_dim(task: &TaskFile, nq: usize, nv: usize, body_terms: usize, root_dofs: usize) -> usize {
+    nq - task.obs_skip_qpos
+        + nv
+        + if task.include_cinert {
+            10 * body_terms
+        } else {
+            0
+        }
+        + if task.include_cvel { 6 * body_terms } else { 0 }
+        + if task.include_qfrc_actuator {
+            nv - root_dofs
+        } else {
+            0
+        }
+        + if task.contact_forces {
+            6 * body_terms
+        } else {
+            0
+        }
 }
 
 /// The geoms of every body but the world, with the shapes recordings can draw (MuJoCo's

@@ -340,6 +340,14 @@ impl TaskFile {
         )))
     }
 
+    /// What is wrong with a model that has no body named `torso`.
+    pub(crate) fn missing_torso(&self) -> String {
+        format!(
+            "the model has no body `{}` (the task file's `torso`)",
+            self.torso
+        )
+    }
+
     /// Checks the task's qpos indices against a model with `nq` generalized coordinates (the
     /// same for either engine).
     ///

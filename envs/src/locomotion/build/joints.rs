@@ -61,9 +61,27 @@ impl StateIndex {
     }
 }
 
+/// The joints' dynamics, on the settled bodies ([`settle`], then [`set_dynamics`]); returns
+/// the limits to switch per physics step ([`switched_limits`]; none with more than one
+/// substep).
+pub(super) fn prepare(
+    sets: &mut Sets,
+    slots: &[Slot],
+    dof_axes: &[DofAxis],
+    physics: &Physics,
+) -> Vec<Limit> {
+    settle(sets);
+    set_dynamics(sets, slots, dof_axes, physics);
+    if physics.substeps == 1 {
+        switched_limits(sets, slots)
+    } else {
+        Vec::new()
+    }
+}
+
 /// Mass properties from the colliders, then forward kinematics, so that the roots count
 /// their DoFs right.
-pub(super) fn settle(sets: &mut Sets) {
+fn settle(sets: &mut Sets) {
     for (_, rb) in sets.bodies.iter_mut() {
         rb.recompute_mass_properties_from_colliders(&sets.colliders);
     }
@@ -84,12 +102,7 @@ pub(super) fn settle(sets: &mut Sets) {
 
 /// MuJoCo's damping and armature on every scalar DoF, the task's limit softness on every
 /// scalar joint, and no damping on a free root's DoFs.
-pub(super) fn set_dynamics(
-    sets: &mut Sets,
-    slots: &[Slot],
-    dof_axes: &[DofAxis],
-    physics: &Physics,
-) {
+fn set_dynamics(sets: &mut Sets, slots: &[Slot], dof_axes: &[DofAxis], physics: &Physics) {
     // The loader leaves rapier's default angular damping of 0.1 on hinges declared with
     // damping 0 (MuJoCo's is 0); put MuJoCo's values back on every scalar DoF,
     // and the armature (a merged planar root's three DoFs have their own).
@@ -125,7 +138,7 @@ pub(super) fn set_dynamics(
 
 /// The limits of the scalar joints in `slots`, to be switched per physics step (see
 /// [`Limit`]; only right with one substep per physics step).
-pub(super) fn switched_limits(sets: &Sets, slots: &[Slot]) -> Vec<Limit> {
+fn switched_limits(sets: &Sets, slots: &[Slot]) -> Vec<Limit> {
     let mut limits = Vec::new();
     for slot in slots {
         if let Slot::Scalar { joint, coord, .. } = *slot {

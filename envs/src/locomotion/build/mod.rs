@@ -32,7 +32,7 @@ use crate::physics::{Sets, World};
 use actuators::Actuation;
 use integration::Timing;
 use joints::StateIndex;
-use model::RobotFacts;
+use model::{Handles, RobotFacts};
 
 impl Locomotion {
     /// Builds the built-in task `name`, or `None` if there is none of that name.
@@ -78,7 +78,6 @@ impl Locomotion {
         base_dir: &Path,
     ) -> Result<Self, TaskFileError> {
         let mismatch = |message: String| task_mismatch(&task, message);
-
         let Compacted {
             robot,
             model,
@@ -86,20 +85,13 @@ impl Locomotion {
             body_masses,
         } = Compacted::new(&task, xml, base_dir)?;
         let timing = Timing::new(&task, &model).map_err(mismatch)?;
-        let torso_idx = *robot.body_name_to_idx.get(&task.torso).ok_or_else(|| {
-            mismatch(format!(
-                "the model has no body `{}` (the task file's `torso`)",
-                task.torso
-            ))
-        })?;
+        let torso_idx = *robot
+            .body_name_to_idx
+            .get(&task.torso)
+            .ok_or_else(|| mismatch(task.missing_torso()))?;
         let facts = RobotFacts::new(&robot, &model, body_masses.len());
 
-        // Into rapier's sets: the robot as one multibody, then the floor.
-        let mut sets = Sets::new();
-        let handles = model::insert(robot, &mut sets, task.physics.self_collisions);
-        if let Some((friction, margin)) = floor::properties(&task, &model).map_err(mismatch)? {
-            floor::insert(&mut sets, friction, margin);
-        }
+        let (mut sets, handles) = into_sets(robot, &task, &model).map_err(mismatch)?;
 
         // What the env reads of the inserted robot.
         let state = StateIndex::new(&facts.qpos_dofs, &dof_axes, &handles).map_err(mismatch)?;
@@ -118,34 +110,19 @@ impl Locomotion {
         let torso = model::body_handle(&handles, torso_idx)
             .ok_or_else(|| mismatch("torso not inserted".into()))?;
 
-        // The joints' dynamics, on the settled bodies.
-        joints::settle(&mut sets);
-        joints::set_dynamics(&mut sets, &state.slots, &dof_axes, &task.physics);
-        let limits = if task.physics.substeps == 1 {
-            joints::switched_limits(&sets, &state.slots)
-        } else {
-            Vec::new()
-        };
+        let limits = joints::prepare(&mut sets, &state.slots, &dof_axes, &task.physics);
         let fluid = bodies::fluid_bodies(&task, &massive, &sets);
         let driven = bodies::driven(&actuation.motors, &fluid);
         let params = integration::parameters(timing.timestep, &task.physics);
 
         // The checks that need the whole model, then the observation layout.
-        task.check_qpos_indices(state.nq).map_err(mismatch)?;
-        if actuation.motors.is_empty() {
-            return Err(mismatch(format!(
-                "the model {} has no actuators, so there is nothing to act on: add <motor> \
-                 actuators on its hinge joints in an <actuator> section",
-                task.model.display()
-            )));
-        }
+        check_whole_model(&task, state.nq, actuation.motors.len()).map_err(mismatch)?;
         let body_terms = BodyTerms::new(mass_carriers, dof_motors, &sets.multibody_joints);
-        let n_contact_bodies = contact_bodies.len();
         let spec = spec(
             &task,
             &state,
             &body_terms,
-            n_contact_bodies,
+            contact_bodies.len(),
             timing,
             &actuation,
         );
@@ -163,7 +140,7 @@ impl Locomotion {
             fluid,
             torso,
             shown,
-            contact_forces: vec![0.0; 6 * n_contact_bodies],
+            contact_forces: vec![0.0; 6 * contact_bodies.len()],
             contact_bodies,
             body_terms,
             ctrl: vec![0.0; actuation.motors.len()],
@@ -175,6 +152,30 @@ impl Locomotion {
             task,
         })
     }
+}
+
+/// Rapier's sets with the robot as one multibody, then the floor (if the model has one).
+fn into_sets(robot: MjcfRobot, task: &TaskFile, mjcf: &Model) -> Result<(Sets, Handles), String> {
+    let mut sets = Sets::new();
+    let handles = model::insert(robot, &mut sets, task.physics.self_collisions);
+    if let Some((friction, margin)) = floor::properties(task, mjcf)? {
+        floor::insert(&mut sets, friction, margin);
+    }
+    Ok((sets, handles))
+}
+
+/// The checks that need the whole model: the task's qpos indices within its `nq`, and at
+/// least one of its `motors`.
+fn check_whole_model(task: &TaskFile, nq: usize, motors: usize) -> Result<(), String> {
+    task.check_qpos_indices(nq)?;
+    if motors == 0 {
+        return Err(format!(
+            "the model {} has no actuators, so there is nothing to act on: add <motor> \
+             actuators on its hinge joints in an <actuator> section",
+            task.model.display()
+        ));
+    }
+    Ok(())
 }
 
 /// The robot as it goes into rapier, and what compacting it left to know.
