@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use sqt_actor::{run_actor, ActorSettings};
-use sqt_common::{Algo, PhysicsEngine, PolicyNet, RunConfig};
+use sqt_common::{Algo, EnvSpec, PhysicsEngine, PolicyNet, RunConfig};
 use sqt_envs::make_env;
 use sqt_learner::{
     run_learner, Agent, Batch, CheckpointLoadError, Checkpointable, ReplayBuffer, StateReader,
@@ -372,6 +372,31 @@ fn parse_args() -> Result<Args> {
     Ok(args)
 }
 
+/// What the trace's `manifest.json` says of the run: its task and every setting the
+/// reference's side needs to replay it.
+fn manifest(config: &RunConfig, spec: &EnvSpec, start_steps: u64) -> serde_json::Value {
+    serde_json::json!({
+        "algo": config.algo.name(),
+        "seed": config.seed,
+        "env": "Hopper-v5",
+        "obs_dim": spec.obs_dim,
+        "act_dim": spec.act_dim,
+        "max_action": spec.action_high[0],
+        "max_episode_steps": spec.max_episode_steps,
+        "start_steps": start_steps,
+        "steps": config.steps,
+        "batch_size": config.batch_size,
+        "discount": config.discount,
+        "tau": config.tau,
+        "policy_noise": config.policy_noise,
+        "noise_clip": config.noise_clip,
+        "policy_freq": config.policy_freq,
+        "exploration_noise": config.exploration_noise,
+        "hidden_dim": config.hidden_dim,
+        "zs_dim": config.zs_dim,
+    })
+}
+
 fn main() -> Result<()> {
     let args = parse_args()?;
     let mut config = RunConfig {
@@ -394,26 +419,7 @@ fn main() -> Result<()> {
     config.start_steps = Some(start_steps);
     tch::set_num_threads(1);
     std::fs::create_dir_all(&args.out)?;
-    let manifest = serde_json::json!({
-        "algo": config.algo.name(),
-        "seed": config.seed,
-        "env": "Hopper-v5",
-        "obs_dim": spec.obs_dim,
-        "act_dim": spec.act_dim,
-        "max_action": spec.action_high[0],
-        "max_episode_steps": spec.max_episode_steps,
-        "start_steps": start_steps,
-        "steps": config.steps,
-        "batch_size": config.batch_size,
-        "discount": config.discount,
-        "tau": config.tau,
-        "policy_noise": config.policy_noise,
-        "noise_clip": config.noise_clip,
-        "policy_freq": config.policy_freq,
-        "exploration_noise": config.exploration_noise,
-        "hidden_dim": config.hidden_dim,
-        "zs_dim": config.zs_dim,
-    });
+    let manifest = manifest(&config, &spec, start_steps);
     let settings = ActorSettings::from_config(&config, &spec, 0, 0);
     let (mut learner_end, mut actor_ends) = in_process(1);
     let mut actor_end = actor_ends.pop().expect("one actor end");

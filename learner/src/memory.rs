@@ -51,75 +51,27 @@ impl MemoryEstimate {
         let heads = config.critic_heads() as u128;
         let batch = config.batch_size as u128;
         let capacity = config.replay_capacity as u128;
-        // A layer `i → o`: its weight and bias.
-        let layer = |i: u128, o: u128| i.saturating_mul(o).saturating_add(o);
-        let sum = |parts: &[u128]| parts.iter().fold(0u128, |t, p| t.saturating_add(*p));
+        let td7 = config.algo.is_td7();
 
         let row = 2 * s + a + 3;
         let mut replay = capacity.saturating_mul(row).saturating_mul(F32);
         if config.save_replay {
             replay = replay.saturating_mul(2);
         }
-
-        let (networks, widths) = if config.algo.is_td7() {
-            let actor = sum(&[layer(s, h), layer(h + z, h), layer(h, h), layer(h, a)]);
-            let critic_head = sum(&[
-                layer(s + a, h),
-                layer(h + 2 * z, h),
-                layer(h, h),
-                layer(h, 1),
-            ]);
-            let encoder = sum(&[
-                layer(s, h),
-                layer(h, h),
-                layer(h, z),
-                layer(z + a, h),
-                layer(h, h),
-                layer(h, z),
-            ]);
-            // Trained copies get a gradient and Adam's two moments besides. The actor has a
-            // target and a policy checkpoint; the encoder a fixed copy, its target and a
-            // checkpoint; the critic a target.
-            let floats = sum(&[
-                actor.saturating_mul(3 + 3),
-                critic_head.saturating_mul(heads).saturating_mul(2 + 3),
-                encoder.saturating_mul(4 + 3),
-            ]);
+        if td7 {
             // The LAP sum tree: two f64 nodes per leaf, leaves a power of two.
             let leaves = capacity.checked_next_power_of_two().unwrap_or(u128::MAX);
             replay = replay.saturating_add(leaves.saturating_mul(2 * 8));
-            let widths = sum(&[
-                (3 * h + 2 * z).saturating_mul(2),
-                (3 * h).saturating_mul(heads),
-                3 * h + z,
-            ]);
-            (floats.saturating_mul(F32), widths)
+        }
+        let (floats, widths) = if td7 {
+            td7_networks(s, a, h, z, heads)
         } else {
-            let actor = sum(&[layer(s, h), layer(h, h), layer(h, a)]);
-            let critic_head = sum(&[layer(s + a, h), layer(h, h), layer(h, 1)]);
-            let floats =
-                sum(&[actor, critic_head.saturating_mul(heads)]).saturating_mul(TD3_COPIES);
-            let widths = sum(&[(2 * h).saturating_mul(heads), 2 * h]);
-            (floats.saturating_mul(F32), widths)
+            td3_networks(s, a, h, heads)
         };
-        // Each actor holds the policy (TD7: its actor and the encoder's f) and an evaluation
-        // copy in its own memory.
-        let policy = if config.algo.is_td7() {
-            sum(&[
-                layer(s, h),
-                layer(h + z, h),
-                layer(h, h),
-                layer(h, a),
-                layer(s, h),
-                layer(h, h),
-                layer(h, z),
-            ])
-        } else {
-            sum(&[layer(s, h), layer(h, h), layer(h, a)])
-        };
+        // Each actor holds the policy and an evaluation copy in its own memory.
         let actors = config.actors.max(1) as u128;
-        let networks = networks.saturating_add(
-            policy
+        let networks = floats.saturating_mul(F32).saturating_add(
+            policy_floats(td7, s, a, h, z)
                 .saturating_mul(2)
                 .saturating_mul(actors)
                 .saturating_mul(F32),
@@ -169,6 +121,76 @@ impl MemoryEstimate {
         .max_by_key(|s| s.bytes)
         .expect("three shares")
     }
+}
+
+/// A layer `i → o`: its weight and bias.
+fn layer(i: u128, o: u128) -> u128 {
+    i.saturating_mul(o).saturating_add(o)
+}
+
+/// `parts` added up, saturating.
+fn sum(parts: &[u128]) -> u128 {
+    parts.iter().fold(0u128, |t, p| t.saturating_add(*p))
+}
+
+/// The floats of the policy an actor runs: the actor network (TD7: with the encoder's f).
+fn policy_floats(td7: bool, s: u128, a: u128, h: u128, z: u128) -> u128 {
+    if td7 {
+        sum(&[
+            layer(s, h),
+            layer(h + z, h),
+            layer(h, h),
+            layer(h, a),
+            layer(s, h),
+            layer(h, h),
+            layer(h, z),
+        ])
+    } else {
+        sum(&[layer(s, h), layer(h, h), layer(h, a)])
+    }
+}
+
+/// TD7's learner networks: the floats of every copy it keeps, and the widths of one row's
+/// layer outputs in an update.
+fn td7_networks(s: u128, a: u128, h: u128, z: u128, heads: u128) -> (u128, u128) {
+    let actor = sum(&[layer(s, h), layer(h + z, h), layer(h, h), layer(h, a)]);
+    let critic_head = sum(&[
+        layer(s + a, h),
+        layer(h + 2 * z, h),
+        layer(h, h),
+        layer(h, 1),
+    ]);
+    let encoder = sum(&[
+        layer(s, h),
+        layer(h, h),
+        layer(h, z),
+        layer(z + a, h),
+        layer(h, h),
+        layer(h, z),
+    ]);
+    // Trained copies get a gradient and Adam's two moments besides. The actor has a target
+    // and a policy checkpoint; the encoder a fixed copy, its target and a checkpoint; the
+    // critic a target.
+    let floats = sum(&[
+        actor.saturating_mul(3 + 3),
+        critic_head.saturating_mul(heads).saturating_mul(2 + 3),
+        encoder.saturating_mul(4 + 3),
+    ]);
+    let widths = sum(&[
+        (3 * h + 2 * z).saturating_mul(2),
+        (3 * h).saturating_mul(heads),
+        3 * h + z,
+    ]);
+    (floats, widths)
+}
+
+/// The TD3 family's learner networks, as [`td7_networks`].
+fn td3_networks(s: u128, a: u128, h: u128, heads: u128) -> (u128, u128) {
+    let actor = sum(&[layer(s, h), layer(h, h), layer(h, a)]);
+    let critic_head = sum(&[layer(s + a, h), layer(h, h), layer(h, 1)]);
+    let floats = sum(&[actor, critic_head.saturating_mul(heads)]).saturating_mul(TD3_COPIES);
+    let widths = sum(&[(2 * h).saturating_mul(heads), 2 * h]);
+    (floats, widths)
 }
 
 #[cfg(test)]

@@ -174,18 +174,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
         let mut env_action = vec![0.0f32; n * a];
         let mut next_env = 0usize;
         loop {
-            // Commands first: block when out of credits, otherwise just look.
-            let control = if grant.credits == 0 {
-                self.flush()?;
-                let timeout = self.settings.peer_timeout;
-                let control = PeerWait::run(timeout, |slice| self.transport.recv_control(slice));
-                Some(control.map_err(|e| self.transport_err(e))?)
-            } else {
-                self.transport
-                    .try_recv_control()
-                    .map_err(|e| self.transport_err(e))?
-            };
-            if let Some(control) = control {
+            if let Some(control) = self.next_control(&grant)? {
                 match self.obey(control, &mut grant)? {
                     Obeyed::Stopped => return Ok(self.stats.clone()),
                     Obeyed::Continue => continue,
@@ -240,6 +229,21 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                     self.flush()?;
                 }
             }
+        }
+    }
+
+    /// The learner's next command: commands come first, so the actor blocks for one when out
+    /// of credits (having sent what it holds), and otherwise only looks.
+    fn next_control(&mut self, grant: &Grant) -> Result<Option<Control>, ActorError> {
+        if grant.credits == 0 {
+            self.flush()?;
+            let timeout = self.settings.peer_timeout;
+            let control = PeerWait::run(timeout, |slice| self.transport.recv_control(slice));
+            Ok(Some(control.map_err(|e| self.transport_err(e))?))
+        } else {
+            self.transport
+                .try_recv_control()
+                .map_err(|e| self.transport_err(e))
         }
     }
 
