@@ -147,7 +147,7 @@ impl Graph {
 
     /// TD7's actor on the fixed encoder's z_s; returns the pre-tanh output.
     fn td7_actor(&mut self, layers: &[Linear<'_>]) -> String {
-        let [f0, f1, f2, a0, a1, a2, a3] = &layers[..] else {
+        let [f0, f1, f2, a0, a1, a2, a3] = layers else {
             unreachable!("PolicyLayout::Td7 has seven linear layers")
         };
         // The fixed encoder's f: z_s = AvgL1Norm(L(ELU(L(ELU(L(s)))))).

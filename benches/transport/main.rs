@@ -27,23 +27,27 @@
 //! The actor processes are this bench binary re-run with `SQT_TRANSPORT_BENCH_CHILD` set.
 
 use std::cell::UnsafeCell;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use criterion::measurement::WallTime;
 use criterion::{criterion_group, BenchmarkGroup, BenchmarkId, Criterion, Throughput};
 use crossbeam::utils::CachePadded;
-use sqt_common::{BatchHeader, PolicyMessage, RowLayout, RunConfig, TransitionBatch};
+use sqt_common::{BatchHeader, RowLayout, RunConfig, TransitionBatch};
 use sqt_learner::{ReplayBuffer, RowCheck};
 use sqt_transport::ipc::{ActorEndpoint, IpcActor, IpcDomain, IpcLearner, LearnerEndpoint};
 use sqt_transport::remote::{
     RunKey, ZenohActor, ZenohActorEndpoint, ZenohLearner, ZenohLearnerEndpoint, ZenohLink, KEY_FILE,
 };
 use sqt_transport::{in_process, ActorTransport, LearnerTransport, Lent, LentBatch};
+
+use latency::{core_round_trip, policy_latency, time_broadcasts};
+
+mod latency;
 
 const ROWS: RowLayout = RowLayout {
     obs_dim: 11,
@@ -219,21 +223,6 @@ fn child(role: &str) {
     }
 }
 
-/// Prints, for every broadcast `actor` takes, the nanoseconds since the learner stamped it.
-fn time_broadcasts(actor: &mut impl ActorTransport) {
-    let mut out = std::io::stdout().lock();
-    let mut next = 1;
-    while next <= BROADCASTS {
-        let Ok(p) = actor.wait_policy(next, Duration::from_secs(30)) else {
-            break;
-        };
-        let copied = consume(&p.weights);
-        let now = unix_nanos();
-        writeln!(out, "{} {copied}", now.saturating_sub(p.learner_step)).unwrap();
-        next = p.version + 1;
-    }
-}
-
 /// A zenoh bench run in `dir`: its loopback endpoint (in `endpoint.txt`) and run key.
 fn zenoh_run(dir: &Path) -> (String, RunKey) {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -278,13 +267,6 @@ fn zenoh_actor(dir: &Path, id: u32) -> sqt_transport::remote::Admission {
         peer_timeout: Duration::from_secs(30),
     })
     .unwrap()
-}
-
-fn unix_nanos() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64
 }
 
 fn transitions(c: &mut Criterion) {
@@ -500,115 +482,6 @@ fn bare_ring(iters: u64, batch_rows: usize, mut take: impl FnMut(&[f32])) -> Dur
         }
         started.elapsed()
     })
-}
-
-/// Round trips of one cache line between two spinning threads: what a transfer between the
-/// two cores costs right now (on a VM it moves with where the vCPUs are placed).
-fn core_round_trip() {
-    const TRIPS: u64 = 200_000;
-    let line = CachePadded::new(AtomicU64::new(0));
-    let started = std::thread::scope(|s| {
-        s.spawn(|| {
-            for i in 0..TRIPS {
-                while line.load(Ordering::Acquire) != 2 * i + 1 {
-                    std::hint::spin_loop();
-                }
-                line.store(2 * i + 2, Ordering::Release);
-            }
-        });
-        let started = Instant::now();
-        for i in 0..TRIPS {
-            line.store(2 * i + 1, Ordering::Release);
-            while line.load(Ordering::Acquire) != 2 * i + 2 {
-                std::hint::spin_loop();
-            }
-        }
-        started
-    });
-    println!(
-        "transport/core_to_core_round_trip: {:.0} ns",
-        started.elapsed().as_nanos() as f64 / TRIPS as f64
-    );
-}
-
-/// 1 MB policy broadcasts to 4 subscriber processes over iceoryx2 and over zenoh; prints p50
-/// and p99 of each.
-fn policy_latency() {
-    let dir = domain_dir("policy");
-    let domain = IpcDomain::for_run_dir(&dir).unwrap();
-    let learner = IpcLearner::open(LearnerEndpoint {
-        domain: domain.clone(),
-        num_actors: 4,
-        rows: RowLayout {
-            obs_dim: 1,
-            act_dim: 1,
-        },
-        policy_params: POLICY_FLOATS,
-    })
-    .unwrap();
-    broadcasts("iceoryx2", learner, "policy", &dir);
-    domain.remove_all();
-    let _ = std::fs::remove_dir_all(&dir);
-
-    let dir = domain_dir("zenoh-policy");
-    let rows = RowLayout {
-        obs_dim: 1,
-        act_dim: 1,
-    };
-    let learner = zenoh_learner(&dir, 4, rows);
-    broadcasts("zenoh_tcp", learner, "zenoh-policy", &dir);
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// Times [`BROADCASTS`] policies from `learner` to 4 children of `role` in `dir`.
-fn broadcasts(transport: &str, mut learner: impl LearnerTransport, role: &str, dir: &Path) {
-    let weights = std::sync::Arc::new(vec![0.25f32; POLICY_FLOATS]);
-    let publish = |learner: &mut dyn LearnerTransport, version: u64| {
-        learner.publish_policy(PolicyMessage {
-            version,
-            learner_step: unix_nanos(),
-            layout_hash: 0,
-            weights: weights.clone(),
-            eval_weights: None,
-        })
-    };
-    publish(&mut learner, 0);
-    let mut children: Vec<Child> = (0..4)
-        .map(|id| spawn_child(&format!("{role}:{id}:1:{}", dir.display())))
-        .collect();
-    // Let every subscriber connect (and join) and take version 0.
-    let settle = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < settle {
-        let _ = learner.try_recv();
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    for version in 1..=BROADCASTS {
-        publish(&mut learner, version);
-        let next = Instant::now() + Duration::from_millis(20);
-        while Instant::now() < next {
-            let _ = learner.try_recv();
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-    let mut latencies: Vec<u64> = Vec::new();
-    for c in &mut children {
-        let out = c.stdout.take().unwrap();
-        for line in BufReader::new(out).lines().map_while(Result::ok) {
-            if let Some(ns) = line.split_whitespace().next().and_then(|v| v.parse().ok()) {
-                latencies.push(ns);
-            }
-        }
-        let _ = c.wait();
-    }
-    drop(learner);
-    latencies.sort_unstable();
-    let pct = |p: f64| latencies[((latencies.len() - 1) as f64 * p).round() as usize] as f64 / 1e3;
-    println!(
-        "transport/policy_broadcast_1MB_4_subscribers/{transport}: {} deliveries, p50 {:.1} µs, p99 {:.1} µs",
-        latencies.len(),
-        pct(0.5),
-        pct(0.99)
-    );
 }
 
 /// The learner's own work on each batch, without a transport: `RowCheck::check` of a batch
