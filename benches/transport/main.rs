@@ -325,7 +325,35 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
     let _ = std::fs::remove_dir_all(&dir);
 
     // crossbeam: 2 actor threads -> this thread, each iteration batch sent then taken.
-    group.bench_function(id("crossbeam_2_threads"), |b| {
+    from_threads(group, id("crossbeam_2_threads"), batch_rows, &mut take);
+
+    // A bare ring from 1 producer thread: the cost of moving rows between two cores alone.
+    group.bench_function(id("bare_ring_1_producer_thread"), |b| {
+        b.iter_custom(|iters| bare_ring(iters, batch_rows, &mut take))
+    });
+
+    // Unix-domain sockets: 2 processes -> this process, one length-prefixed message per
+    // batch.
+    let dir = domain_dir(&format!("socket-{sink:?}-{batch_rows}"));
+    from_sockets(
+        group,
+        id("unix_socket_copy_2_processes"),
+        batch_rows,
+        &dir,
+        &mut take,
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Benches the in-process transport taking the batches of 2 actor threads, each batch handed
+/// to `take`: each iteration one batch sent, then taken.
+fn from_threads(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    id: BenchmarkId,
+    batch_rows: usize,
+    take: &mut impl FnMut(&[f32]),
+) {
+    group.bench_function(id, |b| {
         b.iter_custom(|iters| {
             let (mut learner, actors) = in_process(2);
             let per_actor = iters.div_ceil(2);
@@ -344,7 +372,7 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
                     if let Some(Lent::Transitions(t)) =
                         learner.recv_lent(Duration::from_secs(10)).unwrap()
                     {
-                        Sink::take(&check, &mut stored, t.rows);
+                        take(t.rows);
                         got += 1;
                     }
                 }
@@ -352,19 +380,17 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
             started.elapsed()
         })
     });
+}
 
-    // A bare ring from 1 producer thread: the cost of moving rows between two cores alone.
-    group.bench_function(id("bare_ring_1_producer_thread"), |b| {
-        b.iter_custom(|iters| {
-            bare_ring(iters, batch_rows, |rows| {
-                Sink::take(&check, &mut stored, rows)
-            })
-        })
-    });
-
-    // Unix-domain sockets: 2 processes -> this process, one length-prefixed message per
-    // batch.
-    let dir = domain_dir(&format!("socket-{sink:?}-{batch_rows}"));
+/// Benches reading the batches of 2 child processes from Unix-domain sockets in `dir`, one
+/// length-prefixed message per batch, each batch handed to `take`.
+fn from_sockets(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    id: BenchmarkId,
+    batch_rows: usize,
+    dir: &Path,
+    take: &mut impl FnMut(&[f32]),
+) {
     let socket = dir.join("transitions.sock");
     let listener = UnixListener::bind(&socket).unwrap();
     let mut children: Vec<Child> = (0..2)
@@ -373,12 +399,12 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
     let mut streams: Vec<UnixStream> = (0..2).map(|_| listener.accept().unwrap().0).collect();
     let mut message = vec![0f32; 2 + batch_rows * ROWS.row_len()];
     let mut turn = 0;
-    group.bench_function(id("unix_socket_copy_2_processes"), |b| {
+    group.bench_function(id, |b| {
         b.iter(|| {
             let stream = &mut streams[turn % 2];
             turn += 1;
             stream.read_exact(as_bytes_mut(&mut message)).unwrap();
-            Sink::take(&check, &mut stored, socket_payload(&message))
+            take(socket_payload(&message))
         })
     });
     drop(streams);
@@ -386,7 +412,6 @@ fn transitions_into(group: &mut BenchmarkGroup<'_, WallTime>, sink: Sink, batch_
         let _ = c.kill();
         let _ = c.wait();
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Benches `learner` taking the batches of 2 child processes of `role` (run in `dir`), each
