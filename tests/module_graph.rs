@@ -5,17 +5,11 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-const CRATES: &[&str] = &[
-    "src",
-    "common/src",
-    "envs/src",
-    "transport/src",
-    "actor/src",
-    "learner/src",
-    "mutate/src",
-];
+use util::source::{is_test_file, rust_files, without_tests, CRATE_SOURCES};
+
+mod util;
 
 /// The modules `lib.rs` declares (`mod x;`, `pub mod x;`, `pub(crate) mod x;`).
 fn top_level_modules(lib: &str) -> BTreeSet<String> {
@@ -29,34 +23,6 @@ fn top_level_modules(lib: &str) -> BTreeSet<String> {
             rest.strip_suffix(';').map(str::to_owned)
         })
         .collect()
-}
-
-/// Every `.rs` file under `dir`.
-fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
-    for entry in fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.is_dir() {
-            rust_files(&path, out);
-        } else if path.extension().is_some_and(|e| e == "rs") {
-            out.push(path);
-        }
-    }
-}
-
-/// Whether a file holds tests only (`tests.rs`, `*_tests.rs`, anything under a `tests/`).
-fn is_test_file(path: &Path) -> bool {
-    let name = path.file_name().unwrap().to_string_lossy();
-    name == "tests.rs"
-        || name.ends_with("_tests.rs")
-        || path.components().any(|c| c.as_os_str() == "tests")
-}
-
-/// `text` up to its `#[cfg(test)]` test module, if any.
-fn without_tests(text: &str) -> &str {
-    match text.find("#[cfg(test)]\nmod tests") {
-        Some(i) => &text[..i],
-        None => text,
-    }
 }
 
 /// The top-level names that `crate::` paths in `code` start with, `use crate::{a, b::c}`
@@ -154,8 +120,7 @@ fn find_cycle(graph: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>>
 fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
     let lib = fs::read_to_string(src.join("lib.rs")).unwrap();
     let modules = top_level_modules(&lib);
-    let mut files = Vec::new();
-    rust_files(src, &mut files);
+    let files = rust_files(src);
     let mut graph: BTreeMap<String, BTreeSet<String>> = modules
         .iter()
         .map(|m| (m.clone(), BTreeSet::new()))
@@ -186,7 +151,7 @@ fn module_graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
 fn no_crate_has_a_module_cycle() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut cycles = Vec::new();
-    for krate in CRATES {
+    for krate in CRATE_SOURCES {
         let graph = module_graph(&root.join(krate));
         // The parse sees the root crate's modules and the edges between them.
         if *krate == "src" {

@@ -10,6 +10,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 pub mod seeds;
+pub mod source;
 
 /// Training flags of the small runs most tests make: narrow networks, small batches, one
 /// libtorch thread (tests run side by side on 2 cores).
