@@ -79,10 +79,10 @@ impl Learner<'_> {
         match m {
             Taken::Batch { before, .. } => {
                 if self.eval_due(before) && self.outcome.env_steps < self.config.steps {
-                    if self.pending_eval.is_none() {
+                    if self.eval_requests.out().is_none() {
                         self.request_evaluation(transport)?;
                     } else {
-                        self.evaluation_owed = true;
+                        self.eval_requests.owe();
                     }
                 }
             }

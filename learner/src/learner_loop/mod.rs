@@ -37,6 +37,7 @@ use crate::core_share::CoreShare;
 use crate::{Agent, ReplayBuffer, RowCheck, TrainStart};
 
 use credits::{ActorCredits, RateLimiter};
+use evaluation::EvalRequests;
 pub use events::{
     Divergence, LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY,
     PROGRESS_PERIOD,
@@ -141,9 +142,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         ),
         start_steps,
         outcome: LearnerOutcome::default(),
-        next_request: 0,
-        pending_eval: None,
-        evaluation_owed: false,
+        eval_requests: EvalRequests::default(),
         schedule,
         train_start,
         episode_limit,
@@ -198,13 +197,8 @@ struct Learner<'a> {
     layout_hash: u64,
     limiter: RateLimiter,
     outcome: LearnerOutcome,
-    next_request: u64,
-    /// The evaluation asked for and not yet reported.
-    pending_eval: Option<Control>,
-    /// An evaluation fell due while `pending_eval` was out (free-running actors can step
-    /// past the next `eval_every` before the evaluating actor reports): it is asked for as
-    /// soon as that one is answered, at the steps reached then.
-    evaluation_owed: bool,
+    /// The evaluations asked for.
+    eval_requests: EvalRequests,
     /// Step-locked or free-running, training per step or in bursts at episode ends.
     schedule: Schedule,
     /// When the agent may start training ([`crate::Agent::train_start`]).

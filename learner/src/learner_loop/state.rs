@@ -2,8 +2,9 @@
 //! (with `save_replay`) the replay; and where a resumed run's actor picks up ([`ResumePoint`]).
 
 use sqt_common::probe::QProbe;
-use sqt_common::{config_changes, Control, EvaluationReport, RunConfig};
+use sqt_common::{config_changes, EvaluationReport, RunConfig};
 
+use super::evaluation::EvalRequests;
 use super::{LagStats, Learner, LearnerEvent, LearnerTime};
 use crate::checkpoint::{CheckpointLoadError, Checkpointable, StateReader, StateWriter};
 
@@ -14,14 +15,6 @@ pub const CONFIG_ENTRY: &str = "learner.config";
 /// The checkpoint entry of the agent's update count, where [`ResumePoint`] reads it without
 /// the agent.
 const UPDATES_ENTRY: &str = "learner.updates";
-
-/// The checkpoint entries of the evaluation asked for and not yet reported when the run
-/// stopped (absent when none was out).
-const PENDING_EVALUATION_REQUEST: &str = "learner.pending_evaluation.request";
-const PENDING_EVALUATION_POLICY: &str = "learner.pending_evaluation.min_policy_version";
-const PENDING_EVALUATION_STEPS: &str = "learner.pending_evaluation.env_steps";
-/// The checkpoint entry of [`super::Learner`]'s `evaluation_owed` (absent when false).
-const EVALUATION_OWED: &str = "learner.evaluation_owed";
 
 /// Where a resumed run's actor picks up: the learner's counts at the checkpoint. The actor
 /// starts episode number `episodes` (a fresh one) with `env_steps` steps already taken.
@@ -71,21 +64,7 @@ impl Learner<'_> {
         w.u64("learner.policy_lag.min", lag.min);
         w.u64("learner.policy_lag.max", lag.max);
         w.u64("learner.policy_lag.sum", lag.sum);
-        w.u64("learner.next_request", self.next_request);
-        // A run stopped while an evaluation was out: the resumed run asks for it again.
-        if let Some(Control::Evaluate {
-            request,
-            min_policy_version,
-            env_steps,
-        }) = self.pending_eval
-        {
-            w.u64(PENDING_EVALUATION_REQUEST, request);
-            w.u64(PENDING_EVALUATION_POLICY, min_policy_version);
-            w.u64(PENDING_EVALUATION_STEPS, env_steps);
-        }
-        if self.evaluation_owed {
-            w.bool(EVALUATION_OWED, true);
-        }
+        self.eval_requests.save(&mut w);
         w.f64s("learner.time_s", &self.clock.totals.to_secs());
         if let Some(from) = self.limiter.train_from {
             w.u64("learner.train_from", from);
@@ -138,17 +117,7 @@ impl Learner<'_> {
             max: r.u64("learner.policy_lag.max")?,
             sum: r.u64("learner.policy_lag.sum")?,
         };
-        self.next_request = r.u64("learner.next_request")?;
-        self.pending_eval = if r.has(PENDING_EVALUATION_REQUEST) {
-            Some(Control::Evaluate {
-                request: r.u64(PENDING_EVALUATION_REQUEST)?,
-                min_policy_version: r.u64(PENDING_EVALUATION_POLICY)?,
-                env_steps: r.u64(PENDING_EVALUATION_STEPS)?,
-            })
-        } else {
-            None
-        };
-        self.evaluation_owed = r.has(EVALUATION_OWED) && r.bool(EVALUATION_OWED)?;
+        self.eval_requests = EvalRequests::load(r)?;
         if r.has("learner.time_s") {
             self.clock.totals = LearnerTime::from_secs(r.f64s("learner.time_s")?).ok_or(
                 CheckpointLoadError::Malformed(
@@ -202,7 +171,7 @@ impl Learner<'_> {
     /// A periodic checkpoint, if one is due: called at episode ends with no evaluation
     /// outstanding.
     pub(super) fn checkpoint_if_due(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
-        if self.agent.updates() >= self.next_checkpoint_at && self.pending_eval.is_none() {
+        if self.agent.updates() >= self.next_checkpoint_at && self.eval_requests.out().is_none() {
             self.checkpoint(on_event);
         }
     }
