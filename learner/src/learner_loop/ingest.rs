@@ -56,7 +56,7 @@ impl Learner<'_> {
                         outstanding: 0,
                     };
                     on_event(&LearnerEvent::Joined { actor_id });
-                    if self.random_phase_ended {
+                    if self.random_phase.has_ended() {
                         transport.send_control(actor_id, Control::EndRandomPhase)?;
                     }
                     if actor_id == EVAL_ACTOR {
@@ -189,12 +189,14 @@ impl Learner<'_> {
                 .end_episode(u64::from(e.length), e.episode_return);
             self.train_burst(transport, owed, on_event)?;
         }
-        // TD7.py: training is allowed from the episode after the one that takes step
-        // index `start_steps` (`t >= timesteps_before_training` at its end, t 0-based),
-        // the same episode end at which the actors leave the random phase. Without
-        // policy checkpoints it trains once per step from the next step on.
-        if self.limiter.train_from.is_none() && self.outcome.env_steps > self.start_steps {
-            self.limiter.train_from = Some(self.outcome.env_steps + 1);
+        // TD7's start of training: the same episode end at which the actors leave the random
+        // phase.
+        let steps = self.outcome.env_steps;
+        if let Some(from) = self
+            .random_phase
+            .train_from_at_episode_end(steps, self.limiter.train_from)
+        {
+            self.limiter.train_from = Some(from);
             // Before the credits of the next episode below: it is the policy's.
             self.end_random_phase_if_due(transport)?;
         }

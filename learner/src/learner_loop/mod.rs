@@ -18,6 +18,7 @@ mod evaluation;
 mod events;
 mod free_loop;
 mod ingest;
+mod random_phase;
 mod schedule;
 mod state;
 mod sync_loop;
@@ -34,7 +35,7 @@ use sqt_transport::LearnerTransport;
 
 use crate::checkpoint::StateReader;
 use crate::core_share::CoreShare;
-use crate::{Agent, ReplayBuffer, RowCheck, TrainStart};
+use crate::{Agent, ReplayBuffer, RowCheck};
 
 use credits::{ActorCredits, RateLimiter};
 use evaluation::EvalRequests;
@@ -42,7 +43,9 @@ pub use events::{
     Divergence, LagStats, LearnerError, LearnerEvent, LearnerOutcome, Progress, METRICS_EVERY,
     PROGRESS_PERIOD,
 };
+use random_phase::RandomPhase;
 use schedule::Schedule;
+use state::RunCheckpoints;
 pub use state::{ResumePoint, CONFIG_ENTRY};
 use timing::PhaseClock;
 pub use timing::{LearnerTime, UpdateCpu};
@@ -121,7 +124,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         act_dim: layout.act_dim(),
     };
     let schedule = Schedule::new(config.sync, agent.trains_at_episode_ends());
-    let train_start = agent.train_start();
+    let random_phase = RandomPhase::new(agent.train_start(), start_steps);
     let mut learner = Learner {
         replay: ReplayBuffer::new(
             rows.obs_dim,
@@ -134,26 +137,21 @@ pub fn run_learner_from<T: LearnerTransport>(
         row_check: RowCheck::new(rows),
         limiter: RateLimiter::new(
             config,
-            // The first update follows the first policy step, as in TD3's main.py (`if t >=
-            // start_timesteps: train` after storing step t): start_steps random rows and one
-            // of the policy's are in the buffer.
-            (train_start == TrainStart::AtStartSteps).then_some(start_steps + 1),
+            random_phase.train_from_at_start(),
             start_steps + transport.num_actors() as u64 * episode_limit,
         ),
-        start_steps,
         outcome: LearnerOutcome::default(),
         eval_requests: EvalRequests::default(),
         schedule,
-        train_start,
+        random_phase,
         episode_limit,
-        next_checkpoint_at: config.checkpoint_every,
+        run_checkpoints: RunCheckpoints::new(config.checkpoint_every),
         resumed: false,
         policy_lag: 0,
         actors: vec![ActorCredits::default(); transport.num_actors()],
         recent_lag: LagStats::default(),
         last_progress: Instant::now(),
         last_heartbeat: Instant::now(),
-        random_phase_ended: false,
         clock: PhaseClock::new(),
         core_share: (!schedule.is_step_locked())
             .then(|| CoreShare::new(i32::try_from(config.torch_threads).unwrap_or(i32::MAX))),
@@ -201,14 +199,12 @@ struct Learner<'a> {
     eval_requests: EvalRequests,
     /// Step-locked or free-running, training per step or in bursts at episode ends.
     schedule: Schedule,
-    /// When the agent may start training ([`crate::Agent::train_start`]).
-    train_start: TrainStart,
-    /// Uniform-random env steps before training.
-    start_steps: u64,
+    /// The uniform-random steps, and when training starts.
+    random_phase: RandomPhase,
     /// Longest episode of the task: the credits of one episode when training in bursts.
     episode_limit: u64,
-    /// Updates at which the next periodic checkpoint is due (taken at the next episode end).
-    next_checkpoint_at: u64,
+    /// When the next periodic checkpoint of the run is due.
+    run_checkpoints: RunCheckpoints,
     /// Started from a checkpoint: the step-0 evaluation is already in `outcome`.
     resumed: bool,
     /// Policy lag of the latest stored batch.
@@ -219,8 +215,6 @@ struct Learner<'a> {
     recent_lag: LagStats,
     last_progress: Instant,
     last_heartbeat: Instant,
-    /// [`Control::EndRandomPhase`] has gone out (and goes to every actor that joins).
-    random_phase_ended: bool,
     /// Where the loop's time goes.
     clock: PhaseClock,
     /// Set when the run must stop at the next safe point.
@@ -240,21 +234,13 @@ impl Learner<'_> {
         Duration::from_secs_f64(self.config.peer_timeout_s)
     }
 
-    /// Ends the run's uniform-random phase once it is over, for every actor: TD3 and DDPG act
-    /// with the policy from step index `start_steps` of the run (`sfujim/TD3`'s
-    /// `t < start_timesteps`), the TD7 algorithms from the end of the first episode past it
-    /// (TD7.py's `allow_train`). The run's steps count, not each actor's: N actors take
-    /// `start_steps` random steps between them, as the reference's one loop does.
+    /// Ends the run's uniform-random phase once it is over ([`RandomPhase`]), for every actor.
     fn end_random_phase_if_due<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
     ) -> Result<(), LearnerError> {
-        let over = match self.train_start {
-            TrainStart::AtStartSteps => self.outcome.env_steps >= self.start_steps,
-            TrainStart::AfterEpisodeEnd => self.limiter.train_from.is_some(),
-        };
-        if over && !self.random_phase_ended {
-            self.random_phase_ended = true;
+        let (steps, train_from) = (self.outcome.env_steps, self.limiter.train_from);
+        if self.random_phase.end_if_over(steps, train_from) {
             // To every actor, joined or not yet seen to join (a resumed run's, whose join is
             // still queued, must have it before its first credit); one that joins later gets
             // it again then.

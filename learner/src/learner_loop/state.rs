@@ -46,6 +46,35 @@ impl ResumePoint {
     }
 }
 
+/// When the run's periodic checkpoints fall due: every `checkpoint_every` updates, each taken
+/// at the first episode end after (with no evaluation out).
+#[derive(Clone, Copy, Debug)]
+pub(super) struct RunCheckpoints {
+    every: u64,
+    /// Updates at which the next one is due.
+    next_at: u64,
+}
+
+impl RunCheckpoints {
+    pub(super) fn new(every: u64) -> Self {
+        RunCheckpoints {
+            every,
+            next_at: every,
+        }
+    }
+
+    /// Whether one is due after `updates` updates.
+    fn due(&self, updates: u64) -> bool {
+        updates >= self.next_at
+    }
+
+    /// One was taken (or resumed from) at `updates`: the next is due at the next multiple of
+    /// `every`.
+    fn taken_at(&mut self, updates: u64) {
+        self.next_at = (updates / self.every + 1) * self.every;
+    }
+}
+
 /// Checkpoint state of the learner loop: counters, the evaluations so far, the agent, and the
 /// replay with `save_replay`. The config goes in too, so a checkpoint refuses another run's.
 impl Learner<'_> {
@@ -130,7 +159,7 @@ impl Learner<'_> {
         } else if r.has("learner.allow_train") && r.bool("learner.allow_train")? {
             // A checkpoint from before `train_from` was saved: TD7 with policy checkpoints
             // had begun its bursts; the start it trained from is no longer known.
-            self.limiter.train_from = Some(self.start_steps);
+            self.limiter.train_from = Some(self.random_phase.start_steps());
         }
         o.evaluations.clear();
         for i in 0..r.u64("learner.evaluations")? {
@@ -145,8 +174,7 @@ impl Learner<'_> {
         if r.has("replay.len") {
             self.replay.load_state(r)?;
         }
-        let every = self.config.checkpoint_every;
-        self.next_checkpoint_at = (self.agent.updates() / every + 1) * every;
+        self.run_checkpoints.taken_at(self.agent.updates());
         self.resumed = true;
         Ok(())
     }
@@ -159,8 +187,7 @@ impl Learner<'_> {
         }
         let payload = self.save_state();
         let updates = self.agent.updates();
-        let every = self.config.checkpoint_every;
-        self.next_checkpoint_at = (updates / every + 1) * every;
+        self.run_checkpoints.taken_at(updates);
         on_event(&LearnerEvent::Checkpoint {
             updates,
             env_steps: self.outcome.env_steps,
@@ -171,7 +198,7 @@ impl Learner<'_> {
     /// A periodic checkpoint, if one is due: called at episode ends with no evaluation
     /// outstanding.
     pub(super) fn checkpoint_if_due(&mut self, on_event: &mut dyn FnMut(&LearnerEvent<'_>)) {
-        if self.agent.updates() >= self.next_checkpoint_at && self.eval_requests.out().is_none() {
+        if self.run_checkpoints.due(self.agent.updates()) && self.eval_requests.out().is_none() {
             self.checkpoint(on_event);
         }
     }
