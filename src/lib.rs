@@ -4,12 +4,9 @@
 //! and map results to exit codes.
 
 pub mod actor_process;
-pub mod bench;
 pub mod cli;
+pub mod commands;
 pub mod dir_lock;
-pub mod env_check;
-pub mod eval;
-pub mod export;
 #[cfg(test)]
 mod fuzz_tests;
 mod host;
@@ -31,6 +28,5 @@ pub mod supervise;
 pub mod sweep;
 pub mod table;
 pub mod tensorboard;
-pub mod train;
 mod unix_time;
 mod write_whole;

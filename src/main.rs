@@ -2,7 +2,8 @@
 //! robots. Thin: parse arguments, run the subcommand, map its result to an exit code.
 
 use clap::Parser;
-use sqt::{bench, cli, env_check, eval, export, plot, sweep, table, train};
+use sqt::cli;
+use sqt::commands::{bench, env_check, eval, export, plot, slurm_task, sweep, table, train};
 
 fn main() {
     let cli = cli::Cli::parse();
@@ -13,7 +14,7 @@ fn main() {
         cli::Command::Table(args) => table::table(&args),
         cli::Command::Export(args) => export::export(&args),
         cli::Command::Sweep(args) => sweep::sweep(&args),
-        cli::Command::SlurmTask(args) => sweep::slurm_task(&args),
+        cli::Command::SlurmTask(args) => slurm_task::slurm_task(&args),
         cli::Command::Bench(cli::BenchCommand::Learner(args)) => bench::bench_learner(&args),
         cli::Command::EnvCheck(args) => env_check::env_check(&args),
     };

@@ -1,15 +1,13 @@
-//! `sqt plot DIR... -o curves.png`: learning curves, one panel per env in a grid, one curve per
-//! cell in each panel (the cells of `sqt table`: algo plus the config fields that differ between
-//! runs of the same env and algo). Each curve is the mean across the cell's runs at each
-//! evaluation step, with a 95 % bootstrap band of that mean (runs resampled with replacement,
-//! [`crate::stats`]); the legend gives the number of runs. `--metric q_bias` plots the
-//! overestimation probe's Q bias instead, skipping evaluations without it; `--metric length`
-//! the mean evaluation episode length, skipping evaluations without lengths.
+//! Learning curves as `sqt plot` draws them: one panel per env in a grid, one curve per cell in
+//! each panel (the cells of `sqt table`: algo plus the config fields that differ between runs of
+//! the same env and algo). Each curve is the mean across the cell's runs at each evaluation step,
+//! with a 95 % bootstrap band of that mean (runs resampled with replacement, [`crate::stats`]); the
+//! legend gives the number of runs. The Q-bias metric skips evaluations without the overestimation
+//! probe, the length metric those without episode lengths.
 //!
-//! A DIR is a run directory or a folder searched recursively for them. Evaluations come from
-//! each run's `summary.json`, or, for a run still going (or killed), from the `/evaluations`
-//! messages of its recordings. Evaluation steps are the nominal ones ([`table::nominal_step`]),
-//! so free-running runs line up.
+//! Evaluations come from each run's `summary.json`, or, for a run still going (or killed),
+//! from the `/evaluations` messages of its recordings. Evaluation steps are the nominal ones
+//! ([`table::nominal_step`]), so free-running runs line up.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -18,7 +16,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use sqt_common::RunConfig;
 
-use crate::cli::{Metric, PlotArgs};
+use crate::cli::Metric;
 use crate::record::{read_topic, recording_paths, EVALUATION_TOPIC};
 use crate::run_dir::SUMMARY_FILE;
 use crate::stats;
@@ -66,7 +64,7 @@ fn run_evaluations(dir: &Path, config: &RunConfig) -> Result<Vec<Evaluation>> {
 }
 
 /// One run's curve: (nominal step, value) in step order.
-type Curve = Vec<(u64, f64)>;
+pub(crate) type Curve = Vec<(u64, f64)>;
 
 /// (step, mean, band low, band high) across runs.
 type Point = (u64, f64, f64, f64);
@@ -105,10 +103,28 @@ fn register_font() -> bool {
 }
 
 /// One curve: a cell on one env.
-struct Series {
+pub(crate) struct Series {
     cell: String,
     runs: usize,
     points: Vec<Point>,
+}
+
+/// Each panel's curves, as `sqt plot` lists them: "cell env (N runs)".
+pub(crate) fn describe(panels: &[(String, Vec<Series>)]) -> String {
+    panels
+        .iter()
+        .flat_map(|(env, series)| {
+            series.iter().map(move |s| {
+                format!(
+                    "{} {env} ({} run{})",
+                    s.cell,
+                    s.runs,
+                    if s.runs == 1 { "" } else { "s" }
+                )
+            })
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn legend(cell: &str, runs: usize) -> String {
@@ -117,7 +133,7 @@ fn legend(cell: &str, runs: usize) -> String {
 
 /// The longest side of a plot in pixels: the image is drawn in memory, 3 bytes a pixel (300
 /// MB at the bound), and plotters indexes out of bounds on far larger ones.
-const MAX_SIDE: u32 = 10_000;
+pub(crate) const MAX_SIDE: u32 = 10_000;
 
 /// The image formats `sqt plot` writes, by file extension: PNG only (the pixels go to the `png`
 /// crate; plotters is built without its image encoders).
@@ -125,7 +141,7 @@ const OUTPUT_EXTENSIONS: &[&str] = &["png"];
 
 /// Refuses an output file whose extension names a format the plot is not written in: `-o
 /// out.jpg` wrote PNG bytes under a JPEG name, which image viewers and LaTeX then reject.
-fn check_output_format(output: &Path) -> Result<()> {
+pub(crate) fn check_output_format(output: &Path) -> Result<()> {
     let extension = output
         .extension()
         .map(|e| e.to_string_lossy().to_lowercase());
@@ -144,51 +160,9 @@ fn check_output_format(output: &Path) -> Result<()> {
     }
 }
 
-/// Runs `sqt plot`.
-///
-/// # Errors
-/// Too small or too large an image; an output file not named `.png`; a DIR that does not exist or holds no run; a run with a bad config or
-/// summary; no run with anything to plot; drawing or writing the PNG.
-pub fn plot(args: &PlotArgs) -> Result<()> {
-    if args.width < 200 || args.height < 150 {
-        bail!("the plot must be at least 200 x 150 pixels");
-    }
-    if args.width > MAX_SIDE || args.height > MAX_SIDE {
-        bail!(
-            "the plot must be at most {MAX_SIDE} x {MAX_SIDE} pixels (--width {} --height {} asked for {:.1} GB of pixels)",
-            args.width,
-            args.height,
-            f64::from(args.width) * f64::from(args.height) * 3.0 / 1e9
-        );
-    }
-    check_output_format(&args.output)?;
-    let runs = read_curves(&args.runs, args.metric)?;
-    let (cells, panels) = panels(runs);
-    let (w, h) = (args.width, args.height);
-    let pixels = draw(w, h, &cells, &panels, args.metric)?;
-    write_png(&args.output, w, h, &pixels)?;
-    println!(
-        "wrote {} ({} x {}): {}",
-        args.output.display(),
-        w,
-        h,
-        panels
-            .iter()
-            .flat_map(|(env, series)| series.iter().map(move |s| format!(
-                "{} {env} ({} run{})",
-                s.cell,
-                s.runs,
-                if s.runs == 1 { "" } else { "s" }
-            )))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    Ok(())
-}
-
 /// Each run under `paths` with its config and its curve of `metric`; runs with nothing to plot
 /// are left out and named, and none at all is an error.
-fn read_curves(paths: &[PathBuf], metric: Metric) -> Result<Vec<(RunConfig, Curve)>> {
+pub(crate) fn read_curves(paths: &[PathBuf], metric: Metric) -> Result<Vec<(RunConfig, Curve)>> {
     let mut runs = vec![];
     let mut empty = vec![];
     for dir in table::find_run_dirs(paths)? {
@@ -232,7 +206,7 @@ fn read_curves(paths: &[PathBuf], metric: Metric) -> Result<Vec<(RunConfig, Curv
 
 /// The cells' labels (one colour each, the same on every panel) and one panel per env with
 /// each cell's aggregated curve.
-fn panels(runs: Vec<(RunConfig, Curve)>) -> (Vec<String>, Vec<(String, Vec<Series>)>) {
+pub(crate) fn panels(runs: Vec<(RunConfig, Curve)>) -> (Vec<String>, Vec<(String, Vec<Series>)>) {
     let configs: Vec<&RunConfig> = runs.iter().map(|r| &r.0).collect();
     let (labels, notes) = table::label_cells(&configs);
     for note in notes {
@@ -272,7 +246,7 @@ fn panels(runs: Vec<(RunConfig, Curve)>) -> (Vec<String>, Vec<(String, Vec<Serie
 }
 
 /// The RGB pixels of a `w` x `h` plot: the panels in a grid, the legend below them.
-fn draw(
+pub(crate) fn draw(
     w: u32,
     h: u32,
     cells: &[String],
@@ -447,7 +421,7 @@ fn draw_panel(
     Ok(())
 }
 
-fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
+pub(crate) fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
     let file =
         std::fs::File::create(path).map_err(|e| anyhow!("creating {}: {e}", path.display()))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);

@@ -1,4 +1,4 @@
-//! `sqt sweep STUDY.toml`: a grid of ordinary runs, a few at a time.
+//! Studies, which `sqt sweep STUDY.toml` runs: a grid of ordinary runs, a few at a time.
 //!
 //! A study file holds a base config (any [`RunConfig`] fields), one or more grids (each field
 //! listed there takes each of its values; a grid's cells are the product) and how many runs go
@@ -24,6 +24,13 @@ mod slurm;
 mod status;
 mod study;
 
-pub use runner::sweep;
-pub use slurm::{parse_time_limit, slurm_task};
+pub(crate) use runner::{
+    cell_config_path, cell_log, refuse_if_queued_on_slurm, run_cells, stopped_by, take_study,
+};
+pub use slurm::parse_time_limit;
+pub(crate) use slurm::{
+    cancel as cancel_on_slurm, slurm_command, submit as submit_to_slurm, task_state, SLURM_DIR,
+    STARTED_DIR,
+};
+pub(crate) use status::print_status;
 pub use study::{cell_state, Cell, CellState, StudyFile, STUDY_FILE};

@@ -15,10 +15,9 @@ use anyhow::{bail, Context, Result};
 
 use sqt_common::RunConfig;
 
-use super::study::{cell_state, Cell, CellState, StudyFile, STUDY_FILE};
-use super::{slurm, status};
+use super::slurm;
+use super::study::{Cell, StudyFile, STUDY_FILE};
 
-use crate::cli::SweepArgs;
 use crate::dir_lock::DirLock;
 use crate::progress::{parse_progress_line, ProgressLine};
 use crate::run_dir::SUMMARY_FILE;
@@ -96,100 +95,8 @@ impl Running {
     }
 }
 
-/// Runs `sqt sweep`: here, or `--slurm`, `--status` or `--cancel`.
-pub fn sweep(args: &SweepArgs) -> Result<()> {
-    let study = StudyFile::from_file(&args.study)?;
-    let dir = study.dir();
-    let cells = study.cells()?;
-    let saved_path = dir.join(STUDY_FILE);
-    if saved_path.exists() {
-        let saved = StudyFile::from_file(&saved_path)
-            .with_context(|| format!("the study's saved copy {}", saved_path.display()))?;
-        study.check_unchanged_from(&saved)?;
-    }
-    if args.status {
-        return status::print_status(&study, &cells);
-    }
-    if args.cancel {
-        return slurm::cancel(&dir);
-    }
-    if args.slurm_settings.any() && !args.slurm {
-        bail!("the Slurm settings (--partition, --time, ...) apply to `sqt sweep --slurm`: add --slurm, or leave them out to run the study here");
-    }
-    if args.slurm {
-        if args.dry_run {
-            return slurm::submit(&study, &args.study, &cells, &args.slurm_settings, true);
-        }
-        // A local sweep of the study, or a second submission at the same moment, waits for
-        // nothing: it is refused.
-        let _lock = take_study(&study)?;
-        return slurm::submit(&study, &args.study, &cells, &args.slurm_settings, false);
-    }
-    sweep_here(args, &study, cells)
-}
-
-/// Runs the study's unfinished cells on this machine (`sqt sweep` without `--slurm`).
-fn sweep_here(args: &SweepArgs, study: &StudyFile, cells: Vec<Cell>) -> Result<()> {
-    let dir = study.dir();
-    if !args.dry_run {
-        refuse_if_queued_on_slurm(&dir, &args.study)?;
-    }
-    let mut states = Vec::with_capacity(cells.len());
-    for c in &cells {
-        states.push(cell_state(c)?);
-    }
-    let count = |s: CellState| states.iter().filter(|&&x| x == s).count();
-    let at_once = args
-        .runs_at_once
-        .map_or_else(|| study.runs_at_once(&cells), |n| n as usize);
-    println!(
-        "sqt sweep {}: {} cells in {} ({} finished, {} to resume, {} to start), {} at once, {} libtorch thread(s) each",
-        study.name.as_deref().unwrap_or(""),
-        cells.len(),
-        dir.display(),
-        count(CellState::Finished),
-        count(CellState::Started),
-        count(CellState::New),
-        at_once,
-        cells.first().map_or(1, |c| c.config.torch_threads),
-    );
-    if args.dry_run {
-        for (c, s) in cells.iter().zip(&states) {
-            println!("  {:<9} {}", format!("{s:?}").to_lowercase(), c.id);
-        }
-        return Ok(());
-    }
-    let _lock = take_study(study)?;
-    let pending: Vec<Cell> = cells
-        .into_iter()
-        .zip(&states)
-        .filter(|(_, s)| **s != CellState::Finished)
-        .map(|(c, _)| c)
-        .collect();
-    let outcome = run_cells(&dir, pending, at_once)?;
-    println!(
-        "sqt sweep: {} finished now, {} failed, {} killed, {} not started; tables: `sqt table {}`",
-        outcome.finished,
-        outcome.failed.len(),
-        outcome.killed.len(),
-        outcome.not_started,
-        dir.display()
-    );
-    if let Some(signal) = stop_signal::first_signal() {
-        return Err(stopped_by(signal, &outcome, &args.study).into());
-    }
-    if !outcome.failed.is_empty() {
-        bail!(
-            "{} run(s) failed: {}",
-            outcome.failed.len(),
-            outcome.failed.join("; ")
-        );
-    }
-    Ok(())
-}
-
 /// Refuses to run the study here while cells of it are in Slurm's queue.
-fn refuse_if_queued_on_slurm(dir: &Path, study: &Path) -> Result<()> {
+pub(crate) fn refuse_if_queued_on_slurm(dir: &Path, study: &Path) -> Result<()> {
     let submissions = slurm::submissions(dir)?;
     if submissions.is_empty() {
         return Ok(());
@@ -208,7 +115,7 @@ fn refuse_if_queued_on_slurm(dir: &Path, study: &Path) -> Result<()> {
 
 /// The error of a sweep stopped by `signal`: which runs stopped at their safe point, which
 /// were killed, and how to resume.
-fn stopped_by(signal: i32, outcome: &SweepOutcome, study: &Path) -> StoppedBySignal {
+pub(crate) fn stopped_by(signal: i32, outcome: &SweepOutcome, study: &Path) -> StoppedBySignal {
     let name = stop_signal::signal_name(signal);
     let how = if outcome.killed.is_empty() {
         "every run stopped at its safe point".to_owned()
@@ -229,7 +136,7 @@ fn stopped_by(signal: i32, outcome: &SweepOutcome, study: &Path) -> StoppedBySig
 
 /// Takes the study directory for this sweep (creating it), and keeps the study file in it
 /// ([`STUDY_FILE`]): a second sweep of the study is refused while the lock is held.
-fn take_study(study: &StudyFile) -> Result<DirLock> {
+pub(crate) fn take_study(study: &StudyFile) -> Result<DirLock> {
     let dir = study.dir();
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut lock = DirLock::take(&dir, STUDY_LOCK_FILE)?;
@@ -244,14 +151,14 @@ fn take_study(study: &StudyFile) -> Result<DirLock> {
 }
 
 /// What [`run_cells`] did.
-struct SweepOutcome {
-    finished: usize,
+pub(crate) struct SweepOutcome {
+    pub(crate) finished: usize,
     /// The steps of the finished cells.
     finished_steps: u64,
-    failed: Vec<String>,
+    pub(crate) failed: Vec<String>,
     /// Cells the second Ctrl-C killed.
-    killed: Vec<String>,
-    not_started: usize,
+    pub(crate) killed: Vec<String>,
+    pub(crate) not_started: usize,
 }
 
 /// How far a stop has come: the first signal passed on to the runs, the second's kill sent.
@@ -287,7 +194,7 @@ impl Stopping {
 
 /// Runs `pending` with at most `at_once` children at a time until all are done or a stop
 /// signal comes.
-fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutcome> {
+pub(crate) fn run_cells(dir: &Path, pending: Vec<Cell>, at_once: usize) -> Result<SweepOutcome> {
     stop_signal::install(SecondSignal::Flag);
     let exe = std::env::current_exe().context("finding the sqt binary")?;
     let total_steps: u64 = pending.iter().map(|c| c.config.steps).sum();
@@ -463,13 +370,13 @@ fn cell_file_stem(cell_id: &str) -> String {
 }
 
 /// The config file `sqt train` runs a cell from: `<dir>/configs/<cell>.toml`.
-pub(super) fn cell_config_path(dir: &Path, cell_id: &str) -> PathBuf {
+pub(crate) fn cell_config_path(dir: &Path, cell_id: &str) -> PathBuf {
     dir.join("configs")
         .join(format!("{}.toml", cell_file_stem(cell_id)))
 }
 
 /// A cell's log: `<dir>/logs/<cell>.log`, appended to by every segment of its run.
-pub(super) fn cell_log(dir: &Path, cell_id: &str) -> PathBuf {
+pub(crate) fn cell_log(dir: &Path, cell_id: &str) -> PathBuf {
     dir.join("logs")
         .join(format!("{}.log", cell_file_stem(cell_id)))
 }

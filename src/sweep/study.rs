@@ -225,7 +225,7 @@ impl StudyFile {
     }
 
     /// Runs at once: the file's, else cores / threads per run.
-    pub(super) fn runs_at_once(&self, cells: &[Cell]) -> usize {
+    pub(crate) fn runs_at_once(&self, cells: &[Cell]) -> usize {
         self.runs_at_once.unwrap_or_else(|| {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             let threads = cells.first().map_or(1, |c| c.config.torch_threads.max(1));

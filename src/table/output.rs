@@ -10,7 +10,7 @@ use super::report::{Report, Stat};
 use super::runs::{list_paths, Evaluation, Run};
 
 /// The lines above the tables: runs left out, cells split.
-pub(super) fn report_lines(report: &Report) -> Vec<String> {
+pub(crate) fn report_lines(report: &Report) -> Vec<String> {
     let mut lines = vec![];
     if !report.left_out.is_empty() {
         lines.push(format!(
@@ -94,7 +94,7 @@ pub(super) fn header(cells: &[&str]) -> String {
     row(&names) + &row(&vec!["---".to_owned(); cells.len()])
 }
 
-pub(super) fn markdown(report: &Report, budgets: &[u64]) -> String {
+pub(crate) fn markdown(report: &Report, budgets: &[u64]) -> String {
     let mut out = String::new();
     let envs: BTreeSet<&str> = report.cells.iter().map(|c| c.env.as_str()).collect();
     let _ = writeln!(
@@ -406,7 +406,7 @@ pub(super) fn csv_num(v: Option<f64>) -> String {
 }
 
 /// One row per run.
-pub(super) fn csv(runs: &[Run], budgets: &[u64], target: Option<f64>) -> String {
+pub(crate) fn csv(runs: &[Run], budgets: &[u64], target: Option<f64>) -> String {
     let measures = measures(budgets);
     let mut cols: Vec<String> = ["env", "algo", "cell", "seed", "env_steps", "evaluations"]
         .map(String::from)

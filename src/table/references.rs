@@ -79,7 +79,7 @@ pub fn default_references() -> Vec<TaskReference> {
 }
 
 /// Parses `--reference ENV=RANDOM:REF`.
-pub(super) fn parse_reference(text: &str) -> Result<TaskReference> {
+pub(crate) fn parse_reference(text: &str) -> Result<TaskReference> {
     let bad = || anyhow!("--reference {text}: expected ENV=RANDOM:REF, e.g. hopper=17.3:3512");
     let (env, numbers) = text.rsplit_once('=').ok_or_else(bad)?;
     let (random, reference) = numbers.split_once(':').ok_or_else(bad)?;

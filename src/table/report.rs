@@ -129,7 +129,7 @@ pub(super) struct PairRow {
 }
 
 #[derive(Clone, Debug, Serialize)]
-pub(super) struct Report {
+pub(crate) struct Report {
     pub(super) runs: usize,
     pub(super) left_out: Vec<PathBuf>,
     pub(super) notes: Vec<String>,
@@ -180,7 +180,7 @@ pub(super) fn scores(runs: &[Run], label: &str, env: &str, m: Measure) -> Vec<f6
 }
 
 #[allow(clippy::too_many_arguments)]
-pub(super) fn build_report(
+pub(crate) fn build_report(
     found: &Found,
     mut notes: Vec<String>,
     budgets: &[u64],

@@ -21,7 +21,6 @@
 mod script;
 mod settings;
 mod submit;
-mod task;
 
 use std::collections::HashMap;
 use std::fs;
@@ -34,7 +33,6 @@ use serde::{Deserialize, Serialize};
 
 pub use settings::parse_time_limit;
 pub use submit::submit;
-pub use task::slurm_task;
 
 /// The folder of a study's Slurm files.
 pub const SLURM_DIR: &str = "slurm";
@@ -44,7 +42,7 @@ const SUBMISSIONS_FILE: &str = "submissions.json";
 
 /// Where the array tasks write that they started (`<job>_<task>`), so that the submitter can
 /// tell that the compute nodes see the study directory.
-const STARTED_DIR: &str = "started";
+pub(crate) const STARTED_DIR: &str = "started";
 
 /// One `sbatch` of a study.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -150,7 +148,7 @@ pub fn task_state(task: &str) -> Option<(String, String)> {
 ///
 /// # Errors
 /// The command missing (Slurm not installed here), or failing: Slurm's own message.
-fn slurm_command(program: &str, args: &[&str]) -> Result<String> {
+pub(crate) fn slurm_command(program: &str, args: &[&str]) -> Result<String> {
     let out = Command::new(program).args(args).output().map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             anyhow::anyhow!(

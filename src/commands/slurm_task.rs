@@ -6,10 +6,12 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
-use super::{slurm_command, task_state, SLURM_DIR, STARTED_DIR};
 use crate::cli::{SlurmTaskArgs, TrainArgs};
 use crate::stop_signal::{self, StoppedBySignal};
-use crate::sweep::study::{cell_state, Cell, CellState};
+use crate::sweep::{
+    cell_config_path, cell_log, cell_state, slurm_command, task_state, Cell, CellState, SLURM_DIR,
+    STARTED_DIR,
+};
 
 /// Stops in a row without progress after which a task is not requeued.
 const MAX_STALLS: u32 = 3;
@@ -38,7 +40,7 @@ pub fn slurm_task(args: &SlurmTaskArgs) -> Result<()> {
         .lines()
         .nth(index)
         .with_context(|| format!("{} has no line for task {index}", args.cells.display()))?;
-    let log_path = crate::sweep::runner::cell_log(&args.study_dir, cell);
+    let log_path = cell_log(&args.study_dir, cell);
     let log = fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -58,7 +60,7 @@ pub fn slurm_task(args: &SlurmTaskArgs) -> Result<()> {
     println!("slurm task {id} (restart {restarts}) on {host}: cell {cell}");
     let marker = args.study_dir.join(SLURM_DIR).join(STARTED_DIR).join(&id);
     let _ = fs::write(&marker, format!("{host}\n"));
-    let config_path = crate::sweep::runner::cell_config_path(&args.study_dir, cell);
+    let config_path = cell_config_path(&args.study_dir, cell);
     let cell = Cell {
         id: cell.to_owned(),
         dir: args.study_dir.join(cell),
@@ -78,7 +80,7 @@ pub fn slurm_task(args: &SlurmTaskArgs) -> Result<()> {
         force: false,
         overrides: Default::default(),
     };
-    match crate::train::train(&train) {
+    match crate::commands::train::train(&train) {
         Ok(()) => Ok(()),
         Err(e) if e.downcast_ref::<StoppedBySignal>().is_some() => {
             println!("{}", sqt_common::error_message(e.as_ref()));
