@@ -47,7 +47,7 @@ fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
     let settings = ActorSettings {
         first_episode: args.first_episode,
         first_env_step: args.first_env_step,
-        ..ActorSettings::from_config(&config, &spec, args.id, args.restart)
+        ..ActorSettings::from_config(&config, &spec, args.id, args.incarnation)
     };
     let domain = IpcDomain::for_run_dir(run)
         .with_context(|| format!("resolving run directory {}", run.display()))?;
@@ -55,7 +55,7 @@ fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
         domain,
         num_actors: config.actors,
         actor_id: args.id,
-        incarnation: args.restart,
+        incarnation: args.incarnation,
         rows: RowLayout {
             obs_dim: spec.obs_dim,
             act_dim: spec.act_dim,
@@ -64,10 +64,10 @@ fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
         peer_timeout: settings.peer_timeout,
     })?;
     eprintln!(
-        "sqt-actor {}: {} (restart {}), waiting up to {} for the learner's first policy on run {}",
+        "sqt-actor {}: {} (incarnation {}), waiting up to {} for the learner's first policy on run {}",
         args.id,
         spec.name,
-        args.restart,
+        args.incarnation,
         seconds(settings.peer_timeout),
         run.display()
     );
@@ -79,9 +79,9 @@ fn run_local(args: &ActorArgs, run: &Path) -> Result<()> {
 }
 
 /// A remote actor: admitted by the learner at `endpoint` under the run key, which sends it
-/// the run's config and its restart count (above any its id had in the run, so a restarted
+/// the run's config and its incarnation (above any its id had in the run, so a restarted
 /// process gets seeds of its own). When the link breaks (or the learner restarts), it joins
-/// again as its next restart for up to the run's `peer_timeout_s`; a learner that stays away
+/// again as its next incarnation for up to the run's `peer_timeout_s`; a learner that stays away
 /// ends it with the same message as a local actor's.
 fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
     let key_file = args
@@ -93,7 +93,7 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
         endpoints: vec![endpoint.to_owned()],
         config_file: args.zenoh_config.clone(),
     };
-    let mut incarnation = args.restart;
+    let mut incarnation = args.incarnation;
     let mut wait = Duration::from_secs_f64(args.config_timeout_s);
     loop {
         let admission = ZenohActor::join(ZenohActorEndpoint {
@@ -105,7 +105,7 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
         })
         .map_err(|e| match e {
             RemoteOpenError::NoLearner { .. } | RemoteOpenError::Session { .. }
-                if incarnation > args.restart =>
+                if incarnation > args.incarnation =>
             {
                 anyhow!(
                 "the link to the learner at {endpoint} broke and it did not take the actor back within {}: {e}",
@@ -114,7 +114,7 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
             }
             e => e.into(),
         })?;
-        // The learner may give a higher restart count than asked (this id ran before).
+        // The learner may give a higher incarnation than asked (this id ran before).
         incarnation = admission.incarnation;
         let mut config = RunConfig::from_toml_str(&admission.config_text).map_err(|e| {
             anyhow!("the learner at {endpoint} sent a config this sqt cannot read: {e}")
@@ -133,7 +133,7 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
             act_dim: spec.act_dim,
         });
         eprintln!(
-            "sqt-actor {}: {} (restart {incarnation}), joined the learner at {endpoint} as a remote actor",
+            "sqt-actor {}: {} (incarnation {incarnation}), joined the learner at {endpoint} as a remote actor",
             args.id, spec.name
         );
         let result = run_actor(&mut transport, &settings);
@@ -146,7 +146,7 @@ fn run_remote(args: &ActorArgs, endpoint: &str) -> Result<()> {
                 wait = settings.peer_timeout;
                 incarnation += 1;
                 eprintln!(
-                    "sqt-actor {}: lost the learner at {endpoint}; joining again as restart {incarnation} for up to {}",
+                    "sqt-actor {}: lost the learner at {endpoint}; joining again as incarnation {incarnation} for up to {}",
                     args.id,
                     seconds(wait)
                 );

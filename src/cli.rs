@@ -410,9 +410,10 @@ pub struct ActorArgs {
     /// Actor id, from 0 to the config's `actors` − 1; actor 0 also runs the evaluations.
     #[arg(long)]
     pub id: u32,
-    /// Restart count (part of every seed the actor derives; `sqt train` counts restarts).
-    #[arg(long, default_value_t = 0)]
-    pub restart: u64,
+    /// Which process of this actor id this is, from 0: a restarted actor's is higher (part of
+    /// every seed the actor derives; `sqt train` counts them up as it restarts the actor).
+    #[arg(long, alias = "restart", default_value_t = 0)]
+    pub incarnation: u64,
     /// Task to step instead of the config's (it must match the learner's, or the actor is
     /// refused when it receives the first policy).
     #[arg(long)]

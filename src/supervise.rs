@@ -45,7 +45,7 @@ impl Children {
         command.arg("--run").arg(&self.run_dir).args([
             "--id",
             &id.to_string(),
-            "--restart",
+            "--incarnation",
             &self.restarts[id].to_string(),
             "--first-episode",
             &self.resume_point.episodes.to_string(),

@@ -185,7 +185,7 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     assert_eq!(s["actor_restarts"], serde_json::json!([0, 1]));
     assert!(
         seen.iter()
-            .any(|l| l.contains("sqt-actor 1: pendulum (restart 1)")),
+            .any(|l| l.contains("sqt-actor 1: pendulum (incarnation 1)")),
         "{}",
         seen.join("\n")
     );

@@ -285,7 +285,7 @@ fn a_remote_actor_whose_link_is_cut_rejoins_and_the_run_never_stops() {
     assert!(
         remote_said
             .iter()
-            .any(|l| l.contains("joining again as restart 1")),
+            .any(|l| l.contains("joining again as incarnation 1")),
         "{}",
         remote_said.join("\n")
     );

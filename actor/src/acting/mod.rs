@@ -318,7 +318,7 @@ impl<'t, T: ActorTransport> Actor<'t, T> {
                 EPISODE_SEED_STREAM,
                 u64::from(self.settings.actor_id),
                 i as u64,
-                self.settings.restart,
+                self.settings.incarnation,
                 self.slots[i].episode,
             ],
         )
@@ -440,7 +440,7 @@ fn episode_noise_rng(settings: &ActorSettings, env_index: usize, episode: u64) -
     let path = [
         NOISE_SEED_STREAM,
         u64::from(settings.actor_id),
-        settings.restart,
+        settings.incarnation,
         episode,
         env_index as u64,
     ];

@@ -10,8 +10,9 @@ use sqt_envs::gym::GymOptions;
 pub struct ActorSettings {
     /// This actor's id, from 0.
     pub actor_id: u32,
-    /// Times this actor was restarted (part of every seed it derives).
-    pub restart: u64,
+    /// Which process of this actor id this is, from 0: the times it was restarted (part of
+    /// every seed it derives).
+    pub incarnation: u64,
     /// Task name.
     pub env: String,
     /// Physics engine of the task.
@@ -44,11 +45,16 @@ pub struct ActorSettings {
 
 impl ActorSettings {
     /// The settings of actor `actor_id` for a run configured by `config`.
-    pub fn from_config(config: &RunConfig, spec: &EnvSpec, actor_id: u32, restart: u64) -> Self {
+    pub fn from_config(
+        config: &RunConfig,
+        spec: &EnvSpec,
+        actor_id: u32,
+        incarnation: u64,
+    ) -> Self {
         ActorSettings {
             policy_layout: config.policy_layout(spec.obs_dim, spec.act_dim),
             actor_id,
-            restart,
+            incarnation,
             env: config.env.clone(),
             physics: config.physics,
             gym: GymOptions::of(config),
