@@ -85,7 +85,7 @@ mod state;
 mod train;
 mod value_clip;
 
-use policy_checkpoints::Checkpoints;
+use policy_checkpoints::PolicyCheckpoints;
 pub use train::hard_update;
 use train::pairing_pays;
 pub use value_clip::ValueClip;
@@ -145,7 +145,7 @@ pub struct Td7 {
     /// ε of the last update's target, kept for cross-checks.
     last_noise: Option<Tensor>,
     training_steps: u64,
-    checkpoints: Option<Checkpoints>,
+    policy_checkpoints: Option<PolicyCheckpoints>,
 }
 
 impl std::fmt::Debug for Td7 {
@@ -209,9 +209,9 @@ impl Td7 {
         )
         .compute_in(kind);
         // TD7.py starts with checkpoint copies of the initial actor and encoder.
-        let checkpoints = config
+        let policy_checkpoints = config
             .use_checkpoints
-            .then(|| Checkpoints::new(config, td7_policy_weights(&encoder, &actor)));
+            .then(|| PolicyCheckpoints::new(config, td7_policy_weights(&encoder, &actor)));
         Ok(Td7 {
             device,
             obs_dim,
@@ -250,7 +250,7 @@ impl Td7 {
             noise_buf: vec![0.0; config.batch_size * act_dim],
             last_noise: None,
             training_steps: 0,
-            checkpoints,
+            policy_checkpoints,
         })
     }
 

@@ -7,7 +7,7 @@ use sqt_common::RunConfig;
 /// a minimum return at least the best one so far becomes the checkpoint, which is the policy
 /// evaluated. Training runs in bursts of one update per collected step when an assessment ends.
 #[derive(Debug)]
-pub(super) struct Checkpoints {
+pub(super) struct PolicyCheckpoints {
     /// Assessment episodes after the switch (TD7 `max_eps_when_checkpointing`).
     pub(super) max_episodes_after_switch: u64,
     /// Training steps at which the switch happens (TD7 `steps_before_checkpointing`).
@@ -24,11 +24,11 @@ pub(super) struct Checkpoints {
     pub(super) weights: Vec<f32>,
 }
 
-impl Checkpoints {
+impl PolicyCheckpoints {
     /// TD7.py's start: short assessments, no best minimum yet, and a checkpoint copy of the
     /// initial policy (`weights`).
-    pub(super) fn new(config: &RunConfig, weights: Vec<f32>) -> Checkpoints {
-        Checkpoints {
+    pub(super) fn new(config: &RunConfig, weights: Vec<f32>) -> PolicyCheckpoints {
+        PolicyCheckpoints {
             max_episodes_after_switch: config.checkpoint_max_episodes,
             switch_at: config.checkpoint_switch_updates,
             reset_weight: config.checkpoint_reset_weight,

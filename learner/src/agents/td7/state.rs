@@ -29,7 +29,7 @@ impl Checkpointable for Td7 {
         );
         w.rng("td7.noise_rng", &self.noise_rng);
         w.u64("td7.training_steps", self.training_steps);
-        if let Some(c) = &self.checkpoints {
+        if let Some(c) = &self.policy_checkpoints {
             w.u64("td7.ckpt.eps_since_update", c.eps_since_update);
             w.u64("td7.ckpt.timesteps_since_update", c.timesteps_since_update);
             w.u64("td7.ckpt.max_eps_before_update", c.max_eps_before_update);
@@ -75,7 +75,7 @@ impl Checkpointable for Td7 {
         }
         self.noise_rng = r.rng("td7.noise_rng")?;
         self.training_steps = r.u64("td7.training_steps")?;
-        if let Some(c) = self.checkpoints.as_mut() {
+        if let Some(c) = self.policy_checkpoints.as_mut() {
             c.eps_since_update = r.u64("td7.ckpt.eps_since_update")?;
             c.timesteps_since_update = r.u64("td7.ckpt.timesteps_since_update")?;
             c.max_eps_before_update = r.u64("td7.ckpt.max_eps_before_update")?;

@@ -46,7 +46,7 @@ impl Td7 {
     /// switch to long assessments falls on its update.
     fn count_update(&mut self) -> u64 {
         let updates_done = self.training_steps;
-        if let Some(c) = &mut self.checkpoints {
+        if let Some(c) = &mut self.policy_checkpoints {
             c.switch_if_due(updates_done);
         }
         self.training_steps += 1;
@@ -317,12 +317,12 @@ impl Agent for Td7 {
     }
 
     fn trains_at_episode_ends(&self) -> bool {
-        self.checkpoints.is_some()
+        self.policy_checkpoints.is_some()
     }
 
     /// TD7's `maybe_train_and_checkpoint`.
     fn end_episode(&mut self, length: u64, episode_return: f64) -> u64 {
-        let Some(c) = self.checkpoints.as_mut() else {
+        let Some(c) = self.policy_checkpoints.as_mut() else {
             return 0;
         };
         c.eps_since_update += 1;
@@ -343,6 +343,6 @@ impl Agent for Td7 {
 
     /// The checkpoint policy while checkpoints are on.
     fn eval_policy_weights(&self) -> Option<Vec<f32>> {
-        self.checkpoints.as_ref().map(|c| c.weights.clone())
+        self.policy_checkpoints.as_ref().map(|c| c.weights.clone())
     }
 }
