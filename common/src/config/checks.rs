@@ -201,4 +201,3 @@ pub(super) fn parse_positive_u32(s: &str) -> Result<u32, String> {
 pub(super) fn parse_positive_usize(s: &str) -> Result<usize, String> {
     parse_positive(s, TOML_INTEGER_MAX.min(usize::MAX as u64)).map(|v| v as usize)
 }
-

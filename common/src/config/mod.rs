@@ -10,9 +10,9 @@ use crate::options::{
     Algo, ClipOrder, DeviceChoice, Penalty, PenaltyPlacement, PhysicsEngine, Precision,
 };
 use crate::PolicyLayout;
+use checks::{check, TomlRange, AT_LEAST_ONE, BEYOND_TOML, NOT_NEGATIVE, POSITIVE};
 #[cfg(feature = "cli")]
 use checks::{parse_positive_u32, parse_positive_u64, parse_positive_usize};
-use checks::{check, TomlRange, AT_LEAST_ONE, BEYOND_TOML, NOT_NEGATIVE, POSITIVE};
 pub use error::ConfigError;
 
 mod checks;
