@@ -2,13 +2,12 @@
 //! (in iceoryx2's shared memory, and inside zenoh's frames), and its encode and decode side by
 //! side: the four headers, their kind codes, and the byte payloads of reports. Nothing here
 //! touches a port: `ipc::actor`, `ipc::learner` and `remote::*` move what this file builds.
-//! The headers derive iceoryx2's `ZeroCopySend`, which only marks them as plain `repr(C)`
-//! data that shared memory may hold.
+//! The headers are plain `repr(C)` integers; the iceoryx2 side marks them as data its shared
+//! memory may hold (`ipc::services`).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use iceoryx2::prelude::ZeroCopySend;
 use sqt_common::probe::{probe_capacity, ProbeStates};
 use sqt_common::{
     fnv1a, ActorReport, BatchHeader, Control, EpisodeSummary, EvaluationReport, PolicyMessage,
@@ -24,8 +23,7 @@ pub(crate) const REPORT_BYTES: usize = 4096;
 
 /// Header of a transition batch in shared memory.
 #[repr(C)]
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("sqt::WireBatchHeader")]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct WireBatchHeader {
     /// Sender.
     pub actor_id: u32,
@@ -35,7 +33,7 @@ pub struct WireBatchHeader {
     pub act_dim: u32,
     /// Rows in the payload.
     pub rows: u32,
-    /// Restart count of the sender.
+    /// Incarnation of the sender (which process of its actor id).
     pub incarnation: u64,
     /// Policy version that chose the actions.
     pub policy_version: u64,
@@ -47,14 +45,13 @@ pub struct WireBatchHeader {
 
 /// Header of a report in shared memory; the payload is kind-specific bytes.
 #[repr(C)]
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("sqt::WireReportHeader")]
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
 pub struct WireReportHeader {
     /// A [`ReportKind`] code.
     pub kind: u32,
     /// Sender.
     pub actor_id: u32,
-    /// Restart count of the sender.
+    /// Incarnation of the sender (which process of its actor id).
     pub incarnation: u64,
     /// Batches the sender had sent before this report.
     pub after_batches: u64,
@@ -104,8 +101,7 @@ impl TryFrom<u32> for ReportKind {
 
 /// Header of a policy broadcast; the payload is the weights, then the evaluation weights.
 #[repr(C)]
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("sqt::WirePolicyHeader")]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct WirePolicyHeader {
     /// Broadcast counter.
     pub version: u64,
@@ -119,8 +115,7 @@ pub struct WirePolicyHeader {
 
 /// A learner-to-actor command in shared memory.
 #[repr(C)]
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("sqt::WireControl")]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct WireControl {
     /// A [`ControlKind`] code.
     pub kind: u32,

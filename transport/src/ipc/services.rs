@@ -16,6 +16,28 @@ use super::tunables::{
 };
 use crate::codec::{WireBatchHeader, WireControl, WirePolicyHeader, WireReportHeader};
 
+/// Marks the wire headers of [`crate::codec`] as data iceoryx2's shared memory may hold, under
+/// a type name that every process of the run checks when it opens a service.
+macro_rules! zero_copy_send {
+    ($($ty:ty => $name:literal),* $(,)?) => {$(
+        // SAFETY: the header is `repr(C)` and holds plain numbers only, without padding: no
+        // pointer or reference, so its bytes mean the same in every process of this build,
+        // which is what the type name identifies.
+        unsafe impl ZeroCopySend for $ty {
+            unsafe fn type_name() -> &'static str {
+                $name
+            }
+        }
+    )*};
+}
+
+zero_copy_send!(
+    WireBatchHeader => "sqt::WireBatchHeader",
+    WireReportHeader => "sqt::WireReportHeader",
+    WirePolicyHeader => "sqt::WirePolicyHeader",
+    WireControl => "sqt::WireControl",
+);
+
 pub(super) fn service_name(name: &str) -> Result<ServiceName, TransportOpenError> {
     ServiceName::new(name).map_err(|e| TransportOpenError::Name {
         what: "service name",
