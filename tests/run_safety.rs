@@ -374,7 +374,7 @@ fn assert_refused_at_once(exe: &str, args: &[&str], pid: u32) {
 }
 
 #[test]
-fn issue_30_a_second_writer_is_refused_at_once_and_changes_nothing() {
+fn a_second_writer_is_refused_at_once_and_changes_nothing() {
     let dir = fresh_dir("second-writer");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -444,7 +444,7 @@ fn issue_30_a_second_writer_is_refused_at_once_and_changes_nothing() {
 /// the supervisor leaves the run locked while its learner still writes into it, and the lock
 /// goes with the learner.
 #[test]
-fn issue_30_a_learner_keeps_its_run_locked_after_its_supervisor_is_killed() {
+fn a_learner_keeps_its_run_locked_after_its_supervisor_is_killed() {
     let dir = fresh_dir("orphan-learner");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -704,7 +704,7 @@ fn a_diverged_run_stops_at_its_update_and_keeps_its_evaluations() {
 /// `sqt table --target-return nan` was taken (no run reaches NaN); `sqt plot -o out.jpg` wrote
 /// PNG bytes under a JPEG name. Each is refused within 2 s and changes no file of the run.
 #[test]
-fn issue_30_no_steps_left_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
+fn no_steps_left_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
     let dir = fresh_dir("misleading");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -797,7 +797,7 @@ fn issue_30_no_steps_left_a_nan_flag_and_a_jpg_plot_are_refused_at_once() {
 /// cell's task is built before any cell runs, and the refusal names the cell and the known
 /// envs.
 #[test]
-fn issue_30_a_sweep_with_an_unknown_env_is_refused_before_any_cell_runs() {
+fn a_sweep_with_an_unknown_env_is_refused_before_any_cell_runs() {
     let dir = fresh_dir("sweep-env");
     let study = dir.join("study.toml");
     let cases: &[(&str, &[&str])] = &[
@@ -832,7 +832,7 @@ fn issue_30_a_sweep_with_an_unknown_env_is_refused_before_any_cell_runs() {
 /// study file that gives it: the `[base]` field's, or the line of the grid value the cell takes
 /// (here the second value of a list over several lines).
 #[test]
-fn issue_30_a_sweep_error_names_the_field_its_value_and_its_line_in_the_study_file() {
+fn a_sweep_error_names_the_field_its_value_and_its_line_in_the_study_file() {
     let dir = fresh_dir("sweep-lines");
     let study = dir.join("study.toml");
     let study_s = study.to_str().unwrap();
@@ -871,7 +871,7 @@ fn issue_30_a_sweep_error_names_the_field_its_value_and_its_line_in_the_study_fi
 /// /root/.cargo/registry/…/orchestrator.rs:388`). Each says its cause once, with no path of
 /// the build machine.
 #[test]
-fn issue_30_an_error_says_its_cause_once_and_no_build_machine_path() {
+fn an_error_says_its_cause_once_and_no_build_machine_path() {
     let dir = fresh_dir("said-once");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -1013,7 +1013,7 @@ fn issue_30_an_error_says_its_cause_once_and_no_build_machine_path() {
 /// docs/tasks.md calls optional, was required. Every missing key is named in one error, and a
 /// task without `[physics]` runs.
 #[test]
-fn issue_30_a_task_file_names_every_missing_key_at_once() {
+fn a_task_file_names_every_missing_key_at_once() {
     let dir = fresh_dir("task-keys");
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("envs/models");
     std::fs::copy(models.join("swimmer.xml"), dir.join("swimmer.xml")).unwrap();
@@ -1089,7 +1089,7 @@ fn stop(pid: u32, dir: &str) {
 /// sweep that finds the cell held by a `sqt train` fails that cell, whose log names the
 /// holder. Neither changes a file of the cell.
 #[test]
-fn issue_30_a_sweep_cell_has_one_writer() {
+fn a_sweep_cell_has_one_writer() {
     let dir = fresh_dir("sweep-cell");
     let study = dir.join("study.toml");
     let study_s = study.to_str().unwrap();
@@ -1165,7 +1165,7 @@ fn issue_30_a_sweep_cell_has_one_writer() {
 /// now exports what reads, says on stderr where the file is cut and how many bytes cannot be
 /// read, and fails (exit 2) when nothing could be read.
 #[test]
-fn issue_30_export_of_a_cut_recording_says_what_was_cut() {
+fn export_of_a_cut_recording_says_what_was_cut() {
     let dir = fresh_dir("export-cut");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
@@ -1256,7 +1256,7 @@ fn issue_30_export_of_a_cut_recording_says_what_was_cut() {
 /// `--steps` and `--listen` included, and its SIGTERM message sent a `listen` run to
 /// `sqt train`, which refuses one. It now opens the run as `sqt train` does.
 #[test]
-fn issue_30_sqt_learner_resumes_as_train_does_and_says_how_to_resume() {
+fn sqt_learner_resumes_as_train_does_and_says_how_to_resume() {
     let dir = fresh_dir("learner-resume");
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();

@@ -199,7 +199,7 @@ mod tests {
     use sqt_common::Algo;
 
     #[test]
-    fn the_default_runs_need_little_and_the_issue_30_ones_are_named() {
+    fn the_default_runs_need_little_and_the_oversized_ones_are_named() {
         let default = MemoryEstimate::of(&RunConfig::default(), 3, 1);
         // 10⁶ pendulum rows of 10 floats, and two 256-wide networks.
         assert_eq!(default.replay, 1_000_000 * 10 * 4);
