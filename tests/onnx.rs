@@ -2,7 +2,7 @@
 //! passes `onnx.checker` (full check) and onnxruntime gives, on 1,000 random observations, the
 //! actions sqt's own policy net gives (`PolicyNet::act`, then the env's action map) within
 //! 1e-5. The TD7 model of a committed study's run gives the actions of that run's evaluation
-//! (`sqt eval --trace`). The README's onnxruntime example runs. What cannot be exported is
+//! (`sqt eval --trace`). The documented onnxruntime example (docs/architecture.md) runs. What cannot be exported is
 //! refused, saying why. onnxruntime runs in the venv's python (`scripts/onnx_check.py`).
 
 mod util;
@@ -268,16 +268,17 @@ fn every_algo_exports_a_model_that_onnxruntime_runs_as_sqt_does() {
         }
     }
 
-    // The README's five lines, as they stand, on one of the models.
-    let readme =
-        fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
-    let block = readme
+    // The five lines of docs/architecture.md#the-onnx-export, as they stand, on one of the models.
+    let doc =
+        fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/architecture.md"))
+            .unwrap();
+    let block = doc
         .split("```python\n")
         .skip(1)
         .map(|block| block.split("```").next().unwrap())
         .find(|block| block.contains("onnxruntime"))
-        .expect("the README has an onnxruntime example");
-    // The block is indented in its list item.
+        .expect("docs/architecture.md has an onnxruntime example");
+    // Trimmed, as the block may be indented in a list item.
     let lines: Vec<&str> = block
         .lines()
         .map(str::trim_start)
@@ -294,7 +295,7 @@ fn every_algo_exports_a_model_that_onnxruntime_runs_as_sqt_does() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success() && stdout.starts_with("pendulum [["),
-        "the README's example:\n{stdout}\n{}",
+        "the documented example:\n{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
 }
