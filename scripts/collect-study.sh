@@ -2,7 +2,7 @@
 # Copies the finished runs of a study into a committable folder and regenerates its tables
 # and plots there: each finished run's config.toml and summary.json in the study's own layout
 # (never checkpoints, replays or recordings), `table.md`, `q_bias.md`, `runs.csv`,
-# `curves.png` and `q_bias.png`. Everything in DEST comes from DEST alone, so
+# `curves.png`, `q_bias.png` and `lengths.png` (mean evaluation episode length). Everything in DEST comes from DEST alone, so
 # `sqt table DEST` and `sqt plot DEST` give the same files from the repository.
 #
 #   scripts/collect-study.sh studies/sqt-vs-td7 experiments/sqt-vs-td7 [sqt binary] [table flags...]
@@ -31,3 +31,4 @@ echo "copied $copied finished runs into $dest"
 "$sqt" table "$dest" --csv -o "$dest/runs.csv"
 "$sqt" plot "$dest" -o "$dest/curves.png"
 "$sqt" plot "$dest" --metric q_bias -o "$dest/q_bias.png"
+"$sqt" plot "$dest" --metric length -o "$dest/lengths.png"
