@@ -91,6 +91,7 @@ pub fn outer(x: u32) -> u32 {
     let s = "a string's } and fn are not code";
     let r = r#"nor a raw string's "} fn"#;
     let c = '}';
+    let q = ['\'','{'];
     let b = b'{';
     // } a comment
     /* a block } comment
@@ -113,7 +114,7 @@ trait T {
         &Function {
             name: "outer".into(),
             line: 3,
-            lines: 13
+            lines: 14
         }
     );
     assert_eq!(at("inner").lines, 3);

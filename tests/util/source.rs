@@ -129,7 +129,8 @@ fn raw_string_hashes(b: &[u8]) -> Option<usize> {
 /// if it starts with one rather than a lifetime.
 fn char_literal_len(b: &[u8]) -> Option<usize> {
     match b.get(1)? {
-        b'\\' => b[2..].iter().position(|&c| c == b'\'').map(|e| e + 3),
+        // The escaped character, then the closing quote: `'\''`, `'\n'`, `'\u{7f}'`.
+        b'\\' => b.get(3..)?.iter().position(|&c| c == b'\'').map(|e| e + 4),
         _ => {
             let text = std::str::from_utf8(&b[1..b.len().min(6)])
                 .unwrap_or_else(|e| std::str::from_utf8(&b[1..1 + e.valid_up_to()]).unwrap());
