@@ -115,7 +115,9 @@ struct HostValues {
     mean_penalty: Option<f64>,
     y_min: f64,
     y_max: f64,
-    td_max: Vec<f32>,
+    /// Everything fetched; each row's largest TD error at `td`.
+    values: Vec<f32>,
+    td: std::ops::Range<usize>,
 }
 
 impl HostValues {
@@ -149,8 +151,14 @@ impl HostValues {
             mean_penalty: at_penalty.map(value),
             y_min: value(at_y),
             y_max: value(at_y + 1),
-            td_max: values[at_td].to_vec(),
+            td: at_td,
+            values,
         }
+    }
+
+    /// Each row's largest TD error: the rows' new priorities.
+    fn td_max(&self) -> &[f32] {
+        &self.values[self.td.clone()]
     }
 
     /// The update's metrics: the values fetched, the clip range it used and the max priority.
@@ -278,7 +286,7 @@ impl Agent for Td7 {
             &td_max,
         );
         self.lap
-            .update_priorities(self.batch.indices(), &host.td_max);
+            .update_priorities(self.batch.indices(), host.td_max());
         self.value_clip.observe(host.y_min, host.y_max);
 
         // ---- Targets ----
