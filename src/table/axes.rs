@@ -10,7 +10,7 @@ use sqt_common::RESUMABLE_FIELDS;
 ///
 /// - `single_process`, `actors`, `envs_per_actor`, `max_actor_restarts`: process layout and
 ///   supervision (the rate limiter holds the updates per env step either way);
-/// - `transitions_per_batch`, `policy_every`: transport batching and weight broadcasts;
+/// - `transitions_per_batch`, `publish_every`: transport batching and weight broadcasts;
 /// - `torch_threads`, `torch_interop_threads`, `device`: where and on how many threads the
 ///   same arithmetic runs.
 ///
@@ -23,7 +23,7 @@ pub const OPERATIONAL_FIELDS: &[&str] = &[
     "envs_per_actor",
     "max_actor_restarts",
     "transitions_per_batch",
-    "policy_every",
+    "publish_every",
     "torch_threads",
     "torch_interop_threads",
     "device",

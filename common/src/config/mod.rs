@@ -21,7 +21,9 @@ mod error;
 mod tests;
 
 /// Declares [`RunConfig`] and its all-`Option` command-line twin [`RunConfigOverrides`] from one
-/// field list, so the two cannot drift apart. `#[arg(..)]` attributes go to the CLI field only.
+/// field list, so the two cannot drift apart. `#[arg(..)]` attributes go to the CLI field only,
+/// `#[serde(..)]` ones to the config's (a renamed field keeps its old name as an alias there and
+/// on the command line, so saved `config.toml`s and scripts still work).
 ///
 /// `#[check(ok, why)]` declares a range check of the field: `ok` is a condition on the
 /// field's value, under the field's own name, and `why` says what the value must be. A field
@@ -32,6 +34,7 @@ macro_rules! run_config {
     ($(
         $(#[doc = $doc:literal])*
         $(#[arg($($arg:tt)*)])?
+        $(#[serde($($serde:tt)*)])?
         $(#[check($ok:expr, $why:expr)])*
         $field:ident : $ty:ty = $default:expr;
     )*) => {
@@ -39,7 +42,7 @@ macro_rules! run_config {
         #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
         #[serde(default, deny_unknown_fields)]
         pub struct RunConfig {
-            $( $(#[doc = $doc])* pub $field: $ty, )*
+            $( $(#[doc = $doc])* $(#[serde($($serde)*)])? pub $field: $ty, )*
         }
 
         impl Default for RunConfig {
@@ -290,10 +293,12 @@ run_config! {
     #[arg(value_parser = parse_positive_usize)]
     #[check(transitions_per_batch > 0, AT_LEAST_ONE)]
     transitions_per_batch: usize = 32;
-    /// Updates between policy-weight broadcasts to the actors (default 1).
-    #[arg(value_parser = parse_positive_u64)]
-    #[check(policy_every > 0, AT_LEAST_ONE)]
-    policy_every: u64 = 1;
+    /// Updates between policy-weight broadcasts to the actors (default 1); not `policy_freq`,
+    /// the critic updates per actor update.
+    #[arg(value_parser = parse_positive_u64, alias = "policy-every")]
+    #[serde(alias = "policy_every")]
+    #[check(publish_every > 0, AT_LEAST_ONE)]
+    publish_every: u64 = 1;
 
     // ---- runtime ----
     /// libtorch intra-op threads of the learner (default 2).

@@ -25,6 +25,16 @@ fn toml_round_trip_keeps_every_field() {
 }
 
 #[test]
+fn a_renamed_field_still_reads_under_its_old_name() {
+    // `publish_every` was `policy_every`: saved configs keep working, and are written anew.
+    let c = RunConfig::from_toml_str("policy_every = 4").unwrap();
+    assert_eq!(c.publish_every, 4);
+    assert!(c.to_toml().contains("publish_every = 4"), "{}", c.to_toml());
+    let err = RunConfig::from_toml_str("policy_every = 4\npublish_every = 2").unwrap_err();
+    assert!(err.contains("publish_every"), "{err}");
+}
+
+#[test]
 fn unknown_and_mistyped_fields_are_refused_with_their_name() {
     let err = RunConfig::from_toml_str("stepz = 10").unwrap_err();
     assert!(err.contains("unknown field `stepz`"), "{err}");
@@ -263,6 +273,12 @@ fn cli_flags_use_the_kebab_case_names() {
     );
     assert!(Cli::try_parse_from(["sqt", "--ensemble", "0"]).is_err());
     assert!(Cli::try_parse_from(["sqt", "--algo", "td4"]).is_err());
+    for flag in ["--publish-every", "--policy-every"] {
+        let cli = Cli::try_parse_from(["sqt", flag, "4"]).unwrap();
+        let mut c = RunConfig::default();
+        cli.overrides.apply(&mut c);
+        assert_eq!(c.publish_every, 4, "{flag}");
+    }
 }
 
 #[test]

@@ -104,7 +104,7 @@ pub struct LearnerStart<'a> {
 /// far and (if it holds one) the replay come back as they were; the step-0 evaluation is not
 /// repeated. The actors must start at [`ResumePoint::of`] the same checkpoint. A `--sync` run
 /// resumed from a checkpoint with its replay continues exactly as if it had not stopped
-/// (with `policy_every` = 1, the default: the resumed actor gets the agent's current weights).
+/// (with `publish_every` = 1, the default: the resumed actor gets the agent's current weights).
 ///
 /// # Errors
 /// [`LearnerError::Resume`] if the checkpoint does not fit `config` or `agent`; otherwise as

@@ -105,7 +105,7 @@ impl Learner<'_> {
         }
     }
 
-    /// One training iteration, and a broadcast every `policy_every` of them.
+    /// One training iteration, and a broadcast every `publish_every` of them.
     pub(super) fn train<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
@@ -123,7 +123,7 @@ impl Learner<'_> {
         if self
             .agent
             .updates()
-            .is_multiple_of(self.config.policy_every)
+            .is_multiple_of(self.config.publish_every)
         {
             self.outcome.policy_version += 1;
             self.publish(transport);
