@@ -149,7 +149,9 @@ impl Learner<'_> {
                 .into());
             };
             if let Taken::Message(m) = m {
-                self.message(m, transport, on_event)?;
+                if let Some(e) = self.dispatch(m, transport, on_event)? {
+                    self.episode_ended(&e, transport, on_event)?;
+                }
             }
             self.progress(on_event);
         }
@@ -195,9 +197,10 @@ impl Learner<'_> {
         Ok(())
     }
 
-    pub(super) fn eval_due(&self, before: u64) -> bool {
+    /// How many multiples of `eval_every` the steps passed since `before` (a free-running pass
+    /// can take more than one).
+    pub(super) fn evaluations_due(&self, before: u64) -> u64 {
         let every = self.config.eval_every;
-        self.outcome.env_steps / every > before / every
-            || self.outcome.env_steps >= self.config.steps
+        self.outcome.env_steps / every - before / every
     }
 }

@@ -18,8 +18,6 @@ pub(super) enum Taken {
         stored: u64,
         /// Whether its last row ended an episode.
         ended: bool,
-        /// Transitions stored before it.
-        before: u64,
     },
     /// Any other message.
     Message(Incoming),
@@ -27,17 +25,18 @@ pub(super) enum Taken {
 
 impl Learner<'_> {
     /// Takes a message that is not a batch: a transport-level one (a join, a departure, a
-    /// refused or unreadable batch), or an actor's report.
-    pub(super) fn message<T: LearnerTransport>(
+    /// refused or unreadable batch), or an actor's report. An episode's end comes back, for
+    /// the loop to act on ([`Learner::episode_ended`]).
+    pub(super) fn dispatch<T: LearnerTransport>(
         &mut self,
         m: Incoming,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
-    ) -> Result<(), LearnerError> {
-        if let Some(Incoming::Report(r)) = self.transport_message(m, transport, on_event)? {
-            self.report(r, transport, on_event)?;
+    ) -> Result<Option<EpisodeSummary>, LearnerError> {
+        match self.transport_message(m, transport, on_event)? {
+            Some(Incoming::Report(r)) => self.report(r, transport, on_event),
+            _ => Ok(None),
         }
-        Ok(())
     }
 
     /// Transport-level messages: joins, departures, refused and unreadable batches. Returns
@@ -145,17 +144,20 @@ impl Learner<'_> {
         (n, ended)
     }
 
-    /// Handles an actor report. An episode end runs an episodic agent's training burst; the
-    /// evaluation being waited for ends the wait.
+    /// Handles an actor report; an episode's end comes back. The evaluation being waited for
+    /// ends the wait.
     fn report<T: LearnerTransport>(
         &mut self,
         report: ActorReport,
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
-    ) -> Result<(), LearnerError> {
+    ) -> Result<Option<EpisodeSummary>, LearnerError> {
         match report {
-            ActorReport::Episode(e) => self.episode_ended(&e, transport, on_event),
-            ActorReport::Evaluation(e) => self.evaluated(e, transport, on_event),
+            ActorReport::Episode(e) => Ok(Some(e)),
+            ActorReport::Evaluation(e) => {
+                self.evaluated(e, transport, on_event)?;
+                Ok(None)
+            }
             ActorReport::Failed { actor_id, message } if transport.actors_restart() => {
                 self.outcome.actor_failures += 1;
                 on_event(&LearnerEvent::ActorFailed {
@@ -165,7 +167,7 @@ impl Learner<'_> {
                 if let Some(a) = self.actors.get_mut(actor_id as usize) {
                     *a = ActorCredits::default();
                 }
-                Ok(())
+                Ok(None)
             }
             ActorReport::Failed { actor_id, message } => {
                 Err(LearnerError::ActorFailed { actor_id, message })
@@ -175,7 +177,7 @@ impl Learner<'_> {
 
     /// An episode's end: an episodic agent's training burst, the end of the random phase once
     /// training may start, and the actor's next episode of credits.
-    fn episode_ended<T: LearnerTransport>(
+    pub(super) fn episode_ended<T: LearnerTransport>(
         &mut self,
         e: &EpisodeSummary,
         transport: &mut T,
@@ -237,14 +239,9 @@ impl Learner<'_> {
                 return Err(e.into());
             }
         };
-        let before = self.outcome.env_steps;
         let mut store = |learner: &mut Self, batch: LentBatch<'_>| {
             let (stored, ended) = learner.insert(batch, on_event);
-            Taken::Batch {
-                stored,
-                ended,
-                before,
-            }
+            Taken::Batch { stored, ended }
         };
         let taken = lent.map(|m| match m {
             Lent::Transitions(batch) => store(self, batch),

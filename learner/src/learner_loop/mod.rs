@@ -3,6 +3,10 @@
 //! through [`LearnerTransport`], so the same loop serves threads and processes.
 //!
 //! This file holds the entry points and the [`Learner`] state; each concern has its own file:
+//! - `main_loop.rs`: the loop itself, top to bottom;
+//! - `pace.rs`: how a pass takes its env steps, step-locked or free-running;
+//! - `schedule.rs`: [`Schedule`], which of the two, and per step or in bursts;
+//! - `random_phase.rs`: the uniform-random steps, and when training starts;
 //! - `events.rs`: what a run reports ([`LearnerEvent`], [`Progress`]) and returns
 //!   ([`LearnerOutcome`]);
 //! - `timing.rs`: where the loop's wall time goes ([`LearnerTime`], [`UpdateCpu`]);
@@ -10,18 +14,17 @@
 //! - `state.rs`: the loop's checkpoint state and [`ResumePoint`];
 //! - `ingest.rs`: taking batches and reports off the transport;
 //! - `training.rs`: updates, training bursts and weight broadcasts;
-//! - `evaluation.rs`: asking for evaluations and waiting for them;
-//! - `sync_loop.rs` and `free_loop.rs`: the step-locked and the free-running loop.
+//! - `evaluation.rs`: asking for evaluations and waiting for them.
 
 mod credits;
 mod evaluation;
 mod events;
-mod free_loop;
 mod ingest;
+mod main_loop;
+mod pace;
 mod random_phase;
 mod schedule;
 mod state;
-mod sync_loop;
 #[cfg(test)]
 mod tests;
 mod timing;
@@ -163,11 +166,7 @@ pub fn run_learner_from<T: LearnerTransport>(
         learner.load_state(c)?;
     }
     learner.publish(transport);
-    let result = if schedule.is_step_locked() {
-        learner.run_step_locked(transport, on_event)
-    } else {
-        learner.run_free_running(transport, on_event)
-    };
+    let result = learner.run(transport, on_event);
     for id in 0..transport.num_actors() as u32 {
         let _ = transport.send_control(id, Control::Stop);
     }

@@ -43,7 +43,8 @@ impl Schedule {
         }
     }
 
-    /// Whether the step-locked loop runs it (otherwise the free-running one).
+    /// Whether each pass of the loop takes one step on one credit (otherwise whatever the
+    /// actors sent).
     pub(super) fn is_step_locked(self) -> bool {
         match self {
             Schedule::StepLocked | Schedule::StepLockedBursts => true,
