@@ -140,8 +140,22 @@ pub trait Agent: Send + Checkpointable {
     fn critic_values(&self, states: &[f32], actions: &[f32]) -> Vec<f32>;
 }
 
+/// What [`Agent::critic_values`] is given, as `[rows, obs_dim]` states and `[rows, act_dim]`
+/// actions on `device`.
+pub(crate) fn state_action_rows(
+    states: &[f32],
+    actions: &[f32],
+    (obs_dim, act_dim): (usize, usize),
+    device: Device,
+) -> (Tensor, Tensor) {
+    let s = host_rows(states, obs_dim, device);
+    let a = host_rows(actions, act_dim, device);
+    assert_eq!(s.size()[0], a.size()[0], "as many actions as states");
+    (s, a)
+}
+
 /// `values`, `width` floats a row, as a `[rows, width]` f32 tensor on `device`.
-pub(crate) fn host_rows(values: &[f32], width: usize, device: Device) -> Tensor {
+fn host_rows(values: &[f32], width: usize, device: Device) -> Tensor {
     assert!(
         width > 0 && values.len().is_multiple_of(width),
         "{} floats are not rows of {width}",

@@ -39,7 +39,8 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::adam::Adam;
 
 use super::agent::{
-    host_rows, host_values, Agent, AgentBuildError, HostSync, UpdateMetrics, AGENT_SEED_STREAM,
+    host_values, state_action_rows, Agent, AgentBuildError, HostSync, UpdateMetrics,
+    AGENT_SEED_STREAM,
 };
 use super::sqt::{sqt_target, SqtRule};
 use super::td3_steps::{actor_step, smoothed_target_action, target_noise};
@@ -356,9 +357,8 @@ impl Agent for Td3 {
     }
 
     fn critic_values(&self, states: &[f32], actions: &[f32]) -> Vec<f32> {
-        let s = host_rows(states, self.obs_dim, self.device);
-        let a = host_rows(actions, self.act_dim, self.device);
-        assert_eq!(s.size()[0], a.size()[0], "as many actions as states");
+        let dims = (self.obs_dim, self.act_dim);
+        let (s, a) = state_action_rows(states, actions, dims, self.device);
         host_values(&tch::no_grad(|| self.critic.forward(&s, &a)))
     }
 

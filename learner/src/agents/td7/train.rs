@@ -8,7 +8,9 @@ use tch::{Kind, Tensor};
 
 use super::{td7_policy_weights, Td7};
 use crate::adam::Adam;
-use crate::agents::agent::{host_rows, host_values, Agent, HostSync, TrainStart, UpdateMetrics};
+use crate::agents::agent::{
+    host_values, state_action_rows, Agent, HostSync, TrainStart, UpdateMetrics,
+};
 use crate::agents::sqt::{sqt_target, SqtTarget};
 use crate::agents::td3_steps::{actor_step, smoothed_target_action, target_noise};
 use crate::omp_pair::run_pair;
@@ -301,9 +303,8 @@ impl Agent for Td7 {
     }
 
     fn critic_values(&self, states: &[f32], actions: &[f32]) -> Vec<f32> {
-        let s = host_rows(states, self.obs_dim, self.device);
-        let a = host_rows(actions, self.act_dim, self.device);
-        assert_eq!(s.size()[0], a.size()[0], "as many actions as states");
+        let dims = (self.obs_dim, self.act_dim);
+        let (s, a) = state_action_rows(states, actions, dims, self.device);
         host_values(&tch::no_grad(|| {
             let zs = self.fixed_encoder.zs(&s).to_kind(self.compute);
             let zsa = self.fixed_encoder.zsa(&zs, &a);
