@@ -1,8 +1,15 @@
-//! The wall clock as the run directory's files record it.
+//! The wall clock as the run directory's files, TensorBoard's events and recordings note it.
 
-/// Seconds since the Unix epoch (0 on a clock set before it).
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// Time since the Unix epoch (zero on a clock set before it).
+pub(crate) fn since_unix_epoch() -> Duration {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or(Duration::ZERO)
+}
+
+/// Whole seconds since the Unix epoch.
 pub(crate) fn unix_time() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs())
+    since_unix_epoch().as_secs()
 }

@@ -11,7 +11,6 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
-use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use mcap::records::MessageHeader;
@@ -22,6 +21,8 @@ use sqt_actor::{evaluate_policy, EvalEpisodes, EvalStep};
 use sqt_common::{EpisodeSummary, EvaluationReport, PolicyLayout, PolicyNet, RunConfig};
 use sqt_envs::{make_run_env, BodyPose, Env};
 use sqt_learner::LearnerEvent;
+
+use crate::unix_time::since_unix_epoch;
 
 mod messages;
 mod scene;
@@ -82,10 +83,7 @@ pub struct Recorder {
 }
 
 fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    u64::try_from(since_unix_epoch().as_nanos()).unwrap_or(u64::MAX)
 }
 
 impl Recorder {

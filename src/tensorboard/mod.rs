@@ -23,13 +23,12 @@ use std::collections::HashMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use serde_json::Value;
 
 use crate::record::{RunMessage, EVALUATION_TOPIC, METRICS_TOPIC};
-use crate::unix_time::unix_time;
+use crate::unix_time::{since_unix_epoch, unix_time};
 use event::{file_version_event, scalars_event, session_start_event};
 use tfrecord::frame;
 
@@ -210,9 +209,7 @@ fn step(env_steps: u64) -> i64 {
 
 /// Seconds since the Unix epoch, as an event's `wall_time`.
 fn wall_time() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
+    since_unix_epoch().as_secs_f64()
 }
 
 #[cfg(test)]
