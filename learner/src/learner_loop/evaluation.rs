@@ -3,7 +3,7 @@
 
 use sqt_common::probe::QProbe;
 use sqt_common::{Control, EvaluationReport};
-use sqt_transport::{LearnerTransport, TransportError};
+use sqt_transport::LearnerTransport;
 
 use super::ingest::Taken;
 use super::{Learner, LearnerError, LearnerEvent, EVAL_ACTOR};
@@ -139,16 +139,10 @@ impl Learner<'_> {
         transport: &mut T,
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
     ) -> Result<(), LearnerError> {
+        let peer = format!("actor {EVAL_ACTOR}");
+        let waited_for = ("an evaluation report", peer.as_str());
         while self.eval_requests.out().is_some() {
-            let Some(m) = self.receive_patiently(transport, on_event)? else {
-                return Err(TransportError::Timeout {
-                    what: "an evaluation report",
-                    peer: format!("actor {EVAL_ACTOR}"),
-                    waited: self.timeout(),
-                }
-                .into());
-            };
-            if let Taken::Message(m) = m {
+            if let Taken::Message(m) = self.receive_patiently(transport, waited_for, on_event)? {
                 if let Some(e) = self.dispatch(m, transport, on_event)? {
                     self.episode_ended(&e, transport, on_event)?;
                 }

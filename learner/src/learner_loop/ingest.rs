@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use sqt_common::{ActorReport, Control, EpisodeSummary};
-use sqt_transport::{Incoming, LearnerTransport, Lent, LentBatch, PeerWait};
+use sqt_transport::{Incoming, LearnerTransport, Lent, LentBatch, PeerWait, TransportError};
 
 use super::credits::ActorCredits;
 use super::timing::Phase;
@@ -260,20 +260,27 @@ impl Learner<'_> {
     }
 
     /// The next message, waiting up to `peer_timeout_s` of this process's running time (time
-    /// it spent stopped does not count: [`PeerWait`]); `None` if nothing came.
+    /// it spent stopped does not count: [`PeerWait`]). If nothing came, a timeout that names
+    /// `what` was awaited from `peer`.
     pub(super) fn receive_patiently<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
+        (what, peer): (&'static str, &str),
         on_event: &mut dyn FnMut(&LearnerEvent<'_>),
-    ) -> Result<Option<Taken>, LearnerError> {
+    ) -> Result<Taken, LearnerError> {
         let mut wait = PeerWait::new(self.timeout());
         while let Some(slice) = wait.slice() {
             let started = Instant::now();
             if let Some(m) = self.receive(transport, Some(slice), on_event)? {
-                return Ok(Some(m));
+                return Ok(m);
             }
             wait.charge(slice, started.elapsed());
         }
-        Ok(None)
+        Err(TransportError::Timeout {
+            what,
+            peer: peer.into(),
+            waited: self.timeout(),
+        }
+        .into())
     }
 }

@@ -2,7 +2,7 @@
 //! run and a free-running one differ.
 
 use sqt_common::EpisodeSummary;
-use sqt_transport::{Incoming, LearnerTransport, TransportError};
+use sqt_transport::{Incoming, LearnerTransport};
 
 use super::ingest::Taken;
 use super::{Learner, LearnerError, LearnerEvent};
@@ -33,15 +33,7 @@ impl Learner<'_> {
         let mut episodes = Vec::new();
         let mut episode_ended = false;
         while self.outcome.env_steps == steps_before || (episode_ended && episodes.is_empty()) {
-            let Some(m) = self.receive_patiently(transport, on_event)? else {
-                return Err(TransportError::Timeout {
-                    what: "a transition",
-                    peer: "actor 0".into(),
-                    waited: self.timeout(),
-                }
-                .into());
-            };
-            match m {
+            match self.receive_patiently(transport, ("a transition", "actor 0"), on_event)? {
                 Taken::Batch { stored, ended } => {
                     episode_ended |= ended;
                     if stored == 0 {
@@ -89,15 +81,8 @@ impl Learner<'_> {
             }
         }
         if !came && !self.update_due() {
-            let Some(m) = self.receive_patiently(transport, on_event)? else {
-                return Err(TransportError::Timeout {
-                    what: "transitions",
-                    peer: "actors".into(),
-                    waited: self.timeout(),
-                }
-                .into());
-            };
-            if let Taken::Message(m) = m {
+            let waited_for = ("transitions", "actors");
+            if let Taken::Message(m) = self.receive_patiently(transport, waited_for, on_event)? {
                 episodes.extend(self.dispatch(m, transport, on_event)?);
             }
         }
