@@ -61,7 +61,8 @@ impl Learner<'_> {
 
     /// Free-running: the rate limiter's credits out (an episodic agent's actors get one
     /// episode at a time instead, when they join and after each episode's burst), then
-    /// everything queued; if nothing was and no update is due, the next message.
+    /// everything queued, up to the batch with which an evaluation falls due; if nothing was
+    /// queued and no update is due, the next message.
     pub(super) fn take_what_came<T: LearnerTransport>(
         &mut self,
         transport: &mut T,
@@ -78,6 +79,12 @@ impl Learner<'_> {
             came = true;
             if let Taken::Message(m) = m {
                 episodes.extend(self.dispatch(m, transport, on_event)?);
+            }
+            // An evaluation falls due with the batch that crosses a multiple of `eval_every`:
+            // the pass ends there, so that the loop asks for it at the steps where it fell due
+            // rather than after whatever else was queued.
+            if self.evaluations_due(steps_before) > 0 {
+                break;
             }
         }
         if !came && !self.update_due() {
