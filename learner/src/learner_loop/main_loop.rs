@@ -1,6 +1,8 @@
 //! The learner's loop, top to bottom, as TD7's `main.py` reads: take the env steps, act on the
 //! episodes that ended, train, evaluate, checkpoint, stop. Step-locked (`--sync`) and
-//! free-running runs differ in one place, how a pass takes its steps (`pace.rs`).
+//! free-running runs differ in how a pass takes its steps (`pace.rs`), and in two rules that
+//! follow from it: when a per-step update is due ([`Learner::update_due`]) and whether an
+//! evaluation is awaited at once ([`Learner::ask_for_evaluation`]).
 
 use sqt_transport::LearnerTransport;
 
