@@ -456,6 +456,32 @@ mod tests {
     }
 
     #[test]
+    fn an_amended_summary_keeps_every_float_to_the_bit() {
+        // Doubles that a best-effort decimal parse reads one ulp off; the third, as f32,
+        // then lands on the other side of a rounding boundary (what TensorBoard's tags hold).
+        let doubles = [1.7707380652427673, 1.9255813956260681, 1.8948212265968323];
+        let dir = std::env::temp_dir().join(format!("sqt-summary-bits-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let committed = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("experiments/parity-hopper-v5/td3/s0/summary.json");
+        let mut summary = RunSummary::read(&committed).unwrap();
+        let e = &mut summary.evaluations[0];
+        (e.mean, e.returns[0]) = (doubles[0], doubles[1]);
+        e.probe.q_estimate = Some(doubles[2]);
+        summary.write(&dir.join(SUMMARY_FILE)).unwrap();
+        RunSummary::amend(&dir, |_| {}).unwrap();
+        let back = RunSummary::read(&dir.join(SUMMARY_FILE)).unwrap();
+        fs::remove_dir_all(&dir).unwrap();
+        let e = &back.evaluations[0];
+        let read = [e.mean, e.returns[0], e.probe.q_estimate.unwrap()];
+        assert_eq!(
+            read.map(f64::to_bits),
+            doubles.map(f64::to_bits),
+            "{read:?}"
+        );
+    }
+
+    #[test]
     fn a_wrong_key_is_named_with_its_path() {
         let text = r#"{"evaluations": [{"env_steps": 1, "mean": "x"}]}"#;
         let err = RunSummary::parse(text, Path::new("run/summary.json")).unwrap_err();
