@@ -457,8 +457,8 @@ mod tests {
 
     #[test]
     fn an_amended_summary_keeps_every_float_to_the_bit() {
-        // Doubles that a best-effort decimal parse reads one ulp off; the third, as f32,
-        // then lands on the other side of a rounding boundary (what TensorBoard's tags hold).
+        // Doubles that a best-effort decimal parse reads one ulp off, and that one ulp then
+        // moves across an f32 rounding boundary (TensorBoard's tags hold f32s).
         let doubles = [1.7707380652427673, 1.9255813956260681, 1.8948212265968323];
         let dir = std::env::temp_dir().join(format!("sqt-summary-bits-{}", std::process::id()));
         fs::create_dir_all(&dir).unwrap();
